@@ -1,0 +1,50 @@
+"""Spacecraft attitude simulator of the paper (numpy only; importing it never imports torch).
+
+Importing the package registers ``SpacecraftAttitude-v0`` with Gymnasium.
+"""
+
+import gymnasium as gym
+
+from dynamics.rigid_body import (
+    attitude_error,
+    axis_angle_quaternion,
+    body_to_inertial_matrix,
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    rigid_body_derivative,
+    rk4_step,
+    rk4_step_single,
+)
+from dynamics.spacecraft import (
+    PAPER_INERTIA,
+    AttitudeTask,
+    SpacecraftAttitudeEnv,
+    SpacecraftBatch,
+    attitude_cost,
+    default_start,
+)
+
+ENV_ID = "SpacecraftAttitude-v0"
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="dynamics.spacecraft:SpacecraftAttitudeEnv")
+
+__all__ = [
+    "ENV_ID",
+    "PAPER_INERTIA",
+    "AttitudeTask",
+    "SpacecraftAttitudeEnv",
+    "SpacecraftBatch",
+    "attitude_cost",
+    "attitude_error",
+    "axis_angle_quaternion",
+    "body_to_inertial_matrix",
+    "default_start",
+    "quat_conjugate",
+    "quat_multiply",
+    "quat_normalize",
+    "rigid_body_derivative",
+    "rk4_step",
+    "rk4_step_single",
+]
