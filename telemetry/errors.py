@@ -1,0 +1,46 @@
+"""Errors raised for bad recordings: each names the file and what is wrong with it, in one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class RecordingError(Exception):
+    """Base class: a recording that cannot be read (or written) as asked."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class RecordingNotFoundError(RecordingError):
+    """The path does not exist or is not a regular file."""
+
+
+class NotARecordingError(RecordingError):
+    """The file is empty or is not an MCAP file at all."""
+
+
+class CorruptRecordingError(RecordingError):
+    """An MCAP file whose data fails its checks (CRC mismatch, truncated record, bad layout)."""
+
+
+class TruncatedRecordingError(CorruptRecordingError):
+    """A file without summary and footer (its writer was killed), opened with ``salvage=False``."""
+
+
+class ForeignRecordingError(RecordingError):
+    """A valid MCAP file that was not written by rl-landscape (no run metadata or our schemas)."""
+
+
+class UnsupportedVersionError(RecordingError):
+    """A recording of a newer format version than this package reads."""
+
+
+class RecordingExistsError(RecordingError):
+    """Refusing to overwrite an existing file (pass overwrite/--force to replace it)."""
+
+
+class RecorderError(RecordingError):
+    """Writing failed in a writer thread; raised in the training thread."""

@@ -1,0 +1,581 @@
+"""The recorder: named step streams, named vectors and events, written to MCAP and Rerun.
+
+The training thread only copies values into preallocated numpy blocks. Full blocks (or whatever
+accumulated in the last second) go to one writer thread per file through a bounded queue; when a
+queue is full the producer waits, so nothing is ever dropped. A writer's failure is raised in the
+producer as :class:`RecorderError` at the next call. Every batch ends with a flush, so a SIGKILL
+loses at most about ``flush_interval`` seconds. Closing (also on Ctrl-C, via the context manager)
+finishes both files with their index and footer.
+
+telemetry knows nothing of RL algorithms: it records fields and vectors by name.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import queue
+import subprocess
+import threading
+import time
+import uuid
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from telemetry.errors import RecorderError, RecordingExistsError
+from telemetry.wire import (
+    EVENT_MESSAGE,
+    EVENT_SCHEMA,
+    TIMELINE_FIELDS,
+    VECTOR_MESSAGE,
+    VECTOR_SCHEMA,
+    FieldSpec,
+    StepCodec,
+    encode_event,
+    encode_vector,
+)
+
+FORMAT_VERSION = 1
+PROFILE = "rl-landscape"
+APPLICATION_ID = "rl-landscape"
+#: Default stride of vector records. A paper run (100 episodes × 5000 steps) then keeps 1,000 strided
+#: records + 100 episode-end records of ~15k float32 (actor, critic, target critic) ≈ 65 MB.
+DEFAULT_WEIGHTS_EVERY = 500
+_PACKAGES = ("rl-landscape", "numpy", "torch", "rerun-sdk", "mcap", "protobuf", "gymnasium", "scikit-learn")
+
+
+def step_topic(stream: str) -> str:
+    return f"/{stream}"
+
+
+def vector_topic(name: str) -> str:
+    return f"/vectors/{name}"
+
+
+EVENTS_TOPIC = "/events"
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of the packages a recording depends on (without importing them)."""
+    versions = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            continue
+    return versions
+
+
+def git_commit() -> str | None:
+    """The commit of the source tree this package runs from, if it is a git checkout."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def _open_exclusive(path: Path, overwrite: bool):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        return open(path, "wb" if overwrite else "xb")  # noqa: SIM115 (closed by the sink)
+    except FileExistsError:
+        raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)") from None
+    except IsADirectoryError:
+        raise RecordingExistsError(path, "is a directory") from None
+
+
+@dataclass
+class _StepBlock:
+    """Columns of up to ``rows`` records of one step stream (timelines included)."""
+
+    codec: StepCodec
+    rows: int
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+    log_time: np.ndarray = field(init=False)
+    count: int = 0
+
+    def __post_init__(self) -> None:
+        self.columns = {
+            "step": np.empty(self.rows, np.uint64),
+            "episode": np.empty(self.rows, np.uint32),
+            "sim_time": np.empty(self.rows, np.float64),
+            "wall_time": np.empty(self.rows, np.float64),
+        }
+        for spec in self.codec.fields:
+            shape = (self.rows, *spec.shape)
+            self.columns[spec.name] = np.empty(shape, np.bool_ if spec.dtype == "bool" else spec.dtype)
+        self.log_time = np.empty(self.rows, np.int64)
+
+
+@dataclass
+class _Batch:
+    """What one hand-off carries to the writers. Arrays are never touched again by the producer."""
+
+    steps: dict[str, _StepBlock]
+    vectors: list[tuple[str, int, int, float, int, np.ndarray]]  # name, step, episode, t, log_ns, values
+    events: list[tuple[int, int, float, int, str, str]]
+
+
+class _Sink:
+    """A writer thread fed by a bounded queue."""
+
+    name = "sink"
+
+    def __init__(self, path: Path, queue_size: int) -> None:
+        self.path = path
+        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name=f"telemetry-{self.name}", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            while True:
+                item = self.queue.get()
+                if item is None:
+                    break
+                self.write(item)
+        except BaseException as exc:  # surfaced in the producer
+            self.error = exc
+            while True:  # keep draining so the producer never deadlocks on a dead writer
+                if self.queue.get() is None:
+                    break
+        finally:
+            try:
+                self.finish()
+            except BaseException as exc:
+                self.error = self.error or exc
+
+    def write(self, batch: _Batch) -> None:
+        raise NotImplementedError
+
+    def finish(self) -> None:
+        raise NotImplementedError
+
+
+class _McapSink(_Sink):
+    name = "mcap"
+
+    def __init__(self, path: Path, queue_size: int, recorder: Recorder, overwrite: bool) -> None:
+        super().__init__(path, queue_size)
+        from mcap.writer import CompressionType, Writer
+
+        self.file = _open_exclusive(path, overwrite)
+        self.writer = Writer(self.file, compression=CompressionType.ZSTD, chunk_size=4 * 2**20, enable_crcs=True)
+        self.writer.start(profile=PROFILE, library=f"rl-landscape {package_versions().get('rl-landscape', '')}")
+        self.channels: dict[str, int] = {}
+        for stream, codec in recorder.step_codecs.items():
+            sid = self.writer.register_schema(codec.message_name, "protobuf", codec.schema)
+            self.channels[stream] = self.writer.register_channel(
+                step_topic(stream), "protobuf", sid, {"kind": "steps", "stream": stream}
+            )
+        vector_sid = self.writer.register_schema(VECTOR_MESSAGE, "protobuf", VECTOR_SCHEMA)
+        for name, dim in recorder.vector_dims.items():
+            self.channels["vector:" + name] = self.writer.register_channel(
+                vector_topic(name), "protobuf", vector_sid, {"kind": "vector", "name": name, "dim": str(dim)}
+            )
+        event_sid = self.writer.register_schema(EVENT_MESSAGE, "protobuf", EVENT_SCHEMA)
+        self.channels["events"] = self.writer.register_channel(EVENTS_TOPIC, "protobuf", event_sid, {"kind": "events"})
+        self.writer.add_metadata("rl_landscape.run", recorder.run_metadata())
+        for name, layout in recorder.vector_layouts.items():
+            self.writer.add_metadata(f"rl_landscape.layout.{name}", {"name": name, "layout": json.dumps(layout)})
+        now = time.time_ns()
+        config = json.dumps(recorder.config, indent=2, sort_keys=True, default=str).encode()
+        self.writer.add_attachment(now, now, "config.json", "application/json", config)
+        self.writer.flush()  # header, schemas and metadata reach the disk first: a killed run keeps them
+
+    def write(self, batch: _Batch) -> None:
+        add = self.writer.add_message
+        for stream, block in batch.steps.items():
+            if block.count == 0:
+                continue
+            data = block.codec.encode(block.columns, block.count)
+            size = block.codec.record_size
+            channel = self.channels[stream]
+            steps = block.columns["step"]
+            for i in range(block.count):
+                t = int(block.log_time[i])
+                add(channel, t, data[i * size : (i + 1) * size], t, int(steps[i]) & 0xFFFFFFFF)
+        for step, episode, sim_time, log_ns, kind, message in batch.events:
+            data = encode_event(step, episode, sim_time, log_ns / 1e9, kind, message)
+            add(self.channels["events"], log_ns, data, log_ns, step & 0xFFFFFFFF)
+        # Close the small-stream chunk before the bulky vectors: readers of scalars then skip the
+        # vector chunks entirely instead of decompressing them.
+        self.writer.flush()
+        if batch.vectors:
+            for name, step, episode, sim_time, log_ns, values in batch.vectors:
+                data = encode_vector(step, episode, sim_time, log_ns / 1e9, values)
+                add(self.channels["vector:" + name], log_ns, data, log_ns, step & 0xFFFFFFFF)
+            self.writer.flush()
+
+    def finish(self) -> None:
+        try:
+            self.writer.finish()
+        finally:
+            self.file.close()
+
+
+class _RrdSink(_Sink):
+    name = "rrd"
+
+    def __init__(self, path: Path, queue_size: int, recorder: Recorder, overwrite: bool) -> None:
+        super().__init__(path, queue_size)
+        import rerun as rr
+
+        self.rr = rr
+        _open_exclusive(path, overwrite).close()  # claim the path with the same no-overwrite rule
+        self.rec = rr.RecordingStream(recorder.application_id, recording_id=recorder.run_id)
+        self.rec.save(str(path), default_blueprint=recorder.blueprint())
+        self.rec.log(
+            "run/metadata",
+            rr.TextDocument(recorder.metadata_markdown(), media_type=rr.MediaType.MARKDOWN),
+            static=True,
+        )
+        for stream, codec in recorder.step_codecs.items():
+            for spec in codec.fields:
+                if spec.shape:
+                    names = [f"{spec.name}[{i}]" for i in range(spec.width)]
+                    self.rec.log(f"{stream}/{spec.name}", rr.SeriesLines(names=names), static=True)
+
+    def _time_columns(self, steps, episodes, sim_times, log_ns):
+        rr = self.rr
+        return [
+            rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64)),
+            rr.TimeColumn("episode", sequence=np.asarray(episodes, dtype=np.int64)),
+            rr.TimeColumn("sim_time", duration=np.asarray(sim_times, dtype=np.float64)),
+            rr.TimeColumn("wall_time", timestamp=np.asarray(log_ns, dtype=np.int64).astype("datetime64[ns]")),
+        ]
+
+    def write(self, batch: _Batch) -> None:
+        rr, rec = self.rr, self.rec
+        for stream, block in batch.steps.items():
+            n = block.count
+            if n == 0:
+                continue
+            c = block.columns
+            times = self._time_columns(c["step"][:n], c["episode"][:n], c["sim_time"][:n], block.log_time[:n])
+            for spec in block.codec.fields:
+                values = np.asarray(c[spec.name][:n], dtype=np.float64)  # a fresh copy: Rerun aliases buffers
+                scalars = rr.Scalars.columns(scalars=values.ravel())
+                if spec.shape:
+                    scalars = scalars.partition(np.full(n, spec.width))
+                rec.send_columns(f"{stream}/{spec.name}", indexes=times, columns=scalars)
+        by_name: dict[str, list] = {}
+        for record in batch.vectors:
+            by_name.setdefault(record[0], []).append(record)
+        for name, records in by_name.items():
+            import pyarrow as pa
+
+            _, steps, episodes, sim_times, log_ns, _ = zip(*records)
+            matrix = np.stack([r[5] for r in records]).astype(np.float32)  # stack copies
+            offsets = np.arange(0, matrix.size + 1, matrix.shape[1], dtype=np.int32)
+            values = pa.ListArray.from_arrays(pa.array(offsets), pa.array(matrix.ravel()))
+            times = self._time_columns(steps, episodes, sim_times, log_ns)
+            rec.send_columns(f"vectors/{name}", indexes=times, columns=rr.AnyValues.columns(values=values))
+            norms = np.linalg.norm(matrix.astype(np.float64), axis=1)
+            rec.send_columns(f"vectors/{name}/norm", indexes=times, columns=rr.Scalars.columns(scalars=norms))
+        for step, episode, sim_time, log_ns, kind, message in batch.events:
+            rec.set_time("step", sequence=step)
+            rec.set_time("episode", sequence=episode)
+            rec.set_time("sim_time", duration=sim_time)
+            rec.set_time("wall_time", timestamp=np.datetime64(log_ns, "ns"))
+            rec.log("events", rr.TextLog(f"{kind}: {message}", level=rr.TextLogLevel.WARN))
+        rec.flush()
+
+    def finish(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+class Recorder:
+    """Records one run to an MCAP archive (and optionally a Rerun ``.rrd``).
+
+    Usage::
+
+        with Recorder("runs/r.mcap", rrd_path="runs/r.rrd", config=cfg, seed=0) as rec:
+            rec.add_step_stream("train", [FieldSpec("td_error"), FieldSpec("state", (7,))])
+            rec.add_vector_stream("actor", dim, layout={...})
+            rec.start()
+            for step ...:
+                rec.record_step("train", step, episode, sim_time, td_error=e, state=x)
+                if rec.wants_vector(step, episode_end):
+                    rec.record_vector("actor", step, episode, sim_time, weights)
+
+    Args:
+        path: the MCAP file to create. Existing files are refused unless ``overwrite``.
+        rrd_path: the Rerun recording to create beside it, or None for MCAP only.
+        run_id: the run's id (default: a new UUID); also the Rerun recording id.
+        config: every hyperparameter of the run (JSON-serialisable); stored as metadata and as the
+            ``config.json`` attachment.
+        seed: the run's seed, stored in the metadata.
+        weights_every: stride of vector records (see :meth:`wants_vector`).
+        extra_metadata: more ``str -> str`` entries for the run metadata record.
+        block_rows: records per step-stream block handed to the writers.
+        queue_blocks: bound of each writer's queue, in blocks.
+        flush_interval: seconds after which a partial block is handed off anyway.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        rrd_path: str | Path | None = None,
+        run_id: str | None = None,
+        config: Mapping[str, Any] | None = None,
+        seed: int | None = None,
+        weights_every: int = DEFAULT_WEIGHTS_EVERY,
+        application_id: str = APPLICATION_ID,
+        extra_metadata: Mapping[str, str] | None = None,
+        overwrite: bool = False,
+        block_rows: int = 2048,
+        queue_blocks: int = 8,
+        flush_interval: float = 1.0,
+    ) -> None:
+        if int(weights_every) != weights_every or weights_every < 1:
+            raise ValueError(f"weights_every must be a positive integer, got {weights_every!r}")
+        self.path = Path(path)
+        self.rrd_path = Path(rrd_path) if rrd_path is not None else None
+        self.run_id = run_id or str(uuid.uuid4())
+        self.config = dict(config or {})
+        self.seed = seed
+        self.weights_every = int(weights_every)
+        self.application_id = application_id
+        self.extra_metadata = {str(k): str(v) for k, v in (extra_metadata or {}).items()}
+        self.overwrite = overwrite
+        self.block_rows = block_rows
+        self.queue_blocks = queue_blocks
+        self.flush_interval = flush_interval
+        self.step_codecs: dict[str, StepCodec] = {}
+        self.vector_dims: dict[str, int] = {}
+        self.vector_layouts: dict[str, dict] = {}
+        self._sinks: list[_Sink] = []
+        self._blocks: dict[str, _StepBlock] = {}
+        self._vectors: list = []
+        self._vector_bytes = 0
+        self._events: list = []
+        self._started = False
+        self._closed = False
+        self.producer_wait_s = 0.0  # time the training thread spent waiting on full queues
+        self.records_written = 0
+
+    # --- declaration ---------------------------------------------------------------------------
+
+    def add_step_stream(self, name: str, fields: Iterable[FieldSpec]) -> None:
+        """Declare a stream of per-step records with the given named fields."""
+        self._check_not_started()
+        if name in self.step_codecs or not name.replace("-", "_").isidentifier():
+            raise ValueError(f"step stream name {name!r} is taken or not an identifier")
+        self.step_codecs[name] = StepCodec(name, list(fields))
+
+    def add_vector_stream(self, name: str, dim: int, layout: Mapping[str, Any] | None = None) -> None:
+        """Declare a vector stream of ``dim`` float32 values; ``layout`` says what is inside it."""
+        self._check_not_started()
+        if name in self.vector_dims or not name.replace("-", "_").isidentifier():
+            raise ValueError(f"vector stream name {name!r} is taken or not an identifier")
+        self.vector_dims[name] = int(dim)
+        self.vector_layouts[name] = {"dim": int(dim), **dict(layout or {})}
+
+    def _check_not_started(self) -> None:
+        if self._started:
+            raise RuntimeError("streams must be declared before start()")
+
+    # --- metadata ------------------------------------------------------------------------------
+
+    def run_metadata(self) -> dict[str, str]:
+        streams = {
+            name: [{"name": f.name, "shape": list(f.shape), "dtype": f.dtype} for f in codec.fields]
+            for name, codec in self.step_codecs.items()
+        }
+        return {
+            "format_version": str(FORMAT_VERSION),
+            "run_id": self.run_id,
+            "seed": "" if self.seed is None else str(self.seed),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "git_commit": git_commit() or "",
+            "versions": json.dumps(package_versions(), sort_keys=True),
+            "config": json.dumps(self.config, sort_keys=True, default=str),
+            "weights_every": str(self.weights_every),
+            "step_streams": json.dumps(streams),
+            "vector_streams": json.dumps(self.vector_dims),
+            **self.extra_metadata,
+        }
+
+    def metadata_markdown(self) -> str:
+        lines = [f"# Run `{self.run_id}`", "", f"seed: {self.seed}", "", "## Config", "", "```json"]
+        lines += [json.dumps(self.config, indent=2, sort_keys=True, default=str), "```"]
+        return "\n".join(lines)
+
+    def blueprint(self):
+        """The default Rerun layout: one time-series plot per field of each step stream."""
+        import rerun.blueprint as rrb
+
+        views = []
+        for stream, codec in self.step_codecs.items():
+            for spec in codec.fields:
+                views.append(rrb.TimeSeriesView(origin=f"{stream}/{spec.name}", name=f"{stream}: {spec.name}"))
+        for name in self.vector_dims:
+            views.append(rrb.TimeSeriesView(origin=f"vectors/{name}/norm", name=f"‖{name}‖"))
+        return rrb.Blueprint(
+            rrb.Tabs(
+                rrb.Grid(*views, name="Training"),
+                rrb.Vertical(rrb.TextDocumentView(origin="run/metadata"), rrb.TextLogView(origin="events"),
+                             name="Run"),
+            ),
+            rrb.TimePanel(timeline="step"),
+            collapse_panels=False,
+        )
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> Recorder:
+        """Create the files, write the metadata and start the writer threads."""
+        if self._started:
+            return self
+        if not self.step_codecs and not self.vector_dims:
+            raise ValueError("declare at least one stream before start()")
+        for path in (self.path, self.rrd_path):
+            if path is not None and path.exists() and not self.overwrite:
+                raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)")
+        self._sinks.append(_McapSink(self.path, self.queue_blocks, self, self.overwrite))
+        if self.rrd_path is not None:
+            try:
+                self._sinks.append(_RrdSink(self.rrd_path, self.queue_blocks, self, self.overwrite))
+            except BaseException:
+                self._sinks[0].finish()
+                raise
+        for sink in self._sinks:
+            sink.thread.start()
+        self._blocks = {name: _StepBlock(codec, self.block_rows) for name, codec in self.step_codecs.items()}
+        self._started = True
+        self._t0_wall_ns = time.time_ns()
+        self._t0_mono_ns = time.monotonic_ns()
+        self._last_handoff = time.monotonic()
+        return self
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _now_ns(self) -> int:
+        # Wall-clock nanoseconds that never go backwards: anchored once, advanced by the monotonic clock.
+        return self._t0_wall_ns + (time.monotonic_ns() - self._t0_mono_ns)
+
+    # --- recording (training thread) -----------------------------------------------------------
+
+    def wants_vector(self, step: int, episode_end: bool = False) -> bool:
+        """True every ``weights_every`` steps and at each episode end."""
+        return episode_end or step % self.weights_every == 0
+
+    def record_step(self, stream: str, step: int, episode: int, sim_time: float, **values: Any) -> None:
+        """Append one record to a step stream; every declared field must be given."""
+        block = self._blocks[stream]
+        row = block.count
+        columns = block.columns
+        now = self._now_ns()
+        columns["step"][row] = step
+        columns["episode"][row] = episode
+        columns["sim_time"][row] = sim_time
+        columns["wall_time"][row] = now / 1e9
+        block.log_time[row] = now
+        if len(values) != len(block.codec.fields):
+            missing = {f.name for f in block.codec.fields} - set(values)
+            raise ValueError(f"stream {stream!r}: missing fields {sorted(missing)} or unknown ones given")
+        for name, value in values.items():
+            columns[name][row] = value
+        block.count = row + 1
+        if block.count == block.rows or time.monotonic() - self._last_handoff >= self.flush_interval:
+            self._handoff()
+
+    def record_vector(self, name: str, step: int, episode: int, sim_time: float, values: Any) -> None:
+        """Record one vector (copied now, so the caller may keep mutating its buffer)."""
+        dim = self.vector_dims[name]
+        array = np.array(values, dtype=np.float32, copy=True).reshape(-1)
+        if array.size != dim:
+            raise ValueError(f"vector {name!r} has {dim} values, got {array.size}")
+        self._vectors.append((name, int(step), int(episode), float(sim_time), self._now_ns(), array))
+        self._vector_bytes += array.nbytes
+        if self._vector_bytes >= 16 * 2**20:
+            self._handoff()
+
+    def event(self, kind: str, message: str, step: int, episode: int, sim_time: float) -> None:
+        """Record an event (e.g. ``diverged``); it is handed to the writers at once."""
+        self._events.append((int(step), int(episode), float(sim_time), self._now_ns(), kind, message))
+        self._handoff()
+
+    def check(self) -> None:
+        """Raise :class:`RecorderError` if a writer thread has failed."""
+        for sink in self._sinks:
+            if sink.error is not None:
+                raise RecorderError(sink.path, f"writing failed: {type(sink.error).__name__}: {sink.error}")
+
+    def _handoff(self) -> None:
+        self.check()
+        batch = _Batch(self._blocks, self._vectors, self._events)
+        self.records_written += sum(b.count for b in self._blocks.values())
+        self._blocks = {name: _StepBlock(codec, self.block_rows) for name, codec in self.step_codecs.items()}
+        self._vectors, self._vector_bytes, self._events = [], 0, []
+        self._last_handoff = time.monotonic()
+        for sink in self._sinks:
+            self._put(sink, batch)
+
+    def _put(self, sink: _Sink, item: Any) -> None:
+        try:
+            sink.queue.put_nowait(item)
+            return
+        except queue.Full:
+            pass
+        start = time.perf_counter()
+        while True:  # wait (never drop), but notice a writer that died meanwhile
+            try:
+                sink.queue.put(item, timeout=0.1)
+                break
+            except queue.Full:
+                if not sink.thread.is_alive():
+                    raise RecorderError(sink.path, "writer thread stopped unexpectedly") from None
+        self.producer_wait_s += time.perf_counter() - start
+
+    def close(self) -> None:
+        """Hand off what is left, stop the writers and finish both files. Safe to call twice."""
+        if self._closed or not self._started:
+            self._closed = True
+            return
+        self._closed = True
+        try:
+            if any(b.count for b in self._blocks.values()) or self._vectors or self._events:
+                batch = _Batch(self._blocks, self._vectors, self._events)
+                self.records_written += sum(b.count for b in self._blocks.values())
+                for sink in self._sinks:
+                    self._put(sink, batch)
+        finally:
+            for sink in self._sinks:
+                self._put(sink, None)
+            for sink in self._sinks:
+                sink.thread.join()
+        self.check()
+
+
+__all__ = [
+    "APPLICATION_ID",
+    "DEFAULT_WEIGHTS_EVERY",
+    "EVENTS_TOPIC",
+    "FORMAT_VERSION",
+    "PROFILE",
+    "TIMELINE_FIELDS",
+    "FieldSpec",
+    "Recorder",
+    "step_topic",
+    "vector_topic",
+]
