@@ -73,7 +73,27 @@ def _run_simulate(args: argparse.Namespace) -> int:
 
 # --- entry point -----------------------------------------------------------------------------------
 
-_SUBCOMMANDS = [_add_simulate]
+
+def _add_inspect(sub):
+    from telemetry.cli import add_inspect
+
+    return add_inspect(sub)
+
+
+def _add_recover(sub):
+    from telemetry.cli import add_recover
+
+    return add_recover(sub)
+
+
+_SUBCOMMANDS = [_add_simulate, _add_inspect, _add_recover]
+
+
+def _input_errors() -> tuple[type[Exception], ...]:
+    """Exceptions that mean "bad input" from the packages: reported in one line, exit 2."""
+    from telemetry.errors import RecordingError
+
+    return (RecordingError,)
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:
@@ -98,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return handlers[args.command](args)
-    except CommandError as exc:
+    except (CommandError, *_input_errors()) as exc:
         print(f"landscape {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

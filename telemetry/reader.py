@@ -177,9 +177,11 @@ def _chunk_records(f, chunk: _Chunk, path: Path) -> bytes:
         elif compression:
             raise ValueError(f"unsupported chunk compression {compression!r}")
     except Exception as exc:
-        raise CorruptRecordingError(path, f"chunk at byte {chunk.offset} cannot be decoded ({exc})") from None
+        raise CorruptRecordingError(
+            path, f"chunk at byte {chunk.offset} is damaged: it cannot be decompressed ({exc})"
+        ) from None
     if crc != 0 and zlib.crc32(data) != crc:
-        raise CorruptRecordingError(path, f"chunk at byte {chunk.offset} fails its CRC check (the file is damaged)")
+        raise CorruptRecordingError(path, f"chunk at byte {chunk.offset} is damaged: it fails its CRC check")
     return data
 
 
@@ -251,7 +253,8 @@ class Recording:
         if run is None:
             if layout.profile != PROFILE and (layout.complete or layout.end_of_data > 4096):
                 raise ForeignRecordingError(
-                    self.path, f"is an MCAP file but not an rl-landscape recording (profile {layout.profile!r})"
+                    self.path,
+                    f"is an MCAP file but not an rl-landscape recording (profile {layout.profile!r})",
                 )
             raise CorruptRecordingError(self.path, "truncated before its run metadata: nothing to read")
         try:
@@ -260,7 +263,8 @@ class Recording:
             version = -1
         if version > FORMAT_VERSION:
             raise UnsupportedVersionError(
-                self.path, f"format version {version} is newer than this package reads ({FORMAT_VERSION}); upgrade"
+                self.path,
+                f"format version {version} is newer than this package reads ({FORMAT_VERSION}); upgrade",
             )
         if version < 1:
             raise CorruptRecordingError(self.path, f"bad format version {run.get('format_version')!r}")
@@ -268,7 +272,9 @@ class Recording:
         self.lost_bytes = size - layout.end_of_data
         if self.salvaged:
             if not salvage:
-                raise TruncatedRecordingError(self.path, "has no footer (its writer did not finish); pass salvage=True")
+                raise TruncatedRecordingError(
+                    self.path, "has no footer (its writer did not finish); pass salvage=True"
+                )
             self._salvage_chunks()
         try:
             self.metadata: dict[str, Any] = dict(run)
@@ -302,8 +308,10 @@ class Recording:
             except CorruptRecordingError:
                 bad += 1
                 continue
+            # Without a summary, schemas and channels are only found inside the chunks.
+            seen = {cid for cid, _, _ in _messages(data, set(range(65536)), self._layout)}
             if chunk.channels is None:
-                chunk.channels = {cid for cid, _, _ in _messages(data, set(range(65536)), self._layout)}
+                chunk.channels = seen
             good.append(chunk)
         self._layout.chunks = good
         self.bad_chunks = bad
@@ -335,6 +343,8 @@ class Recording:
             raise KeyError(f"{self.path}: no topic {topic!r} (topics: {sorted(self._topic_ids)})") from None
 
     def _iter_payloads(self, topic: str):
+        if topic not in self._topic_ids and self.salvaged:
+            return  # declared in the metadata, but no complete chunk of it survived
         cid = self._channel_id(topic)
         for chunk in self._layout.chunks:
             if chunk.channels is not None and cid not in chunk.channels:
@@ -402,8 +412,16 @@ class Recording:
         out = []
         for _, payload in self._iter_payloads(EVENTS_TOPIC):
             step, episode, sim_time, wall_time, kind, message = decode_event(bytes(payload))
-            out.append(dict(step=step, episode=episode, sim_time=sim_time, wall_time=wall_time, kind=kind,
-                            message=message))
+            out.append(
+                dict(
+                    step=step,
+                    episode=episode,
+                    sim_time=sim_time,
+                    wall_time=wall_time,
+                    kind=kind,
+                    message=message,
+                )
+            )
         return out
 
     # --- vectors ------------------------------------------------------------------------------
@@ -456,7 +474,9 @@ class Recording:
         stride: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
         """A vector stream as ``(steps, matrix)``: int64 steps (N,), float32 matrix (N, D), bit-exact."""
-        batches = list(self.iter_vectors(name, batch_size=4096, steps=steps, episodes=episodes, stride=stride))
+        batches = list(
+            self.iter_vectors(name, batch_size=4096, steps=steps, episodes=episodes, stride=stride)
+        )
         if not batches:
             return np.zeros(0, np.int64), np.zeros((0, self.vector_streams[name]), np.float32)
         return np.concatenate([b[0] for b in batches]), np.concatenate([b[1] for b in batches])
@@ -508,6 +528,9 @@ def recover_recording(src: str | Path, dst: str | Path, *, overwrite: bool = Fal
         raise RecordingExistsError(dst, "already exists; refusing to overwrite (use --force)")
     if dst.is_dir():
         raise RecordingExistsError(dst, "is a directory")
+    with warnings.catch_warnings():  # refuse what is not our recording before writing anything
+        warnings.simplefilter("ignore", RecordingWarning)
+        Recording(src).close()
     dst.parent.mkdir(parents=True, exist_ok=True)
     kept = dropped = messages = 0
     with open(src, "rb") as f:
@@ -531,7 +554,8 @@ def recover_recording(src: str | Path, dst: str | Path, *, overwrite: bool = Fal
                 writer = Writer(out, compression=CompressionType.ZSTD, enable_crcs=True)
                 writer.start(profile=layout.profile, library="rl-landscape recover")
                 schema_ids = {
-                    sid: writer.register_schema(name, enc, data) for sid, (name, enc, data) in layout.schemas.items()
+                    sid: writer.register_schema(name, enc, data)
+                    for sid, (name, enc, data) in layout.schemas.items()
                 }
                 channel_ids = {
                     cid: writer.register_channel(topic, enc, schema_ids.get(sid, 0), meta)

@@ -89,7 +89,7 @@ def git_commit() -> str | None:
 def _open_exclusive(path: Path, overwrite: bool):
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        return open(path, "wb" if overwrite else "xb")  # noqa: SIM115 (closed by the sink)
+        return open(path, "wb" if overwrite else "xb")
     except FileExistsError:
         raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)") from None
     except IsADirectoryError:
@@ -172,8 +172,12 @@ class _McapSink(_Sink):
         from mcap.writer import CompressionType, Writer
 
         self.file = _open_exclusive(path, overwrite)
-        self.writer = Writer(self.file, compression=CompressionType.ZSTD, chunk_size=4 * 2**20, enable_crcs=True)
-        self.writer.start(profile=PROFILE, library=f"rl-landscape {package_versions().get('rl-landscape', '')}")
+        self.writer = Writer(
+            self.file, compression=CompressionType.ZSTD, chunk_size=4 * 2**20, enable_crcs=True
+        )
+        self.writer.start(
+            profile=PROFILE, library=f"rl-landscape {package_versions().get('rl-landscape', '')}"
+        )
         self.channels: dict[str, int] = {}
         for stream, codec in recorder.step_codecs.items():
             sid = self.writer.register_schema(codec.message_name, "protobuf", codec.schema)
@@ -186,10 +190,14 @@ class _McapSink(_Sink):
                 vector_topic(name), "protobuf", vector_sid, {"kind": "vector", "name": name, "dim": str(dim)}
             )
         event_sid = self.writer.register_schema(EVENT_MESSAGE, "protobuf", EVENT_SCHEMA)
-        self.channels["events"] = self.writer.register_channel(EVENTS_TOPIC, "protobuf", event_sid, {"kind": "events"})
+        self.channels["events"] = self.writer.register_channel(
+            EVENTS_TOPIC, "protobuf", event_sid, {"kind": "events"}
+        )
         self.writer.add_metadata("rl_landscape.run", recorder.run_metadata())
         for name, layout in recorder.vector_layouts.items():
-            self.writer.add_metadata(f"rl_landscape.layout.{name}", {"name": name, "layout": json.dumps(layout)})
+            self.writer.add_metadata(
+                f"rl_landscape.layout.{name}", {"name": name, "layout": json.dumps(layout)}
+            )
         now = time.time_ns()
         config = json.dumps(recorder.config, indent=2, sort_keys=True, default=str).encode()
         self.writer.add_attachment(now, now, "config.json", "application/json", config)
@@ -423,14 +431,17 @@ class Recorder:
         views = []
         for stream, codec in self.step_codecs.items():
             for spec in codec.fields:
-                views.append(rrb.TimeSeriesView(origin=f"{stream}/{spec.name}", name=f"{stream}: {spec.name}"))
+                views.append(
+                    rrb.TimeSeriesView(origin=f"{stream}/{spec.name}", name=f"{stream}: {spec.name}")
+                )
         for name in self.vector_dims:
             views.append(rrb.TimeSeriesView(origin=f"vectors/{name}/norm", name=f"‖{name}‖"))
         return rrb.Blueprint(
             rrb.Tabs(
                 rrb.Grid(*views, name="Training"),
-                rrb.Vertical(rrb.TextDocumentView(origin="run/metadata"), rrb.TextLogView(origin="events"),
-                             name="Run"),
+                rrb.Vertical(
+                    rrb.TextDocumentView(origin="run/metadata"), rrb.TextLogView(origin="events"), name="Run"
+                ),
             ),
             rrb.TimePanel(timeline="step"),
             collapse_panels=False,

@@ -87,8 +87,12 @@ def _file_descriptor_set(message: descriptor_pb2.DescriptorProto) -> bytes:
 def _timeline_descriptor(name: str) -> descriptor_pb2.DescriptorProto:
     msg = descriptor_pb2.DescriptorProto(name=name)
     for number, (fname, ftype) in enumerate(
-        [("step", _FDP.TYPE_FIXED64), ("episode", _FDP.TYPE_FIXED32), ("sim_time", _FDP.TYPE_DOUBLE),
-         ("wall_time", _FDP.TYPE_DOUBLE)],
+        [
+            ("step", _FDP.TYPE_FIXED64),
+            ("episode", _FDP.TYPE_FIXED32),
+            ("sim_time", _FDP.TYPE_DOUBLE),
+            ("wall_time", _FDP.TYPE_DOUBLE),
+        ],
         start=1,
     ):
         msg.field.add(name=fname, number=number, type=ftype, label=_FDP.LABEL_OPTIONAL)
@@ -110,7 +114,8 @@ class StepCodec:
         descriptor = _timeline_descriptor(_message_name(stream))
         names, formats, self._tags = [], [], {}
         for number, (fname, fmt, wire) in enumerate(
-            [("step", "<u8", 1), ("episode", "<u4", 5), ("sim_time", "<f8", 1), ("wall_time", "<f8", 1)], start=1
+            [("step", "<u8", 1), ("episode", "<u4", 5), ("sim_time", "<f8", 1), ("wall_time", "<f8", 1)],
+            start=1,
         ):
             self._add(names, formats, fname, _tag(number, wire), fmt, None)
         for number, spec in enumerate(self.fields, start=5):
@@ -190,7 +195,9 @@ _event_descriptor.field.add(name="message", number=6, type=_FDP.TYPE_STRING, lab
 EVENT_SCHEMA = _file_descriptor_set(_event_descriptor)
 
 
-def encode_event(step: int, episode: int, sim_time: float, wall_time: float, kind: str, message: str) -> bytes:
+def encode_event(
+    step: int, episode: int, sim_time: float, wall_time: float, kind: str, message: str
+) -> bytes:
     t1, t2, t3, t4 = _VECTOR_TAGS
     out = _VECTOR_HEAD.pack(t1, step, t2, episode, t3, sim_time, t4, wall_time)
     for number, text in ((5, kind), (6, message)):

@@ -1,0 +1,501 @@
+"""Telemetry: bit-exact round trips, third-party readers, crash salvage, bad input, backpressure."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import landscape_cli
+from telemetry import (
+    CorruptRecordingError,
+    FieldSpec,
+    ForeignRecordingError,
+    NotARecordingError,
+    Recorder,
+    RecorderError,
+    RecordingError,
+    RecordingExistsError,
+    RecordingNotFoundError,
+    RecordingWarning,
+    TruncatedRecordingError,
+    UnsupportedVersionError,
+    open_recording,
+    recover_recording,
+)
+from telemetry.reader import _walk
+
+RERUN = [sys.executable, "-m", "rerun"]
+SPECIAL = np.array([np.nan, -0.0, 0.0, 5e-324, -2.2e-308, np.inf, -np.inf, 1.5])
+SPECIAL32 = np.array([np.nan, -0.0, 1e-45, -1e-40, np.inf, 3.25], dtype=np.float32)
+FIELDS = [
+    FieldSpec("td_error"),
+    FieldSpec("state", (7,)),
+    FieldSpec("action", (3,), "float32"),
+    FieldSpec("terminal", (), "bool"),
+    FieldSpec("count", (), "int64"),
+]
+
+
+def _nan_with_payload():
+    return np.frombuffer(np.uint64(0x7FF8DEADBEEF0001).tobytes(), dtype=np.float64)[0]
+
+
+def _write_run(path: Path, steps=300, dim=50, weights_every=10, rrd=True, **kw):
+    """A small run whose every value is a known function of the step; returns the values."""
+    rng = np.random.default_rng(0)
+    td = rng.normal(size=steps)
+    td[: len(SPECIAL)] = SPECIAL
+    td[len(SPECIAL)] = _nan_with_payload()
+    state = rng.normal(size=(steps, 7))
+    state[0, :] = [np.nan, -0.0, 5e-324, np.inf, -np.inf, 0.0, 1.0]
+    action = rng.normal(size=(steps, 3)).astype(np.float32)
+    action[0] = SPECIAL32[:3]
+    terminal = rng.random(steps) < 0.3
+    vectors = rng.normal(size=(steps, dim)).astype(np.float32)
+    vectors[0, : len(SPECIAL32)] = SPECIAL32
+    rec = Recorder(
+        path,
+        rrd_path=path.with_suffix(".rrd") if rrd else None,
+        config={"lr": 1e-3, "layers": [64, 64]},
+        seed=11,
+        weights_every=weights_every,
+        **kw,
+    )
+    with rec:
+        rec.add_step_stream("train", FIELDS)
+        rec.add_vector_stream("actor", dim, {"tensors": [{"name": "w", "shape": [dim]}]})
+        rec.start()
+        for s in range(steps):
+            episode, sim_time = s // 100, (s % 100) * 0.01
+            rec.record_step(
+                "train",
+                s,
+                episode,
+                sim_time,
+                td_error=td[s],
+                state=state[s],
+                action=action[s],
+                terminal=terminal[s],
+                count=-s,
+            )
+            if rec.wants_vector(s, episode_end=(s % 100 == 99)):
+                rec.record_vector("actor", s, episode, sim_time, vectors[s])
+        rec.event("diverged", "loss is NaN", steps - 1, (steps - 1) // 100, 0.99)
+    return dict(td=td, state=state, action=action, terminal=terminal, vectors=vectors, run_id=rec.run_id)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("run") / "run.mcap"
+    values = _write_run(path)
+    return path, values
+
+
+def _bits(a):
+    a = np.ascontiguousarray(a)
+    return a.view(np.uint64 if a.dtype == np.float64 else np.uint32)
+
+
+# --- Round trip ----------------------------------------------------------------------------------
+
+
+def test_every_stream_round_trips_bit_exact(run):
+    path, v = run
+    with open_recording(path) as rec:
+        s = rec.scalars("train")
+        assert s["step"].tolist() == list(range(300))
+        assert s["episode"].tolist() == [i // 100 for i in range(300)]
+        np.testing.assert_array_equal(s["sim_time"], [(i % 100) * 0.01 for i in range(300)])
+        np.testing.assert_array_equal(_bits(s["td_error"]), _bits(v["td"]))  # NaN payload, -0.0, denormals
+        np.testing.assert_array_equal(_bits(s["state"]), _bits(v["state"]))
+        assert s["action"].dtype == np.float32
+        np.testing.assert_array_equal(_bits(s["action"]), _bits(v["action"]))
+        np.testing.assert_array_equal(s["terminal"], v["terminal"])
+        np.testing.assert_array_equal(s["count"], -np.arange(300))
+        assert np.all(np.diff(s["wall_time"]) >= 0)
+        steps, matrix = rec.vectors("actor")
+        expected_steps = [i for i in range(300) if i % 10 == 0 or i % 100 == 99]
+        assert steps.tolist() == expected_steps
+        assert matrix.dtype == np.float32 and matrix.shape == (len(expected_steps), 50)
+        np.testing.assert_array_equal(_bits(matrix), _bits(v["vectors"][expected_steps]))
+        assert rec.events() == [
+            dict(
+                step=299,
+                episode=2,
+                sim_time=0.99,
+                wall_time=rec.events()[0]["wall_time"],
+                kind="diverged",
+                message="loss is NaN",
+            )
+        ]
+        assert rec.run_id == v["run_id"] and rec.seed == 11
+        assert rec.config == {"lr": 1e-3, "layers": [64, 64]}
+        assert json.loads(rec.attachment("config.json")) == rec.config
+        assert rec.layouts["actor"] == {"dim": 50, "tensors": [{"name": "w", "shape": [50]}]}
+        assert "numpy" in rec.metadata["versions"]
+        assert not rec.salvaged
+
+
+def test_vector_filters_stride_and_batches(run):
+    path, v = run
+    with open_recording(path) as rec:
+        steps, m = rec.vectors("actor", steps=(100, 199))
+        assert steps.tolist() == [100, 110, 120, 130, 140, 150, 160, 170, 180, 190, 199]
+        steps, m = rec.vectors("actor", episodes=(2, 2), stride=3)
+        assert steps.tolist() == [200, 230, 260, 290]
+        np.testing.assert_array_equal(m, v["vectors"][[200, 230, 260, 290]])
+        batches = list(rec.iter_vectors("actor", batch_size=7))
+        assert [len(b[0]) for b in batches] == [7, 7, 7, 7, 5]
+        all_steps, all_m = rec.vectors("actor")
+        np.testing.assert_array_equal(np.concatenate([b[1] for b in batches]), all_m)
+        assert rec.vector_timelines("actor")["episode"].tolist() == [int(s) // 100 for s in all_steps]
+
+
+def test_step_streams_and_vectors_never_share_a_chunk(tmp_path):
+    path = tmp_path / "every.mcap"
+    _write_run(path, steps=3000, weights_every=1, rrd=False, block_rows=256)
+    with open(path, "rb") as f:
+        layout = _walk(f, path.stat().st_size)
+    topics = {cid: topic for cid, (topic, *_rest) in layout.channels.items()}
+    kinds = [{topics[c].startswith("/vectors/") for c in chunk.channels} for chunk in layout.chunks]
+    assert len(layout.chunks) > 10
+    assert all(len(k) == 1 for k in kinds)  # so reading scalars never decompresses weights
+
+
+# --- Third-party readers -------------------------------------------------------------------------
+
+
+def test_third_party_read_with_only_mcap_and_protobuf(run):
+    """Follows docs/recording-format.md: decode with the schemas stored in the file."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from mcap.reader import make_reader
+
+    path, v = run
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["rl_landscape.run"]["format_version"] == "1"
+        classes = {}
+        td, actor = [], []
+        for schema, channel, message in reader.iter_messages(topics=["/train", "/vectors/actor"]):
+            if schema.id not in classes:
+                pool = descriptor_pool.DescriptorPool()
+                for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                    pool.Add(fd)
+                classes[schema.id] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+            msg = classes[schema.id].FromString(message.data)
+            if channel.topic == "/train":
+                td.append(msg.td_error)
+                assert list(msg.state) == pytest.approx(list(v["state"][msg.step]), nan_ok=True)
+                assert msg.terminal == bool(v["terminal"][msg.step])
+                assert msg.count == -msg.step
+                assert msg.episode == msg.step // 100
+            else:
+                actor.append(np.array(msg.values, dtype=np.float32))
+    np.testing.assert_array_equal(_bits(np.array(td)), _bits(v["td"]))
+    assert len(actor) == 33
+    np.testing.assert_array_equal(_bits(actor[0]), _bits(v["vectors"][0]))
+
+
+def test_rerun_verifies_the_rrd_and_converts_the_mcap(run, tmp_path):
+    path, _ = run
+    out = subprocess.run(
+        [*RERUN, "rrd", "verify", str(path.with_suffix(".rrd"))], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    converted = tmp_path / "converted.rrd"
+    out = subprocess.run(
+        [*RERUN, "mcap", "convert", str(path), "-o", str(converted)], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert converted.stat().st_size > 1000
+    stats = subprocess.run([*RERUN, "rrd", "stats", str(converted)], capture_output=True, text=True)
+    assert stats.returncode == 0
+
+
+def test_rrd_holds_the_streams_losslessly(run):
+    import rerun as rr
+
+    path, v = run
+    reader = rr.chunk.RrdReader(str(path.with_suffix(".rrd")))
+    store = reader.store()
+    batches = [c.to_record_batch() for c in store.stream().filter(content="/vectors/actor", is_static=False)]
+    import pyarrow as pa
+
+    table = pa.Table.from_batches(batches)
+    value_cols = [n for n in table.column_names if "values" in n]
+    step_col = table.column("step").to_pylist()
+    rows = {
+        s: np.array(x, dtype=np.float32) for s, x in zip(step_col, table.column(value_cols[0]).to_pylist())
+    }
+    assert sorted(rows)[:3] == [0, 10, 20]
+    np.testing.assert_array_equal(_bits(rows[0]), _bits(v["vectors"][0]))
+    names = {str(c.entity_path) for c in store.stream()}
+    assert {"/train/td_error", "/train/state", "/vectors/actor/norm"} <= names
+
+
+# --- Crashes, interrupts and recovery ------------------------------------------------------------
+
+_WRITER = textwrap.dedent(
+    """
+    import sys, time, numpy as np
+    from telemetry import Recorder, FieldSpec
+    rec = Recorder(sys.argv[1], rrd_path=sys.argv[1] + ".rrd", weights_every=50)
+    rec.add_step_stream("train", [FieldSpec("x"), FieldSpec("state", (7,))])
+    rec.add_vector_stream("w", 200)
+    rec.start()
+    rate = 2000.0
+    t0 = time.monotonic()
+    try:
+        for s in range(10**9):
+            while time.monotonic() - t0 < s / rate:
+                time.sleep(0.0005)
+            rec.record_step("train", s, s // 1000, 0.0, x=float(s), state=np.zeros(7))
+            if rec.wants_vector(s):
+                rec.record_vector("w", s, s // 1000, 0.0, np.full(200, s, np.float32))
+            if s % 100 == 0:
+                print(s, flush=True)
+    finally:
+        rec.close()
+    """
+)
+
+
+def _start_writer(tmp_path: Path):
+    script = tmp_path / "writer.py"
+    script.write_text(_WRITER)
+    path = tmp_path / "killed.mcap"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    last, t0 = 0, time.monotonic()
+    while time.monotonic() - t0 < 3.5:
+        line = proc.stdout.readline()
+        if line:
+            last = int(line)
+    return proc, path, last
+
+
+def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
+    proc, path, last_printed = _start_writer(tmp_path)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with pytest.warns(RecordingWarning, match="no footer"), open_recording(path) as rec:
+        assert rec.salvaged
+        steps = rec.scalars("train")["step"]
+        assert last_printed > 4000
+        assert steps.max() >= last_printed - 1.5 * 2000  # ~1 s flush interval at 2000 steps/s
+        np.testing.assert_array_equal(steps, np.arange(len(steps)))  # no holes
+        assert len(rec.vectors("w")[0]) > 0
+    with pytest.raises(TruncatedRecordingError):
+        open_recording(path, salvage=False)
+    fixed = tmp_path / "fixed.mcap"
+    assert landscape_cli.main(["recover", str(path), "-o", str(fixed)]) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with open_recording(fixed) as rec:
+            assert not rec.salvaged
+            np.testing.assert_array_equal(rec.scalars("train")["step"], steps)
+    from mcap.reader import make_reader
+
+    with open(fixed, "rb") as f:  # a third-party reader agrees the file is complete and valid
+        summary = make_reader(f, validate_crcs=True).get_summary()
+        assert summary.statistics.message_count > len(steps)
+    # The .rrd of the killed run is readable too (no footer: stream it).
+    out = subprocess.run([*RERUN, "rrd", "stats", str(path) + ".rrd"], capture_output=True, text=True)
+    assert "Traceback" not in out.stderr
+
+
+def test_ctrl_c_finishes_both_files_cleanly(tmp_path):
+    proc, path, _ = _start_writer(tmp_path)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=30)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with open_recording(path) as rec:
+            assert not rec.salvaged and len(rec.scalars("train")["step"]) > 4000
+    out = subprocess.run([*RERUN, "rrd", "verify", str(path) + ".rrd"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+
+
+# --- Bad input ------------------------------------------------------------------------------------
+
+
+def _flip_byte_in_first_chunk(src: Path, dst: Path):
+    data = bytearray(src.read_bytes())
+    with open(src, "rb") as f:
+        chunk = _walk(f, len(data)).chunks[0]
+    data[chunk.offset + 9 + chunk.length - 20] ^= 0x01
+    dst.write_bytes(bytes(data))
+
+
+def _foreign_mcap(path: Path):
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="someone else")
+        sid = w.register_schema("std_msgs/String", "ros2msg", b"string data")
+        cid = w.register_channel("/chatter", "cdr", sid)
+        for i in range(10):
+            w.add_message(cid, i, b"\x00\x01\x00\x00hello", i)
+        w.finish()
+
+
+def _newer_version(src: Path, dst: Path):
+    data = src.read_bytes()
+    needle = b"format_version\x01\x00\x00\x001"
+    assert data.count(needle) >= 1
+    dst.write_bytes(data.replace(needle, b"format_version\x01\x00\x00\x009"))
+
+
+BAD_INPUTS = {
+    "missing": (RecordingNotFoundError, "no such file", lambda p, src: p),
+    "directory": (RecordingNotFoundError, "directory", lambda p, src: (p.mkdir(), p)[1]),
+    "empty": (NotARecordingError, "empty", lambda p, src: (p.write_bytes(b""), p)[1]),
+    "random": (NotARecordingError, "not an MCAP", lambda p, src: (p.write_bytes(os.urandom(5000)), p)[1]),
+    "truncated-header": (
+        CorruptRecordingError,
+        "truncated",
+        lambda p, src: (p.write_bytes(src.read_bytes()[:60]), p)[1],
+    ),
+    "flipped": (CorruptRecordingError, "damaged", lambda p, src: (_flip_byte_in_first_chunk(src, p), p)[1]),
+    "foreign": (ForeignRecordingError, "not an rl-landscape", lambda p, src: (_foreign_mcap(p), p)[1]),
+    "newer": (UnsupportedVersionError, "newer", lambda p, src: (_newer_version(src, p), p)[1]),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
+def test_bad_recordings_raise_a_recording_error_naming_the_file(kind, run, tmp_path):
+    error, text, make = BAD_INPUTS[kind]
+    path = make(tmp_path / f"bad-{kind}.mcap", run[0])
+    with pytest.raises(error, match=text) as info, open_recording(path) as rec:
+        rec.verify()
+        rec.scalars("train")
+    assert isinstance(info.value, RecordingError)
+    assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
+def test_bad_recordings_give_one_line_and_exit_2_from_the_cli(kind, run, tmp_path):
+    error, text, make = BAD_INPUTS[kind]
+    path = make(tmp_path / f"bad-{kind}.mcap", run[0])
+    for args in (["inspect", str(path)], ["recover", str(path), "-o", str(tmp_path / "out.mcap")]):
+        out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
+        if kind == "flipped" and args[0] == "recover":
+            assert out.returncode == 0  # recovery drops the damaged chunk and keeps the rest
+            assert "dropped 1 damaged" in out.stdout
+            continue
+        assert out.returncode == 2, (args, out.stdout, out.stderr)
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in out.stderr
+        assert str(path) in lines[0] and text.lower() in lines[0].lower()
+
+
+def test_truncated_recording_salvages_in_python_and_exits_2_in_inspect(tmp_path):
+    whole = tmp_path / "whole.mcap"
+    _write_run(whole, steps=3000, rrd=False, block_rows=256)
+    data = whole.read_bytes()
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[: len(data) * 2 // 3])
+    with pytest.warns(RecordingWarning) as caught, open_recording(path) as rec:
+        n = len(rec.scalars("train")["step"])
+    assert len(caught) == 1 and 256 <= n < 3000
+    out = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "inspect", str(path)], capture_output=True, text=True
+    )
+    assert out.returncode == 2 and "no footer" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_nothing_is_overwritten_without_being_asked(run, tmp_path):
+    path = tmp_path / "exists.mcap"
+    path.write_bytes(b"precious")
+    rec = Recorder(path)
+    rec.add_step_stream("train", [FieldSpec("x")])
+    with pytest.raises(RecordingExistsError, match="refusing to overwrite"):
+        rec.start()
+    assert path.read_bytes() == b"precious"
+    rrd_exists = tmp_path / "b.rrd"
+    rrd_exists.write_bytes(b"old rrd")
+    rec = Recorder(tmp_path / "b.mcap", rrd_path=rrd_exists)
+    rec.add_step_stream("train", [FieldSpec("x")])
+    with pytest.raises(RecordingExistsError):
+        rec.start()
+    assert rrd_exists.read_bytes() == b"old rrd" and not (tmp_path / "b.mcap").exists()
+    with pytest.raises(RecordingExistsError):
+        recover_recording(run[0], path)
+    assert path.read_bytes() == b"precious"
+    with pytest.raises(RecordingExistsError, match="input"):
+        recover_recording(run[0], run[0], overwrite=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "recover", str(run[0]), "-o", str(path)],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and path.read_bytes() == b"precious"
+    assert landscape_cli.main(["recover", str(run[0]), "-o", str(path), "--force"]) == 0
+    with open_recording(path) as rec:
+        assert len(rec.scalars("train")["step"]) == 300
+
+
+# --- Threads: backpressure and writer failures ----------------------------------------------------
+
+
+def test_a_slow_writer_makes_the_producer_wait_and_loses_nothing(tmp_path, monkeypatch):
+    from telemetry import recorder as recorder_module
+
+    original = recorder_module._McapSink.write
+
+    def slow_write(self, batch):
+        time.sleep(0.05)
+        original(self, batch)
+
+    monkeypatch.setattr(recorder_module._McapSink, "write", slow_write)
+    path = tmp_path / "slow.mcap"
+    rec = Recorder(path, block_rows=16, queue_blocks=1)
+    rec.add_step_stream("train", [FieldSpec("x")])
+    rec.start()
+    for s in range(16 * 30):
+        rec.record_step("train", s, 0, 0.0, x=float(s))
+    rec.close()
+    assert rec.producer_wait_s > 0.5  # 30 blocks × 50 ms through a queue of one
+    with open_recording(path) as r:
+        np.testing.assert_array_equal(r.scalars("train")["x"], np.arange(16 * 30, dtype=float))
+
+
+def test_a_writer_failure_surfaces_in_the_producer(tmp_path, monkeypatch):
+    from telemetry import recorder as recorder_module
+
+    def broken_write(self, batch):
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(recorder_module._McapSink, "write", broken_write)
+    rec = Recorder(tmp_path / "full.mcap", block_rows=8)
+    rec.add_step_stream("train", [FieldSpec("x")])
+    rec.start()
+    with pytest.raises(RecorderError, match="No space left on device"):
+        for s in range(10_000):
+            rec.record_step("train", s, 0, 0.0, x=1.0)
+            time.sleep(0.0001)
+    with pytest.raises(RecorderError):
+        rec.close()
+
+
+def test_missing_fields_are_refused(tmp_path):
+    rec = Recorder(tmp_path / "f.mcap")
+    rec.add_step_stream("train", [FieldSpec("x"), FieldSpec("y")])
+    rec.start()
+    with pytest.raises(ValueError, match="missing"):
+        rec.record_step("train", 0, 0, 0.0, x=1.0)
+    rec.close()
