@@ -42,7 +42,8 @@ def run_inspect(args: argparse.Namespace) -> int:
             print(
                 f"stream {stream}: steps {s['step'].min()}..{s['step'].max()}, "
                 f"episodes {s['episode'].min()}..{s['episode'].max()} "
-                f"({len(np.unique(s['episode']))} seen), wall time {s['wall_time'].max() - s['wall_time'].min():.1f} s"
+                f"({len(np.unique(s['episode']))} seen), "
+                f"wall time {s['wall_time'].max() - s['wall_time'].min():.1f} s"
             )
             print(f"  fields: {fields}")
         for name, dim in rec.vector_streams.items():

@@ -389,7 +389,7 @@ def test_bad_recordings_raise_a_recording_error_naming_the_file(kind, run, tmp_p
 
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
 def test_bad_recordings_give_one_line_and_exit_2_from_the_cli(kind, run, tmp_path):
-    error, text, make = BAD_INPUTS[kind]
+    _, text, make = BAD_INPUTS[kind]
     path = make(tmp_path / f"bad-{kind}.mcap", run[0])
     for args in (["inspect", str(path)], ["recover", str(path), "-o", str(tmp_path / "out.mcap")]):
         out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
