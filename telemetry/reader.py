@@ -457,13 +457,13 @@ class Recording:
             kept += 1
             if (kept - 1) % stride:
                 continue
-            rows.append(np.frombuffer(payload, dtype="<f4", count=dim, offset=offset))
+            rows.append(np.frombuffer(payload, dtype=np.float32, count=dim, offset=offset))
             row_steps.append(step)
             if len(rows) == batch_size:
-                yield np.array(row_steps, dtype=np.int64), np.stack(rows).astype(np.float32)
+                yield np.array(row_steps, dtype=np.int64), np.stack(rows)  # stack copies out of the chunk
                 rows, row_steps = [], []
         if rows:
-            yield np.array(row_steps, dtype=np.int64), np.stack(rows).astype(np.float32)
+            yield np.array(row_steps, dtype=np.int64), np.stack(rows)
 
     def vectors(
         self,
@@ -474,12 +474,9 @@ class Recording:
         stride: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
         """A vector stream as ``(steps, matrix)``: int64 steps (N,), float32 matrix (N, D), bit-exact."""
-        batches = list(
-            self.iter_vectors(name, batch_size=4096, steps=steps, episodes=episodes, stride=stride)
-        )
-        if not batches:
-            return np.zeros(0, np.int64), np.zeros((0, self.vector_streams[name]), np.float32)
-        return np.concatenate([b[0] for b in batches]), np.concatenate([b[1] for b in batches])
+        for batch in self.iter_vectors(name, batch_size=2**62, steps=steps, episodes=episodes, stride=stride):
+            return batch  # a single batch: one copy out of the chunks
+        return np.zeros(0, np.int64), np.zeros((0, self.vector_streams[name]), np.float32)
 
     def vector_timelines(self, name: str) -> dict[str, np.ndarray]:
         """``step``, ``episode``, ``sim_time``, ``wall_time`` of every record of a vector stream."""

@@ -1,0 +1,175 @@
+"""Telemetry benchmarks; every number is a ratio against a baseline run in this same process.
+
+1. Recorder cost on the training thread at default granularity: a synthetic ~100 µs training step
+   (numpy work) with recording off vs on (MCAP + .rrd). Target: overhead ≤ 10 % of the step.
+2. Every-step weights (two 5,000-float vectors per step) to MCAP: steps/s (target ≥ 10k) and bytes/step.
+3. Read throughput: vectors into numpy; scalars alone from the every-step-weights run vs from a
+   scalars-only run of the same length (target ≤ ~2x).
+
+Run: python benchmarks/telemetry_bench.py [--steps N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from telemetry import FieldSpec, Recorder, open_recording
+
+FIELDS = [
+    FieldSpec("state", (7,)),
+    FieldSpec("action", (3,)),
+    FieldSpec("noise", (3,)),
+    FieldSpec("cost"),
+    FieldSpec("scaled_cost"),
+    FieldSpec("td_error"),
+    FieldSpec("td_target"),
+    FieldSpec("critic_value"),
+    FieldSpec("terminal", (), "bool"),
+]
+DIM = 5000
+
+
+def fake_step(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """~100 µs of numpy work standing in for one training step."""
+    for _ in range(30):
+        a = np.tanh(a @ b)
+    return a
+
+
+def training_loop(steps: int, recorder: Recorder | None, weights: np.ndarray) -> float:
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(8, 64)), rng.normal(size=(64, 64)) / 8
+    state, action = np.zeros(7), np.zeros(3)
+    t0 = time.perf_counter()
+    for s in range(steps):
+        a = fake_step(a, b)
+        if recorder is not None:
+            recorder.record_step(
+                "train",
+                s,
+                s // 5000,
+                (s % 5000) * 0.01,
+                state=state,
+                action=action,
+                noise=action,
+                cost=1.0,
+                scaled_cost=0.1,
+                td_error=0.5,
+                td_target=0.3,
+                critic_value=0.2,
+                terminal=False,
+            )
+            if recorder.wants_vector(s, (s % 5000) == 4999):
+                recorder.record_vector("actor", s, s // 5000, 0.0, weights)
+                recorder.record_vector("critic", s, s // 5000, 0.0, weights)
+    return time.perf_counter() - t0
+
+
+def make_recorder(path: Path, weights_every: int, rrd: bool) -> Recorder:
+    rec = Recorder(path, rrd_path=path.with_suffix(".rrd") if rrd else None, weights_every=weights_every)
+    rec.add_step_stream("train", FIELDS)
+    rec.add_vector_stream("actor", DIM)
+    rec.add_vector_stream("critic", DIM)
+    return rec.start()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--steps", type=int, default=20000)
+    args = parser.parse_args()
+    rng = np.random.default_rng(1)
+    weights = rng.normal(size=DIM).astype(np.float32)
+    drift = rng.normal(scale=1e-4, size=(64, DIM)).astype(np.float32)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        # 1. overhead at default granularity (alternate off/on runs, take the best of each)
+        off, on = [], []
+        for i in range(3):
+            off.append(training_loop(args.steps, None, weights))
+            rec = make_recorder(tmp / f"default{i}.mcap", 500, rrd=True)
+            on.append(training_loop(args.steps, rec, weights))
+            rec.close()
+        step_us = min(off) / args.steps * 1e6
+        overhead_us = (min(on) - min(off)) / args.steps * 1e6
+        print(
+            f"[1] step {step_us:.1f} us off, {min(on) / args.steps * 1e6:.1f} us on: recorder overhead "
+            f"{overhead_us:.1f} us/step = {overhead_us / step_us:.1%} of the step (target <= 10%)"
+        )
+
+        # 2. every-step weights to MCAP
+        n = args.steps
+        rec = make_recorder(tmp / "every.mcap", 1, rrd=False)
+        t0 = time.perf_counter()
+        for s in range(n):
+            rec.record_step(
+                "train",
+                s,
+                0,
+                0.0,
+                state=np.zeros(7),
+                action=np.zeros(3),
+                noise=np.zeros(3),
+                cost=1.0,
+                scaled_cost=0.1,
+                td_error=0.5,
+                td_target=0.3,
+                critic_value=0.2,
+                terminal=False,
+            )
+            weights += drift[s % 64]  # every weight drifts a little each step, as in training
+            rec.record_vector("actor", s, 0, 0.0, weights)
+            rec.record_vector("critic", s, 0, 0.0, weights)
+        rec.close()
+        every_s = time.perf_counter() - t0
+        size = (tmp / "every.mcap").stat().st_size
+        print(
+            f"[2] every-step weights: {n / every_s:,.0f} steps/s sustained (target >= 10,000), "
+            f"{size / n:,.0f} bytes/step, producer waited {rec.producer_wait_s:.2f} s"
+        )
+
+        # 3. read throughput
+        rec = make_recorder(tmp / "scalars.mcap", 10**9, rrd=False)
+        for s in range(n):
+            rec.record_step(
+                "train",
+                s,
+                0,
+                0.0,
+                state=np.zeros(7),
+                action=np.zeros(3),
+                noise=np.zeros(3),
+                cost=1.0,
+                scaled_cost=0.1,
+                td_error=0.5,
+                td_target=0.3,
+                critic_value=0.2,
+                terminal=False,
+            )
+        rec.close()
+        with open_recording(tmp / "every.mcap") as r:
+            t0 = time.perf_counter()
+            _, matrix = r.vectors("actor")
+            vec_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            r.scalars("train")
+            scalars_heavy = time.perf_counter() - t0
+        with open_recording(tmp / "scalars.mcap") as r:
+            t0 = time.perf_counter()
+            r.scalars("train")
+            scalars_light = time.perf_counter() - t0
+        print(
+            f"[3] vectors: {len(matrix) / vec_s:,.0f} vectors/s ({matrix.nbytes / vec_s / 1e6:,.0f} MB/s) into numpy"
+        )
+        print(
+            f"    scalars from the every-step-weights run: {scalars_heavy * 1e3:.1f} ms vs "
+            f"{scalars_light * 1e3:.1f} ms scalars-only = {scalars_heavy / scalars_light:.2f}x (target <= ~2x)"
+        )
+
+
+if __name__ == "__main__":
+    main()
