@@ -163,11 +163,13 @@ def main() -> None:
             r.scalars("train")
             scalars_light = time.perf_counter() - t0
         print(
-            f"[3] vectors: {len(matrix) / vec_s:,.0f} vectors/s ({matrix.nbytes / vec_s / 1e6:,.0f} MB/s) into numpy"
+            f"[3] vectors: {len(matrix) / vec_s:,.0f} vectors/s "
+            f"({matrix.nbytes / vec_s / 1e6:,.0f} MB/s) into numpy"
         )
         print(
             f"    scalars from the every-step-weights run: {scalars_heavy * 1e3:.1f} ms vs "
-            f"{scalars_light * 1e3:.1f} ms scalars-only = {scalars_heavy / scalars_light:.2f}x (target <= ~2x)"
+            f"{scalars_light * 1e3:.1f} ms scalars-only = {scalars_heavy / scalars_light:.2f}x "
+            "(target <= ~2x)"
         )
 
 
