@@ -89,7 +89,7 @@ def main() -> None:
         tmp = Path(tmp)
         # 1. overhead at default granularity (alternate off/on runs, take the best of each)
         off, on = [], []
-        for i in range(3):
+        for i in range(5):  # interleaved, best of five: this machine's noise is larger than the effect
             off.append(training_loop(args.steps, None, weights))
             rec = make_recorder(tmp / f"default{i}.mcap", 500, rrd=True)
             on.append(training_loop(args.steps, rec, weights))
@@ -123,7 +123,7 @@ def main() -> None:
             )
             weights += drift[s % 64]  # every weight drifts a little each step, as in training
             rec.record_vector("actor", s, 0, 0.0, weights)
-            rec.record_vector("critic", s, 0, 0.0, weights)
+            rec.record_vector("critic", s, 0, 0.0, weights[::-1])
         rec.close()
         every_s = time.perf_counter() - t0
         size = (tmp / "every.mcap").stat().st_size

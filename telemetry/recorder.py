@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from telemetry.errors import RecorderError, RecordingExistsError
+from telemetry.mcap_writer import ChunkedMcapWriter
 from telemetry.wire import (
     EVENT_MESSAGE,
     EVENT_SCHEMA,
@@ -37,7 +38,7 @@ from telemetry.wire import (
     FieldSpec,
     StepCodec,
     encode_event,
-    encode_vector,
+    vector_records,
 )
 
 FORMAT_VERSION = 1
@@ -166,19 +167,18 @@ class _Sink:
 
 class _McapSink(_Sink):
     name = "mcap"
+    #: Vector chunks are cut at about this many bytes, so reading one never inflates a huge buffer.
+    vector_chunk_bytes = 4 * 2**20
+    _buffers: dict[str, np.ndarray]
 
     def __init__(self, path: Path, queue_size: int, recorder: Recorder, overwrite: bool) -> None:
         super().__init__(path, queue_size)
-        from mcap.writer import CompressionType, Writer
-
         self.file = _open_exclusive(path, overwrite)
-        self.writer = Writer(
-            self.file, compression=CompressionType.ZSTD, chunk_size=4 * 2**20, enable_crcs=True
-        )
-        self.writer.start(
-            profile=PROFILE, library=f"rl-landscape {package_versions().get('rl-landscape', '')}"
+        self.writer = ChunkedMcapWriter(
+            self.file, profile=PROFILE, library=f"rl-landscape {package_versions().get('rl-landscape', '')}"
         )
         self.channels: dict[str, int] = {}
+        self._buffers = {}
         for stream, codec in recorder.step_codecs.items():
             sid = self.writer.register_schema(codec.message_name, "protobuf", codec.schema)
             self.channels[stream] = self.writer.register_channel(
@@ -204,28 +204,45 @@ class _McapSink(_Sink):
         self.writer.flush()  # header, schemas and metadata reach the disk first: a killed run keeps them
 
     def write(self, batch: _Batch) -> None:
-        add = self.writer.add_message
+        # One chunk per stream and batch: a chunk never mixes small streams with bulky vectors, so
+        # readers of scalars skip the vector chunks entirely instead of decompressing them.
         for stream, block in batch.steps.items():
-            if block.count == 0:
-                continue
-            data = block.codec.encode(block.columns, block.count)
-            size = block.codec.record_size
-            channel = self.channels[stream]
-            steps = block.columns["step"]
-            for i in range(block.count):
-                t = int(block.log_time[i])
-                add(channel, t, data[i * size : (i + 1) * size], t, int(steps[i]) & 0xFFFFFFFF)
+            n = block.count
+            if n:
+                records = block.codec.encode(block.columns, n)
+                sequences = block.columns["step"][:n] & 0xFFFFFFFF
+                self.writer.add_chunk(self.channels[stream], block.log_time[:n], sequences, records)
         for step, episode, sim_time, log_ns, kind, message in batch.events:
             data = encode_event(step, episode, sim_time, log_ns / 1e9, kind, message)
-            add(self.channels["events"], log_ns, data, log_ns, step & 0xFFFFFFFF)
-        # Close the small-stream chunk before the bulky vectors: readers of scalars then skip the
-        # vector chunks entirely instead of decompressing them.
+            payload = np.frombuffer(data, dtype=f"V{len(data)}")
+            self.writer.add_chunk(
+                self.channels["events"], np.array([log_ns]), np.array([step & 0xFFFFFFFF]), payload
+            )
+        by_name: dict[str, list] = {}
+        for record in batch.vectors:
+            by_name.setdefault(record[0], []).append(record)
+        for name, records in by_name.items():
+            per_chunk = max(1, self.vector_chunk_bytes // (4 * records[0][5].size))
+            for i in range(0, len(records), per_chunk):
+                part = records[i : i + per_chunk]
+                steps = np.array([r[1] for r in part], dtype=np.uint64)
+                episodes = np.array([r[2] for r in part], dtype=np.uint32)
+                sim_times = np.array([r[3] for r in part], dtype=np.float64)
+                log_ns = np.array([r[4] for r in part], dtype=np.int64)
+                payloads = vector_records(
+                    steps,
+                    episodes,
+                    sim_times,
+                    log_ns / 1e9,
+                    [r[5] for r in part],
+                    out=self._buffers.get(name),
+                )
+                self._buffers[name] = payloads  # written out below, so free for the next chunk
+                channel = self.channels["vector:" + name]
+                # Trained float32 weights barely compress (~7 % with zstd) and zstd would halve the
+                # write rate: vector chunks are stored uncompressed (each chunk names its compression).
+                self.writer.add_chunk(channel, log_ns, steps & 0xFFFFFFFF, payloads, compress=False)
         self.writer.flush()
-        if batch.vectors:
-            for name, step, episode, sim_time, log_ns, values in batch.vectors:
-                data = encode_vector(step, episode, sim_time, log_ns / 1e9, values)
-                add(self.channels["vector:" + name], log_ns, data, log_ns, step & 0xFFFFFFFF)
-            self.writer.flush()
 
     def finish(self) -> None:
         try:
@@ -346,7 +363,7 @@ class Recorder:
         application_id: str = APPLICATION_ID,
         extra_metadata: Mapping[str, str] | None = None,
         overwrite: bool = False,
-        block_rows: int = 2048,
+        block_rows: int = 8192,
         queue_blocks: int = 8,
         flush_interval: float = 1.0,
     ) -> None:

@@ -138,14 +138,15 @@ class StepCodec:
         names.append(fname)
         formats.append((fmt, width) if width else fmt)
 
-    def encode(self, columns: dict[str, np.ndarray], count: int) -> bytes:
-        """Encode ``count`` records from per-field columns (timelines included) into one buffer."""
+    def encode(self, columns: dict[str, np.ndarray], count: int) -> np.ndarray:
+        """Encode ``count`` records from per-field columns (timelines included): a structured array
+        whose rows are the protobuf messages' bytes."""
         records = np.empty(count, dtype=self.dtype)
         for name, tag in self._tags.items():
             records[name] = tag if len(tag) > 1 else tag[0]
         for name in (*TIMELINE_FIELDS, *(f.name for f in self.fields)):
             records[name] = columns[name][:count]
-        return records.tobytes()
+        return records
 
     def decode(self, payload: bytes | memoryview, count: int) -> np.ndarray:
         """Decode ``count`` concatenated records; raises ValueError if they were not written by us."""
@@ -173,6 +174,43 @@ def encode_vector(step: int, episode: int, sim_time: float, wall_time: float, va
     t1, t2, t3, t4 = _VECTOR_TAGS
     head = _VECTOR_HEAD.pack(t1, step, t2, episode, t3, sim_time, t4, wall_time)
     return head + VALUES_TAG + varint(len(payload)) + payload
+
+
+def vector_records(
+    steps: np.ndarray,
+    episodes: np.ndarray,
+    sim_times: np.ndarray,
+    wall_times: np.ndarray,
+    matrix,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Many VectorRecords at once (``matrix``: rows of equal length, e.g. a list of arrays),
+    byte-identical to :func:`encode_vector`."""
+    n, dim = len(matrix), len(matrix[0])
+    length = varint(4 * dim)
+    dtype = np.dtype(
+        [
+            ("t1", "u1"),
+            ("step", "<u8"),
+            ("t2", "u1"),
+            ("episode", "<u4"),
+            ("t3", "u1"),
+            ("sim_time", "<f8"),
+            ("t4", "u1"),
+            ("wall_time", "<f8"),
+            ("values_tag", "u1", (len(VALUES_TAG) + len(length),)),
+            ("values", "<f4", (dim,)),
+        ]
+    )
+    # Reusing ``out`` (same n and dim) spares the page faults of a fresh multi-MB buffer per chunk.
+    records = out if out is not None and out.dtype == dtype and len(out) == n else np.empty(n, dtype=dtype)
+    for name, tag in zip(("t1", "t2", "t3", "t4"), _VECTOR_TAGS):
+        records[name] = tag
+    records["values_tag"] = np.frombuffer(VALUES_TAG + length, dtype=np.uint8)
+    records["step"], records["episode"] = steps, episodes
+    records["sim_time"], records["wall_time"] = sim_times, wall_times
+    records["values"] = matrix
+    return records
 
 
 def vector_payload_offset(dim: int) -> int:
