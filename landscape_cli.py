@@ -86,14 +86,21 @@ def _add_recover(sub):
     return add_recover(sub)
 
 
-_SUBCOMMANDS = [_add_simulate, _add_inspect, _add_recover]
+def _add_train(sub):
+    from agents.cli import add_train
+
+    return add_train(sub)
+
+
+_SUBCOMMANDS = [_add_simulate, _add_train, _add_inspect, _add_recover]
 
 
 def _input_errors() -> tuple[type[Exception], ...]:
     """Exceptions that mean "bad input" from the packages: reported in one line, exit 2."""
+    from agents.cli import UsageError
     from telemetry.errors import RecordingError
 
-    return (RecordingError,)
+    return (RecordingError, UsageError)
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:

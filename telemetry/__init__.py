@@ -15,7 +15,7 @@ from telemetry.errors import (
     UnsupportedVersionError,
 )
 from telemetry.reader import Recording, RecordingWarning, RecoveryReport, open_recording, recover_recording
-from telemetry.recorder import DEFAULT_WEIGHTS_EVERY, FORMAT_VERSION, Recorder
+from telemetry.recorder import DEFAULT_WEIGHTS_EVERY, FORMAT_VERSION, Recorder, RecorderGroup
 from telemetry.wire import FieldSpec
 
 __all__ = [
@@ -27,6 +27,7 @@ __all__ = [
     "NotARecordingError",
     "Recorder",
     "RecorderError",
+    "RecorderGroup",
     "Recording",
     "RecordingError",
     "RecordingExistsError",

@@ -12,6 +12,7 @@ telemetry knows nothing of RL algorithms: it records fields and vectors by name.
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import queue
@@ -61,6 +62,7 @@ def vector_topic(name: str) -> str:
 EVENTS_TOPIC = "/events"
 
 
+@functools.lru_cache(maxsize=1)
 def package_versions() -> dict[str, str]:
     """Installed versions of the packages a recording depends on (without importing them)."""
     versions = {"python": platform.python_version()}
@@ -72,6 +74,7 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+@functools.lru_cache(maxsize=1)
 def git_commit() -> str | None:
     """The commit of the source tree this package runs from, if it is a git checkout."""
     try:
@@ -428,7 +431,7 @@ class Recorder:
             "seed": "" if self.seed is None else str(self.seed),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "git_commit": git_commit() or "",
-            "versions": json.dumps(package_versions(), sort_keys=True),
+            "versions": json.dumps(dict(package_versions()), sort_keys=True),
             "config": json.dumps(self.config, sort_keys=True, default=str),
             "weights_every": str(self.weights_every),
             "step_streams": json.dumps(streams),
@@ -527,6 +530,43 @@ class Recorder:
         if block.count == block.rows or time.monotonic() - self._last_handoff >= self.flush_interval:
             self._handoff()
 
+    def record_steps(
+        self,
+        stream: str,
+        steps: np.ndarray,
+        episodes: np.ndarray,
+        sim_times: np.ndarray,
+        log_times: np.ndarray,
+        values: Mapping[str, np.ndarray],
+    ) -> None:
+        """Append many records at once (columns with a leading axis of N rows); ``log_times`` are the
+        wall-clock nanoseconds at which each row was taken (see :meth:`now_ns`)."""
+        block = self._blocks[stream]
+        if set(values) != {f.name for f in block.codec.fields}:
+            raise ValueError(f"stream {stream!r}: fields must be exactly {[f.name for f in block.codec.fields]}")
+        n, start = len(steps), 0
+        while start < n:
+            row = block.count
+            take = min(n - start, block.rows - row)
+            end = row + take
+            columns = block.columns
+            columns["step"][row:end] = steps[start : start + take]
+            columns["episode"][row:end] = episodes[start : start + take]
+            columns["sim_time"][row:end] = sim_times[start : start + take]
+            columns["wall_time"][row:end] = log_times[start : start + take] / 1e9
+            block.log_time[row:end] = log_times[start : start + take]
+            for name, value in values.items():
+                columns[name][row:end] = value[start : start + take]
+            block.count = end
+            start += take
+            if block.count == block.rows or time.monotonic() - self._last_handoff >= self.flush_interval:
+                self._handoff()
+                block = self._blocks[stream]
+
+    def now_ns(self) -> int:
+        """The recorder's clock: wall-clock nanoseconds that never go backwards."""
+        return self._now_ns()
+
     def record_vector(self, name: str, step: int, episode: int, sim_time: float, values: Any) -> None:
         """Record one vector (copied now, so the caller may keep mutating its buffer)."""
         dim = self.vector_dims[name]
@@ -595,6 +635,70 @@ class Recorder:
         self.check()
 
 
+class RecorderGroup:
+    """Step records of several recorders taken in lockstep, buffered together.
+
+    A lockstep producer (K agents, one row each per step) writes one row of K values per field
+    with :meth:`record`; every ``rows`` steps (or ``flush_interval`` / 4 seconds) the group hands
+    each recorder its column slice in one :meth:`Recorder.record_steps` call. The per-step cost is
+    then one array assignment per field, whatever K is.
+    """
+
+    def __init__(self, recorders: list[Recorder], stream: str, rows: int = 512) -> None:
+        self.recorders = list(recorders)
+        self.stream = stream
+        self.rows = rows
+        codec = self.recorders[0].step_codecs[stream]
+        self.fields = codec.fields
+        k = len(self.recorders)
+        self._columns = {
+            f.name: np.empty((rows, k, *f.shape), np.bool_ if f.dtype == "bool" else f.dtype) for f in self.fields
+        }
+        self._steps = np.empty(rows, np.uint64)
+        self._episodes = np.empty((rows, k), np.uint32)
+        self._sim_times = np.empty((rows, k), np.float64)
+        self._log_times = np.empty(rows, np.int64)
+        self._count = 0
+        self._interval = self.recorders[0].flush_interval / 4
+        self._last = time.monotonic()
+
+    def record(self, step: int, episodes: np.ndarray, sim_times: np.ndarray, **values: np.ndarray) -> None:
+        """One lockstep row: ``values[name]`` has shape (K, *field shape)."""
+        i = self._count
+        self._steps[i] = step
+        self._episodes[i] = episodes
+        self._sim_times[i] = sim_times
+        self._log_times[i] = self.recorders[0].now_ns()
+        columns = self._columns
+        for name, value in values.items():
+            columns[name][i] = value
+        self._count = i + 1
+        if self._count == self.rows or time.monotonic() - self._last >= self._interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand every recorder its rows so far."""
+        n = self._count
+        if n:
+            steps, logs = self._steps[:n], self._log_times[:n]
+            for k, rec in enumerate(self.recorders):
+                rec.record_steps(
+                    self.stream, steps, self._episodes[:n, k], self._sim_times[:n, k], logs,
+                    {name: col[:n, k] for name, col in self._columns.items()},
+                )
+        self._count = 0
+        self._last = time.monotonic()
+
+    def remove(self, indices: list[int]) -> None:
+        """Flush, then drop the recorders at ``indices`` (e.g. agents that finished)."""
+        self.flush()
+        keep = [i for i in range(len(self.recorders)) if i not in set(indices)]
+        self.recorders = [self.recorders[i] for i in keep]
+        self._columns = {name: np.ascontiguousarray(col[:, keep]) for name, col in self._columns.items()}
+        self._episodes = np.ascontiguousarray(self._episodes[:, keep])
+        self._sim_times = np.ascontiguousarray(self._sim_times[:, keep])
+
+
 __all__ = [
     "APPLICATION_ID",
     "DEFAULT_WEIGHTS_EVERY",
@@ -604,6 +708,7 @@ __all__ = [
     "TIMELINE_FIELDS",
     "FieldSpec",
     "Recorder",
+    "RecorderGroup",
     "step_topic",
     "vector_topic",
 ]

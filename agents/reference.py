@@ -1,0 +1,97 @@
+"""The plain ADHDP learner: torch modules, autograd and ``torch.optim.Adam``, one sample per step.
+
+This is the straightforward implementation of the paper's algorithm. It is the independent
+reference the fast lockstep learner (:mod:`agents.stacked`) is tested against, and the baseline of
+``benchmarks/train_bench.py``. It reads top to bottom: one call of :meth:`ReferenceADHDP.step` is one
+online ADHDP update.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from agents.config import ADHDPConfig
+from agents.networks import Actor, Critic, NoiseStream, agent_generator, initial_parameters
+
+
+class ReferenceADHDP:
+    """One ADHDP agent trained online with autograd."""
+
+    def __init__(self, config: ADHDPConfig, seed: int) -> None:
+        self.config = c = config
+        gen = agent_generator(seed)
+        self.actor = Actor(c.hidden, c.max_torque)
+        self.critic = Critic(c.hidden, c.max_torque)
+        torch.nn.utils.vector_to_parameters(initial_parameters("actor", c.hidden, gen), self.actor.parameters())
+        torch.nn.utils.vector_to_parameters(initial_parameters("critic", c.hidden, gen), self.critic.parameters())
+        self.target = Critic(c.hidden, c.max_torque)
+        self.target.load_state_dict(self.critic.state_dict())
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr)
+        self.noise = NoiseStream(seed)
+
+    def act(self, state: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """Torque to apply at ``state`` (actor + exploration noise, clipped) and the noise used."""
+        with torch.no_grad():
+            mean = self.actor(torch.as_tensor(state, dtype=torch.float32)[None])[0].double().numpy()
+        noise = self.config.exploration_sigma(step) * self.noise.next("explore")
+        return np.clip(mean + noise, -self.config.max_torque, self.config.max_torque), noise
+
+    def step(self, state, action, cost: float, next_state, terminal: bool, step: int) -> dict[str, float]:
+        """One online update on the transition (state, action) → next_state with cost ``cost``."""
+        c = self.config
+        x = torch.as_tensor(state, dtype=torch.float32)[None]
+        u = torch.as_tensor(action, dtype=torch.float32)[None]
+        x_next = torch.as_tensor(next_state, dtype=torch.float32)[None]
+        scaled_cost = cost / c.cost_scale
+
+        # TD target y = c' + γ Ĵ(x', ũ'), or c' (which holds the terminal penalty) at termination.
+        with torch.no_grad():
+            u_next = self.actor(x_next)
+            if c.tps:
+                smooth = torch.as_tensor(self.noise.next("tps"), dtype=torch.float32)[None]
+                u_next = (u_next + c.tps_sigma_fraction * c.max_torque * smooth).clamp(-c.max_torque, c.max_torque)
+            bootstrap = (self.target if c.target_network else self.critic)(x_next, u_next)
+            target = torch.tensor([scaled_cost], dtype=torch.float32) + (0.0 if terminal else c.gamma) * bootstrap
+
+        # Critic: regress J(x, u) on the target.
+        value = self.critic(x, u)
+        if c.critic_loss == "huber":
+            critic_loss = F.huber_loss(value, target, delta=c.huber_kappa)
+        else:
+            critic_loss = 0.5 * F.mse_loss(value, target)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
+        self.critic_opt.step()
+        if c.target_network:
+            with torch.no_grad():
+                for p_target, p in zip(self.target.parameters(), self.critic.parameters()):
+                    p_target.lerp_(p, c.tau)
+
+        # Actor: minimise the (updated) critic's cost-to-go of its own action, plus ½ λ ‖w‖².
+        actor_updated = c.actor_updates_at(step)
+        if actor_updated:
+            actor_loss = self.critic(x, self.actor(x)).sum()
+            if c.actor_l2 > 0:
+                actor_loss = actor_loss + 0.5 * c.actor_l2 * sum((p * p).sum() for p in self.actor.parameters())
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            self.critic_opt.zero_grad()  # the actor's backward pass must not leak into the critic
+            torch.nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
+            self.actor_opt.step()
+        td_error = float(target[0] - value.detach()[0])
+        return {"td_error": td_error, "td_target": float(target[0]), "critic_value": float(value.detach()[0]),
+                "scaled_cost": scaled_cost, "critic_loss": float(critic_loss.detach()), "actor_updated": actor_updated}
+
+    def vectors(self) -> dict[str, np.ndarray]:
+        """Flat float32 parameter vectors (torch parameter order)."""
+        out = {
+            "actor": torch.nn.utils.parameters_to_vector(self.actor.parameters()).detach().numpy().copy(),
+            "critic": torch.nn.utils.parameters_to_vector(self.critic.parameters()).detach().numpy().copy(),
+        }
+        if self.config.target_network:
+            out["target_critic"] = torch.nn.utils.parameters_to_vector(self.target.parameters()).detach().numpy().copy()
+        return out
