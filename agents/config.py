@@ -62,7 +62,9 @@ class ADHDPConfig:
     def exploration_sigma(self, step: int) -> float:
         """σ of the exploration noise at global step ``step`` (linear decay, then constant)."""
         frac = min(1.0, step / self.exploration_decay_steps) if self.exploration_decay_steps > 0 else 1.0
-        return self.exploration_sigma_start + frac * (self.exploration_sigma_end - self.exploration_sigma_start)
+        return self.exploration_sigma_start + frac * (
+            self.exploration_sigma_end - self.exploration_sigma_start
+        )
 
     def actor_updates_at(self, step: int) -> bool:
         """True if the actor takes a gradient step at global step ``step``."""
@@ -77,7 +79,15 @@ class ADHDPConfig:
     def __post_init__(self) -> None:
         if self.critic_loss not in ("mse", "huber"):
             raise ValueError(f"critic_loss must be 'mse' or 'huber', got {self.critic_loss!r}")
-        for name in ("gamma", "actor_lr", "critic_lr", "grad_clip", "cost_scale", "huber_kappa", "max_torque"):
+        for name in (
+            "gamma",
+            "actor_lr",
+            "critic_lr",
+            "grad_clip",
+            "cost_scale",
+            "huber_kappa",
+            "max_torque",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive")
         if not 0 < self.tau <= 1:
@@ -105,6 +115,8 @@ _STABLE = dict(
 VARIANTS: dict[str, ADHDPConfig] = {
     "basic": ADHDPConfig(name="basic"),
     "target": ADHDPConfig(name="target", **_STABLE),
-    "stabilized-tps": ADHDPConfig(name="stabilized-tps", cost_scale=10.0, critic_loss="huber", tps=True, **_STABLE),
+    "stabilized-tps": ADHDPConfig(
+        name="stabilized-tps", cost_scale=10.0, critic_loss="huber", tps=True, **_STABLE
+    ),
     "stabilized": ADHDPConfig(name="stabilized", cost_scale=10.0, critic_loss="huber", **_STABLE),
 }

@@ -48,7 +48,11 @@ class Critic(nn.Module):
 
 
 def layer_sizes(kind: str, hidden: int) -> list[int]:
-    return [STATE_DIM, hidden, hidden, ACTION_DIM] if kind == "actor" else [STATE_DIM + ACTION_DIM, hidden, hidden, 1]
+    return (
+        [STATE_DIM, hidden, hidden, ACTION_DIM]
+        if kind == "actor"
+        else [STATE_DIM + ACTION_DIM, hidden, hidden, 1]
+    )
 
 
 def num_params(kind: str, hidden: int) -> int:
@@ -78,8 +82,14 @@ def layout(kind: str, hidden: int, max_torque: float) -> dict:
         mlp["input_scale"] = [1.0] * STATE_DIM + [1.0 / max_torque] * ACTION_DIM
     else:
         mlp["inputs"] = "state[7] = [q0, q1, q2, q3, w1, w2, w3]"
-    return {"network": base, "order": "torch parameters_to_vector", "tensors": tensors, "mlp": mlp,
-            "dim": offset, "dtype": "float32"}
+    return {
+        "network": base,
+        "order": "torch parameters_to_vector",
+        "tensors": tensors,
+        "mlp": mlp,
+        "dim": offset,
+        "dtype": "float32",
+    }
 
 
 def initial_parameters(kind: str, hidden: int, generator: torch.Generator) -> torch.Tensor:
@@ -103,8 +113,10 @@ class NoiseStream:
 
     def __init__(self, seed: int, block: int = 4096) -> None:
         explore, smooth = np.random.SeedSequence(seed).spawn(2)
-        self._rngs = {"explore": np.random.Generator(np.random.PCG64(explore)),
-                      "tps": np.random.Generator(np.random.PCG64(smooth))}
+        self._rngs = {
+            "explore": np.random.Generator(np.random.PCG64(explore)),
+            "tps": np.random.Generator(np.random.PCG64(smooth)),
+        }
         self._block = block
         self._buffers = {name: np.empty((0, ACTION_DIM)) for name in self._rngs}
         self._pos = dict.fromkeys(self._rngs, 0)

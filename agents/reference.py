@@ -24,8 +24,12 @@ class ReferenceADHDP:
         gen = agent_generator(seed)
         self.actor = Actor(c.hidden, c.max_torque)
         self.critic = Critic(c.hidden, c.max_torque)
-        torch.nn.utils.vector_to_parameters(initial_parameters("actor", c.hidden, gen), self.actor.parameters())
-        torch.nn.utils.vector_to_parameters(initial_parameters("critic", c.hidden, gen), self.critic.parameters())
+        torch.nn.utils.vector_to_parameters(
+            initial_parameters("actor", c.hidden, gen), self.actor.parameters()
+        )
+        torch.nn.utils.vector_to_parameters(
+            initial_parameters("critic", c.hidden, gen), self.critic.parameters()
+        )
         self.target = Critic(c.hidden, c.max_torque)
         self.target.load_state_dict(self.critic.state_dict())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
@@ -52,9 +56,13 @@ class ReferenceADHDP:
             u_next = self.actor(x_next)
             if c.tps:
                 smooth = torch.as_tensor(self.noise.next("tps"), dtype=torch.float32)[None]
-                u_next = (u_next + c.tps_sigma_fraction * c.max_torque * smooth).clamp(-c.max_torque, c.max_torque)
+                u_next = (u_next + c.tps_sigma_fraction * c.max_torque * smooth).clamp(
+                    -c.max_torque, c.max_torque
+                )
             bootstrap = (self.target if c.target_network else self.critic)(x_next, u_next)
-            target = torch.tensor([scaled_cost], dtype=torch.float32) + (0.0 if terminal else c.gamma) * bootstrap
+            target = (
+                torch.tensor([scaled_cost], dtype=torch.float32) + (0.0 if terminal else c.gamma) * bootstrap
+            )
 
         # Critic: regress J(x, u) on the target.
         value = self.critic(x, u)
@@ -76,15 +84,23 @@ class ReferenceADHDP:
         if actor_updated:
             actor_loss = self.critic(x, self.actor(x)).sum()
             if c.actor_l2 > 0:
-                actor_loss = actor_loss + 0.5 * c.actor_l2 * sum((p * p).sum() for p in self.actor.parameters())
+                actor_loss = actor_loss + 0.5 * c.actor_l2 * sum(
+                    (p * p).sum() for p in self.actor.parameters()
+                )
             self.actor_opt.zero_grad()
             actor_loss.backward()
             self.critic_opt.zero_grad()  # the actor's backward pass must not leak into the critic
             torch.nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
             self.actor_opt.step()
         td_error = float(target[0] - value.detach()[0])
-        return {"td_error": td_error, "td_target": float(target[0]), "critic_value": float(value.detach()[0]),
-                "scaled_cost": scaled_cost, "critic_loss": float(critic_loss.detach()), "actor_updated": actor_updated}
+        return {
+            "td_error": td_error,
+            "td_target": float(target[0]),
+            "critic_value": float(value.detach()[0]),
+            "scaled_cost": scaled_cost,
+            "critic_loss": float(critic_loss.detach()),
+            "actor_updated": actor_updated,
+        }
 
     def vectors(self) -> dict[str, np.ndarray]:
         """Flat float32 parameter vectors (torch parameter order)."""
@@ -93,5 +109,7 @@ class ReferenceADHDP:
             "critic": torch.nn.utils.parameters_to_vector(self.critic.parameters()).detach().numpy().copy(),
         }
         if self.config.target_network:
-            out["target_critic"] = torch.nn.utils.parameters_to_vector(self.target.parameters()).detach().numpy().copy()
+            out["target_critic"] = (
+                torch.nn.utils.parameters_to_vector(self.target.parameters()).detach().numpy().copy()
+            )
         return out

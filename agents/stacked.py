@@ -19,14 +19,20 @@ Per step (one transition x_t, u_t → x_{t+1} per agent), in the reference's ord
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 import torch
 
 from agents.config import ADHDPConfig
-from agents.networks import ACTION_DIM, STATE_DIM, NoiseStream, agent_generator, initial_parameters, layer_sizes
+from agents.networks import (
+    ACTION_DIM,
+    STATE_DIM,
+    NoiseStream,
+    agent_generator,
+    initial_parameters,
+    layer_sizes,
+)
 
 _BETA1, _BETA2, _EPS = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
 
@@ -49,7 +55,9 @@ class _Layers:
 
 class _Adam:
     """torch.optim.Adam (defaults, no weight decay) on rows of a stacked tensor, each row with its own
-    step count, so agents that skip an update keep their moments and bias corrections."""
+    step count, so agents that skip an update keep their moments and bias corrections. Runs the
+    fused kernel of ``torch.optim.Adam(fused=True)``: on the whole tensor when all rows step
+    together, else on the list of the stepping rows."""
 
     def __init__(self, params: torch.Tensor, lr: float) -> None:
         self.params, self.lr = params, lr
@@ -58,30 +66,39 @@ class _Adam:
         self.steps = np.zeros(params.shape[0], dtype=np.int64)
         self._step = torch.zeros(())
 
+    def _fused(self, params, grads, exp_avgs, exp_avg_sqs, steps) -> None:
+        torch._fused_adam_(
+            params,
+            grads,
+            exp_avgs,
+            exp_avg_sqs,
+            [],
+            steps,
+            lr=self.lr,
+            beta1=_BETA1,
+            beta2=_BETA2,
+            weight_decay=0.0,
+            eps=_EPS,
+            amsgrad=False,
+            maximize=False,
+        )
+
     def step(self, grad: torch.Tensor, rows: np.ndarray | None = None) -> None:
-        """Apply one Adam step to all rows, or to the rows in ``rows`` (indices)."""
+        """One Adam step for all rows (``grad`` (K, P)), or for ``rows`` only (``grad`` still (K, P))."""
         if rows is None and (self.steps == self.steps[0]).all():
-            # All rows in step: torch's own single-tensor Adam, operation for operation.
-            # All rows in step: one fused Adam kernel, the one torch.optim.Adam(fused=True) runs.
             self.steps += 1
             self._step.fill_(float(self.steps[0]))
-            torch._fused_adam_(
-                [self.params], [grad], [self.exp_avg], [self.exp_avg_sq], [], [self._step], lr=self.lr,
-                beta1=_BETA1, beta2=_BETA2, weight_decay=0.0, eps=_EPS, amsgrad=False, maximize=False,
-            )
+            self._fused([self.params], [grad], [self.exp_avg], [self.exp_avg_sq], [self._step])
             return
-        idx = np.arange(len(self.steps)) if rows is None else np.asarray(rows)
-        index = torch.from_numpy(idx)
-        params, m, v = self.params[index], self.exp_avg[index], self.exp_avg_sq[index]
-        self.steps[idx] += 1
-        t = self.steps[idx].astype(np.float64)
-        step_size = torch.from_numpy((-self.lr / (1 - _BETA1**t)).astype(np.float32)).view(-1, 1)
-        bias2_sqrt = torch.from_numpy(np.sqrt(1 - _BETA2**t).astype(np.float32)).view(-1, 1)
-        m.lerp_(grad, 1 - _BETA1)
-        v.mul_(_BETA2).addcmul_(grad, grad, value=1 - _BETA2)
-        denom = (v.sqrt() / bias2_sqrt).add_(_EPS)
-        params.add_(m * step_size / denom)
-        self.params[index], self.exp_avg[index], self.exp_avg_sq[index] = params, m, v
+        rows = np.arange(len(self.steps)) if rows is None else np.asarray(rows)
+        self.steps[rows] += 1
+        self._fused(
+            [self.params[r] for r in rows],
+            [grad[r] for r in rows],
+            [self.exp_avg[r] for r in rows],
+            [self.exp_avg_sq[r] for r in rows],
+            [torch.tensor(float(self.steps[r])) for r in rows],
+        )
 
 
 def _clip_rows(grad: torch.Tensor, max_norm: torch.Tensor) -> torch.Tensor:
@@ -151,16 +168,18 @@ class StackedADHDP:
         # Per-agent constants as broadcastable columns.
         self.gamma = np.array([c.gamma for c in configs])
         self.cost_scale = np.array([c.cost_scale for c in configs])
-        self._kappa_np = np.array([c.huber_kappa if c.critic_loss == "huber" else np.inf for c in configs],
-                                  dtype=np.float32)
+        self._kappa_np = np.array(
+            [c.huber_kappa if c.critic_loss == "huber" else np.inf for c in configs], dtype=np.float32
+        )
         self.tau = torch.tensor([c.tau if c.target_network else 1.0 for c in configs]).view(-1, 1)
         self.tps_sigma = np.array([c.tps_sigma_fraction * c.max_torque if c.tps else 0.0 for c in configs])
         self.actor_l2 = torch.tensor([c.actor_l2 for c in configs]).view(-1, 1)
         self.grad_clip = torch.tensor([c.grad_clip for c in configs]).view(-1, 1)
         self._sigma_start = np.array([c.exploration_sigma_start for c in configs])
         self._sigma_span = np.array([c.exploration_sigma_end for c in configs]) - self._sigma_start
-        self._inv_decay = np.array([1.0 / c.exploration_decay_steps if c.exploration_decay_steps > 0 else np.inf
-                                    for c in configs])
+        self._inv_decay = np.array(
+            [1.0 / c.exploration_decay_steps if c.exploration_decay_steps > 0 else np.inf for c in configs]
+        )
         self._freeze = np.array([c.actor_freeze_steps for c in configs])
         self._every = np.array([c.actor_every for c in configs])
         self._cache: dict | None = None  # π at the last next-states, for the next action
@@ -202,8 +221,11 @@ class StackedADHDP:
             self._cache = cache
         sigma = self._sigma_start + np.minimum(1.0, step * self._inv_decay) * self._sigma_span
         noise = sigma[:, None] * self.noise.next("explore")
-        actions = np.clip(cache["mean"].view(self.k, ACTION_DIM).numpy().astype(np.float64) + noise,
-                          -self.max_torque, self.max_torque)
+        actions = np.clip(
+            cache["mean"].view(self.k, ACTION_DIM).numpy().astype(np.float64) + noise,
+            -self.max_torque,
+            self.max_torque,
+        )
         return actions, noise
 
     # --- learning ------------------------------------------------------------------------------
@@ -263,7 +285,9 @@ class StackedADHDP:
             self._actor_step(cache["acts"], updating)
 
         # π(x') becomes the next action's mean where this step left the actor unchanged.
-        self._cache = None if updating.any() else {"states": next_states, "mean": mean_next, "acts": acts_next}
+        self._cache = (
+            None if updating.any() else {"states": next_states, "mean": mean_next, "acts": acts_next}
+        )
         value64, target64 = value_np.astype(np.float64), target_np.astype(np.float64)
         return {
             "td_error": target64 - value64,
@@ -286,8 +310,15 @@ class StackedADHDP:
         g_w1 = torch.bmm(d_z1.transpose(1, 2), z)
         k = d_out.shape[0]
         return torch.cat(
-            [g_w1.view(k, -1), d_z1.view(k, -1), g_w2.view(k, -1), d_z2.view(k, -1), g_w3.view(k, -1),
-             d_out.view(k, -1)], dim=1
+            [
+                g_w1.view(k, -1),
+                d_z1.view(k, -1),
+                g_w2.view(k, -1),
+                d_z2.view(k, -1),
+                g_w3.view(k, -1),
+                d_out.view(k, -1),
+            ],
+            dim=1,
         )
 
     def _actor_step(self, acts: list[torch.Tensor], updating: np.ndarray) -> None:
@@ -295,16 +326,18 @@ class StackedADHDP:
         x, a1, a2, a_out = acts
         action = a_out * self.max_torque
         # Critic (already updated) at (x, π(x)), differentiated with respect to its input.
-        value, (z, h1, h2) = self._critic_forward(self._online_layers, self._critic_input(x, action))
+        _value, (_z, h1, h2) = self._critic_forward(self._online_layers, self._critic_input(x, action))
         (w1c, w2c, w3c) = self._online_layers.weights
         d_h2 = w3c  # dJ/dh2, (K, 1, 64)
         d_z2 = torch.addcmul(d_h2, d_h2 * h2, h2, value=-1.0)
         d_h1 = torch.bmm(d_z2, w2c)
         d_z1 = torch.addcmul(d_h1, d_h1 * h1, h1, value=-1.0)
         d_z = torch.bmm(d_z1, w1c)
-        d_out = d_z[:, :, STATE_DIM:] * (1.0 / self.max_torque) * self.max_torque  # through u/u_max, then u_max·tanh
+        d_out = (
+            d_z[:, :, STATE_DIM:] * (1.0 / self.max_torque) * self.max_torque
+        )  # through u/u_max, then u_max·tanh
         # Actor backward.
-        (w1a, w2a, w3a) = self._actor_layers.weights
+        (_w1a, w2a, w3a) = self._actor_layers.weights
         d_z3 = torch.addcmul(d_out, d_out * a_out, a_out, value=-1.0)
         g_w3 = torch.bmm(d_z3.transpose(1, 2), a2)
         d_a2 = torch.bmm(d_z3, w3a)
@@ -314,16 +347,22 @@ class StackedADHDP:
         d_za1 = torch.addcmul(d_a1, d_a1 * a1, a1, value=-1.0)
         g_w1 = torch.bmm(d_za1.transpose(1, 2), x)
         grad = torch.cat(
-            [g_w1.view(k, -1), d_za1.view(k, -1), g_w2.view(k, -1), d_za2.view(k, -1), g_w3.view(k, -1),
-             d_z3.view(k, -1)], dim=1
+            [
+                g_w1.view(k, -1),
+                d_za1.view(k, -1),
+                g_w2.view(k, -1),
+                d_za2.view(k, -1),
+                g_w3.view(k, -1),
+                d_z3.view(k, -1),
+            ],
+            dim=1,
         )
         grad.add_(self.actor * self.actor_l2)
         _clip_rows(grad, self.grad_clip)
         if updating.all():
             self.actor_opt.step(grad)
         else:
-            rows = np.flatnonzero(updating)
-            self.actor_opt.step(grad[torch.from_numpy(rows)], rows)
+            self.actor_opt.step(grad, np.flatnonzero(updating))
 
     # --- parameters ----------------------------------------------------------------------------
 
@@ -337,7 +376,8 @@ class StackedADHDP:
     def finite(self) -> np.ndarray:
         """Per agent: are all its weights finite?"""
         return (
-            torch.isfinite(self.actor).all(dim=1) & torch.isfinite(self.critic).all(dim=1)
+            torch.isfinite(self.actor).all(dim=1)
+            & torch.isfinite(self.critic).all(dim=1)
             & torch.isfinite(self.target).all(dim=1)
         ).numpy()
 
@@ -370,8 +410,17 @@ def select_agents(learner: StackedADHDP, rows: Sequence[int]) -> StackedADHDP:
     noise._pos = dict(learner.noise._pos)
     out.noise = noise
     rows_np = np.asarray(list(rows))
-    for name in ("gamma", "cost_scale", "_kappa_np", "tps_sigma", "_sigma_start", "_sigma_span", "_inv_decay",
-                 "_freeze", "_every"):
+    for name in (
+        "gamma",
+        "cost_scale",
+        "_kappa_np",
+        "tps_sigma",
+        "_sigma_start",
+        "_sigma_span",
+        "_inv_decay",
+        "_freeze",
+        "_every",
+    ):
         setattr(out, name, getattr(learner, name)[rows_np])
     out.tau, out.actor_l2, out.grad_clip = learner.tau[idx], learner.actor_l2[idx], learner.grad_clip[idx]
     out._cache = None

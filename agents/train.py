@@ -113,12 +113,21 @@ def check_outputs(agents: Sequence[AgentSpec], rrd: bool, force: bool) -> None:
                 raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)")
 
 
-def _recorder(agent: AgentSpec, task: AttitudeTask, episodes: int, weights_every: int, rrd: bool,
-              force: bool, lockstep: list[str]) -> Recorder:
+def _recorder(
+    agent: AgentSpec,
+    task: AttitudeTask,
+    episodes: int,
+    weights_every: int,
+    rrd: bool,
+    force: bool,
+    lockstep: list[str],
+) -> Recorder:
     c = agent.config
     config = {
         "agent": c.to_dict(),
-        "task": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in dataclasses.asdict(task).items()},
+        "task": {
+            k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in dataclasses.asdict(task).items()
+        },
         "episodes": episodes,
         "steps_per_episode": task.max_steps,
         "seed": agent.seed,
@@ -127,8 +136,8 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, episodes: int, weights_every
         "torch_threads": torch.get_num_threads(),
         "flush_denormal": True,
         "saturation_threshold": SATURATION_THRESHOLD,
-        "record_semantics": "train[t]: transition x_t -> x_{t+1}; critic_value/td_error use the critic before "
-        "the update of step t; vectors at step t are the weights after the update of step t",
+        "record_semantics": "train[t]: transition x_t -> x_{t+1}; critic_value/td_error use the critic "
+        "before the update of step t; vectors at step t are the weights after the update of step t",
     }
     rec = Recorder(
         agent.path,
@@ -145,7 +154,9 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, episodes: int, weights_every
     for name in names:
         kind_layout = layout(name, c.hidden, c.max_torque)
         kind_layout["timing"] = "after the update of the recorded step"
-        rec.add_vector_stream(name, num_params("actor" if name == "actor" else "critic", c.hidden), kind_layout)
+        rec.add_vector_stream(
+            name, num_params("actor" if name == "actor" else "critic", c.hidden), kind_layout
+        )
     return rec.start()
 
 
@@ -192,8 +203,14 @@ def _loop(learner, agents, recorders, summaries, task, episodes, progress, on_st
     episode = np.zeros(k, dtype=np.int64)
     stats = _EpisodeArrays(k)
     limit = task.max_torque * SATURATION_THRESHOLD
-    bar = tqdm(total=len(agents) * episodes, unit="episode", disable=not progress, file=sys.stderr,
-               desc="training", dynamic_ncols=True)
+    bar = tqdm(
+        total=len(agents) * episodes,
+        unit="episode",
+        disable=not progress,
+        file=sys.stderr,
+        desc="training",
+        dynamic_ncols=True,
+    )
     t0 = time.perf_counter()
     step = 0
     try:
@@ -210,9 +227,19 @@ def _loop(learner, agents, recorders, summaries, task, episodes, progress, on_st
                 finite &= learner.finite()
             sim_time = stats.steps * task.dt
             group.record(
-                step, episode, sim_time, state=x, action=applied, noise=noise, cost=cost,
-                scaled_cost=out["scaled_cost"], td_error=out["td_error"], td_target=out["td_target"],
-                critic_value=out["critic_value"], attitude_error=error, terminal=terminated,
+                step,
+                episode,
+                sim_time,
+                state=x,
+                action=applied,
+                noise=noise,
+                cost=cost,
+                scaled_cost=out["scaled_cost"],
+                td_error=out["td_error"],
+                td_target=out["td_target"],
+                critic_value=out["critic_value"],
+                attitude_error=error,
+                terminal=terminated,
                 actor_updated=out["actor_updated"],
             )
             stats.add(cost, np.count_nonzero(np.abs(applied) >= limit, axis=1), out["td_error"])
@@ -231,13 +258,23 @@ def _loop(learner, agents, recorders, summaries, task, episodes, progress, on_st
                 a = active[row]
                 rec = recorders[a]
                 if not finite[row]:
-                    message = (f"non-finite TD error or weights at step {step} (episode {episode[row]}); "
-                               "run ended, recording kept")
+                    message = (
+                        f"non-finite TD error or weights at step {step} (episode {episode[row]}); "
+                        "run ended, recording kept"
+                    )
                     rec.event("diverged", message, step, int(episode[row]), sim_time[row])
                     summaries[a].diverged = message
                     print(f"{agents[a].label}: diverged: {message}", file=sys.stderr)
-                _end_episode(rec, summaries[a], stats.row(row), step, int(episode[row]), task, terminated[row],
-                             error[row])
+                _end_episode(
+                    rec,
+                    summaries[a],
+                    stats.row(row),
+                    step,
+                    int(episode[row]),
+                    task,
+                    terminated[row],
+                    error[row],
+                )
                 stats.reset(row)
                 episode[row] += 1
                 bar.update(1)
@@ -290,8 +327,14 @@ class _EpisodeArrays:
         self.td_abs += np.abs(td)
 
     def row(self, r: int) -> EpisodeStats:
-        return EpisodeStats(int(self.steps[r]), float(self.total_cost[r]), int(self.saturated[r]),
-                            float(self.td_sum[r]), float(self.td_sq[r]), float(self.td_abs[r]))
+        return EpisodeStats(
+            int(self.steps[r]),
+            float(self.total_cost[r]),
+            int(self.saturated[r]),
+            float(self.td_sum[r]),
+            float(self.td_sq[r]),
+            float(self.td_abs[r]),
+        )
 
     def reset(self, r: int) -> None:
         for arr in vars(self).values():
@@ -328,8 +371,10 @@ def _end_episode(rec, summary: RunSummary, st: EpisodeStats, step, episode, task
 
 def format_summary(summaries: Sequence[RunSummary]) -> str:
     """The one-screen table printed after training."""
-    head = (f"{'run':<24} {'episodes':>8} {'final err [deg]':>15} {'saturation':>10} {'mean |TD|':>10} "
-            f"{'last ep.':>10} {'steps/s':>9}")
+    head = (
+        f"{'run':<24} {'episodes':>8} {'final err [deg]':>15} {'saturation':>10} {'mean |TD|':>10} "
+        f"{'last ep.':>10} {'steps/s':>9}"
+    )
     lines = [head, "-" * len(head)]
     for s in summaries:
         state = "diverged" if s.diverged else ("terminated" if s.terminated else "ran out")

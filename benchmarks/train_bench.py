@@ -51,8 +51,16 @@ def fast(steps: int, k: int, rrd: bool, out: Path) -> float:
             marks[step] = time.perf_counter()
 
     agents = output_paths(out, [VARIANTS["target"]], list(range(k)))
-    train_agents(agents, episodes=10**6, steps=5000, weights_every=500, rrd=rrd, progress=False,
-                 on_step=on_step, step_limit=WARMUP + steps)
+    train_agents(
+        agents,
+        episodes=10**6,
+        steps=5000,
+        weights_every=500,
+        rrd=rrd,
+        progress=False,
+        on_step=on_step,
+        step_limit=WARMUP + steps,
+    )
     return k * steps / (marks[WARMUP + steps] - marks[WARMUP])
 
 
@@ -71,12 +79,16 @@ def main() -> None:
         many = fast(max(args.steps // 4, 300), args.k, False, tmp / "many")
         base2 = baseline(args.steps)  # again: the machine drifts
     b = float(np.mean([base, base2]))
-    print(f"baseline (autograd + Adam, no telemetry): {b:,.0f} steps/s = {1e6 / b:,.0f} us/step "
-          f"(runs: {base:,.0f}, {base2:,.0f})")
+    print(
+        f"baseline (autograd + Adam, no telemetry): {b:,.0f} steps/s = {1e6 / b:,.0f} us/step "
+        f"(runs: {base:,.0f}, {base2:,.0f})"
+    )
     print(f"fast, 1 agent, MCAP+rrd telemetry:  {one:,.0f} steps/s = {one / b:.1f}x baseline (target >= 10x)")
     print(f"fast, {args.k} agents lockstep, MCAP+rrd: {many_rrd:,.0f} agent-steps/s = {many_rrd / b:.1f}x")
-    print(f"fast, {args.k} agents lockstep, MCAP:     {many:,.0f} agent-steps/s = {many / b:.1f}x "
-          "(target >= 40,000 agent-steps/s)")
+    print(
+        f"fast, {args.k} agents lockstep, MCAP:     {many:,.0f} agent-steps/s = {many / b:.1f}x "
+        "(target >= 40,000 agent-steps/s)"
+    )
 
 
 if __name__ == "__main__":

@@ -27,6 +27,9 @@ __all__ = [
 #: The inertia matrix of the combined spacecraft (kg·m², paper Section 3.2, "Common simulation setup").
 PAPER_INERTIA = np.array([[1.0, 0.02, 0.02], [0.02, 0.8, 0.03], [0.02, 0.03, 0.9]])
 
+#: Up to this many spacecraft, a batch steps row by row on Python floats (faster than numpy there).
+SCALAR_PATH_MAX_ENVS = 8
+
 #: The paper's start: a 20° rotation about [1.0, -0.5, 0.2], at rest.
 DEFAULT_START_AXIS = np.array([1.0, -0.5, 0.2])
 DEFAULT_START_ANGLE = np.deg2rad(20.0)
@@ -186,15 +189,14 @@ class SpacecraftBatch:
             )
         task = self.task
         torque = np.clip(actions, -task.max_torque, task.max_torque)
-        if self.num_envs == 1:  # float arithmetic beats numpy's per-call overhead for one spacecraft
-            state = rk4_step_single(
-                [*self.q[0].tolist(), *self.omega[0].tolist()],
-                torque[0].tolist(),
-                task.dt,
-                self._inertia_rows,
-                self._inertia_inv_rows,
-            )
-            self.q, self.omega = np.array([state[:4]]), np.array([state[4:]])
+        if self.num_envs <= SCALAR_PATH_MAX_ENVS:
+            # Float arithmetic beats numpy's per-call overhead for a few spacecraft (~10 µs each).
+            states = [
+                rk4_step_single(q + w, m, task.dt, self._inertia_rows, self._inertia_inv_rows)
+                for q, w, m in zip(self.q.tolist(), self.omega.tolist(), torque.tolist())
+            ]
+            arr = np.array(states)
+            self.q, self.omega = arr[:, :4], arr[:, 4:]
         else:
             self.q, self.omega = rk4_step(
                 self.q, self.omega, torque, task.dt, self._inertia, self._inertia_inv

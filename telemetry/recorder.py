@@ -543,7 +543,9 @@ class Recorder:
         wall-clock nanoseconds at which each row was taken (see :meth:`now_ns`)."""
         block = self._blocks[stream]
         if set(values) != {f.name for f in block.codec.fields}:
-            raise ValueError(f"stream {stream!r}: fields must be exactly {[f.name for f in block.codec.fields]}")
+            raise ValueError(
+                f"stream {stream!r}: fields must be exactly {[f.name for f in block.codec.fields]}"
+            )
         n, start = len(steps), 0
         while start < n:
             row = block.count
@@ -652,7 +654,8 @@ class RecorderGroup:
         self.fields = codec.fields
         k = len(self.recorders)
         self._columns = {
-            f.name: np.empty((rows, k, *f.shape), np.bool_ if f.dtype == "bool" else f.dtype) for f in self.fields
+            f.name: np.empty((rows, k, *f.shape), np.bool_ if f.dtype == "bool" else f.dtype)
+            for f in self.fields
         }
         self._steps = np.empty(rows, np.uint64)
         self._episodes = np.empty((rows, k), np.uint32)
@@ -683,7 +686,11 @@ class RecorderGroup:
             steps, logs = self._steps[:n], self._log_times[:n]
             for k, rec in enumerate(self.recorders):
                 rec.record_steps(
-                    self.stream, steps, self._episodes[:n, k], self._sim_times[:n, k], logs,
+                    self.stream,
+                    steps,
+                    self._episodes[:n, k],
+                    self._sim_times[:n, k],
+                    logs,
                     {name: col[:n, k] for name, col in self._columns.items()},
                 )
         self._count = 0

@@ -26,12 +26,17 @@ def _torch_settings():
 
 def _quick(config):
     """The variant with its actor schedule shortened so a few hundred steps exercise every branch."""
-    return config.replace(actor_freeze_steps=min(config.actor_freeze_steps, 40),
-                          actor_every=min(config.actor_every, 3))
+    return config.replace(
+        actor_freeze_steps=min(config.actor_freeze_steps, 40), actor_every=min(config.actor_every, 3)
+    )
 
 
 def _modules(vectors, config):
-    actor, critic, target = Actor(config.hidden, config.max_torque), Critic(config.hidden, config.max_torque), None
+    actor, critic, target = (
+        Actor(config.hidden, config.max_torque),
+        Critic(config.hidden, config.max_torque),
+        None,
+    )
     torch.nn.utils.vector_to_parameters(torch.from_numpy(vectors["actor"]), actor.parameters())
     torch.nn.utils.vector_to_parameters(torch.from_numpy(vectors["critic"]), critic.parameters())
     if "target_critic" in vectors:
@@ -54,8 +59,14 @@ def test_fast_update_equals_the_autograd_reference(variant):
         np.testing.assert_allclose(u_fast[0], u_ref, atol=1e-5)
         x_next, _, terminated, truncated, info = env.step(u_ref)
         r = ref.step(x, info["applied_torque"], info["cost"], x_next, terminated, step)
-        f = fast.update(x[None], info["applied_torque"][None], np.array([info["cost"]]), x_next[None],
-                        np.array([terminated]), step)
+        f = fast.update(
+            x[None],
+            info["applied_torque"][None],
+            np.array([info["cost"]]),
+            x_next[None],
+            np.array([terminated]),
+            step,
+        )
         assert f["actor_updated"][0] == r["actor_updated"]
         actor_updates += r["actor_updated"]
         np.testing.assert_allclose(f["td_error"][0], r["td_error"], rtol=1e-4, atol=1e-5)
@@ -84,8 +95,14 @@ def test_lockstep_agents_equal_agents_trained_alone():
         x_next, cost, terminated, truncated, info = env.step(u)
         together.update(x, info["applied_torque"], cost, x_next, terminated, step)
         for i, agent in enumerate(alone):
-            agent.update(x[i : i + 1], info["applied_torque"][i : i + 1], cost[i : i + 1], x_next[i : i + 1],
-                         terminated[i : i + 1], step)
+            agent.update(
+                x[i : i + 1],
+                info["applied_torque"][i : i + 1],
+                cost[i : i + 1],
+                x_next[i : i + 1],
+                terminated[i : i + 1],
+                step,
+            )
         done = terminated | truncated
         x = env.reset(mask=done) if done.any() else x_next
     for i, agent in enumerate(alone):
@@ -124,8 +141,11 @@ def test_td_target_bootstraps_from_the_target_critic_and_not_at_termination():
     assert out["td_target"][0] == pytest.approx(31.25, rel=1e-7)  # c' + penalty' (in the cost), no bootstrap
     _, critic_before, _ = _modules(before, config)
     with torch.no_grad():
-        value = float(critic_before(torch.tensor(X, dtype=torch.float32)[None],
-                                    torch.tensor(U, dtype=torch.float32)[None])[0])
+        value = float(
+            critic_before(
+                torch.tensor(X, dtype=torch.float32)[None], torch.tensor(U, dtype=torch.float32)[None]
+            )[0]
+        )
     assert out["critic_value"][0] == pytest.approx(value, rel=1e-6)
     assert out["td_error"][0] == pytest.approx(31.25 - value, rel=1e-6)
 
@@ -150,7 +170,7 @@ def test_polyak_update_of_the_target_critic_and_basic_bootstraps_from_itself():
 
 def test_target_policy_smoothing_noise_is_clipped_to_the_actuator_bounds():
     config = VARIANTS["stabilized-tps"].replace(tps_sigma_fraction=3.0)  # so that clipping happens
-    learner, before, out = _one_update(config, X, U, 1.0, X_NEXT, terminated=False, seed=9)
+    _learner, before, out = _one_update(config, X, U, 1.0, X_NEXT, terminated=False, seed=9)
     actor, _, target = _modules(before, config)
     eps = NoiseStream(9).next("tps")  # the agent's own TPS stream, drawn independently here
     with torch.no_grad():
@@ -187,7 +207,9 @@ def test_cost_scaling_leaves_the_greedy_action_unchanged_on_a_fixed_critic():
 
 def _train(tmp_path, name, variants, seeds, episodes=2, steps=300, **kw):
     agents = output_paths(tmp_path / name, [VARIANTS[v] for v in variants], seeds)
-    return agents, train_agents(agents, episodes=episodes, steps=steps, weights_every=100, progress=False, **kw)
+    return agents, train_agents(
+        agents, episodes=episodes, steps=steps, weights_every=100, progress=False, **kw
+    )
 
 
 def test_training_is_deterministic(tmp_path):
@@ -197,9 +219,13 @@ def test_training_is_deterministic(tmp_path):
         sa, sb = ra.scalars("train"), rb.scalars("train")
         for field in sa:
             if field != "wall_time":
-                np.testing.assert_array_equal(sa[field].view(np.uint8), sb[field].view(np.uint8), err_msg=field)
+                np.testing.assert_array_equal(
+                    sa[field].view(np.uint8), sb[field].view(np.uint8), err_msg=field
+                )
         for name in ra.vector_streams:
-            np.testing.assert_array_equal(ra.vectors(name)[1].view(np.uint32), rb.vectors(name)[1].view(np.uint32))
+            np.testing.assert_array_equal(
+                ra.vectors(name)[1].view(np.uint32), rb.vectors(name)[1].view(np.uint32)
+            )
         assert ra.config == rb.config and ra.run_id != rb.run_id
 
 
@@ -219,8 +245,12 @@ def test_a_recorded_run_reads_back_with_every_stream(tmp_path):
             np.testing.assert_array_equal(train["episode"], np.searchsorted(ends, np.arange(n), side="right"))
             assert train["sim_time"][0] == 0.0 and np.all(train["sim_time"] < 250 * 0.01)
             assert np.all(np.abs(train["action"]) <= 0.5)
-            np.testing.assert_allclose(train["td_error"], train["td_target"] - train["critic_value"], atol=1e-6)
-            expected_names = {"actor", "critic"} | ({"target_critic"} if agent.config.target_network else set())
+            np.testing.assert_allclose(
+                train["td_error"], train["td_target"] - train["critic_value"], atol=1e-6
+            )
+            expected_names = {"actor", "critic"} | (
+                {"target_critic"} if agent.config.target_network else set()
+            )
             assert set(rec.vector_streams) == expected_names
             steps, matrix = rec.vectors("actor")
             expected = sorted({s for s in range(n) if s % 100 == 0} | set((ends - 1).tolist()))
@@ -270,7 +300,9 @@ def test_divergence_in_lockstep_drops_only_that_agent(tmp_path, monkeypatch):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.mark.parametrize(
@@ -293,17 +325,48 @@ def test_bad_train_arguments_exit_2_with_one_line(args, text, tmp_path):
 
 
 def test_train_refuses_to_overwrite_without_force(tmp_path):
-    out = _cli("train", "--variant", "basic", "--episodes", "1", "--steps", "50", "--out", str(tmp_path),
-               "--no-progress")
+    out = _cli(
+        "train",
+        "--variant",
+        "basic",
+        "--episodes",
+        "1",
+        "--steps",
+        "50",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+    )
     assert out.returncode == 0, out.stderr
     assert "basic-seed0" in out.stdout and "final err" in out.stdout
     mcap = tmp_path / "basic-seed0.mcap"
     before = mcap.read_bytes()
-    again = _cli("train", "--variant", "basic", "--episodes", "1", "--steps", "50", "--out", str(tmp_path),
-                 "--no-progress")
+    again = _cli(
+        "train",
+        "--variant",
+        "basic",
+        "--episodes",
+        "1",
+        "--steps",
+        "50",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+    )
     assert again.returncode == 2 and "refusing to overwrite" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
     assert mcap.read_bytes() == before
-    forced = _cli("train", "--variant", "basic", "--episodes", "1", "--steps", "50", "--out", str(tmp_path),
-                  "--no-progress", "--force")
+    forced = _cli(
+        "train",
+        "--variant",
+        "basic",
+        "--episodes",
+        "1",
+        "--steps",
+        "50",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+        "--force",
+    )
     assert forced.returncode == 0

@@ -349,9 +349,9 @@ def test_importing_dynamics_does_not_import_torch():
 # --- The batched simulator -------------------------------------------------------------------------
 
 
-def test_batched_simulator_equals_k_single_envs():
+@pytest.mark.parametrize("k", [3, 12], ids=["float-path", "numpy-path"])
+def test_batched_simulator_equals_k_single_envs(k):
     rng = np.random.default_rng(7)
-    k = 6
     task = dict(max_steps=150)
     starts_q = rng.normal(size=(k, 4))
     starts_w = rng.normal(scale=1.5, size=(k, 3))
