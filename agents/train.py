@@ -174,9 +174,20 @@ def train_agents(
 ) -> list[RunSummary]:
     """Train all ``agents`` in lockstep for ``episodes`` episodes of at most ``steps`` steps each
     (or until ``step_limit`` lockstep steps, for benchmarks). ``on_step(step)`` is called after each."""
-    torch.set_num_threads(1)  # tiny matrices: threads only add overhead, and one thread is deterministic
-    torch.set_flush_denormal(True)  # denormal Adam moments are ~50x slower and change nothing
     check_outputs(agents, rrd, force)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny matrices: threads only add overhead, and one thread is deterministic
+    # Denormal Adam moments make every update ~2x slower and change nothing; flush them while
+    # training, then restore the default (the flag is per thread and affects numpy too).
+    torch.set_flush_denormal(True)
+    try:
+        return _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit)
+    finally:
+        torch.set_flush_denormal(False)
+        torch.set_num_threads(threads)
+
+
+def _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit):
     task = AttitudeTask(max_steps=steps, max_torque=agents[0].config.max_torque)
     labels = [a.label for a in agents]
     learner = StackedADHDP([a.config for a in agents], [a.seed for a in agents])

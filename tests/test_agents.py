@@ -20,8 +20,12 @@ from telemetry import open_recording
 
 @pytest.fixture(autouse=True)
 def _torch_settings():
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as in training
+    yield
+    torch.set_flush_denormal(False)
+    torch.set_num_threads(threads)
 
 
 def _quick(config):
