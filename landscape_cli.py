@@ -92,15 +92,22 @@ def _add_train(sub):
     return add_train(sub)
 
 
-_SUBCOMMANDS = [_add_simulate, _add_train, _add_inspect, _add_recover]
+def _add_analyze(sub):
+    from analysis.cli import add_analyze
+
+    return add_analyze(sub)
+
+
+_SUBCOMMANDS = [_add_simulate, _add_train, _add_analyze, _add_inspect, _add_recover]
 
 
 def _input_errors() -> tuple[type[Exception], ...]:
     """Exceptions that mean "bad input" from the packages: reported in one line, exit 2."""
     from agents.cli import UsageError
+    from analysis.core import AnalysisError
     from telemetry.errors import RecordingError
 
-    return (RecordingError, UsageError)
+    return (RecordingError, UsageError, AnalysisError)
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:

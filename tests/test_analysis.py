@@ -1,0 +1,251 @@
+"""Analyzers: grids against plain per-point evaluation and an analytic surface, PCA, bad input, .rrd."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from sklearn.decomposition import PCA
+
+import landscape_cli
+from agents.config import VARIANTS
+from agents.networks import Actor, Critic
+from agents.train import output_paths, train_agents
+from analysis import (
+    AnalysisError,
+    MLPSpec,
+    actor_landscape,
+    actor_td_trajectory,
+    critic_landscape,
+    grid_axes,
+    landscape_indices,
+    pca_plane,
+    random_plane,
+    state_td,
+    streaming_pca_plane,
+)
+from telemetry import FieldSpec, Recorder, open_recording
+
+RERUN = [sys.executable, "-m", "rerun"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("an")
+    config = VARIANTS["stabilized-tps"].replace(actor_freeze_steps=100, actor_every=2)
+    agents = output_paths(out, [config], [0])
+    train_agents(agents, episodes=3, steps=400, weights_every=50, progress=False)
+    return agents[0].path
+
+
+def _critic_module(vector):
+    critic = Critic(64, 0.5)
+    torch.nn.utils.vector_to_parameters(torch.from_numpy(np.asarray(vector, np.float32)), critic.parameters())
+    return critic
+
+
+def _actor_module(vector):
+    actor = Actor(64, 0.5)
+    torch.nn.utils.vector_to_parameters(torch.from_numpy(np.asarray(vector, np.float32)), actor.parameters())
+    return actor
+
+
+def test_critic_grid_equals_a_plain_per_point_evaluation_on_a_non_square_grid(run):
+    with open_recording(run) as rec:
+        land = critic_landscape(rec, resolution=(7, 5), samples=300)
+        train = rec.scalars("train")
+    assert land.values.shape == (7, 5) and land.alphas.shape == (7,) and land.betas.shape == (5,)
+    row = {int(s): i for i, s in enumerate(train["step"])}
+    idx = [row[int(s)] for s in land.sample_steps]
+    x = torch.tensor(train["state"][idx], dtype=torch.float32)
+    u = torch.tensor(train["action"][idx], dtype=torch.float32)
+    y = torch.tensor(train["td_target"][idx], dtype=torch.float32)
+    p = land.plane
+    for i, j in [(0, 0), (6, 4), (3, 2), (1, 3), (5, 0)]:
+        weights = p.origin + land.alphas[i] * p.directions[0] + land.betas[j] * p.directions[1]
+        with torch.no_grad():
+            expected = float(((_critic_module(weights)(x, u) - y) ** 2).mean())
+        assert land.values[i, j] == pytest.approx(expected, rel=1e-4), (i, j)
+    assert land.alphas[3] == 0.0 and land.betas[2] == 0.0
+    # the final checkpoint sits at the origin, and its true loss is the grid's centre value
+    np.testing.assert_allclose(p.coords[-1], [0.0, 0.0], atol=1e-9)
+    assert land.checkpoint_values[-1] == pytest.approx(land.values[3, 2], rel=1e-4)
+
+
+def test_actor_grid_equals_a_plain_per_point_evaluation(run):
+    with open_recording(run) as rec:
+        land = actor_landscape(rec, resolution=(5, 3), probes=64)
+        train = rec.scalars("train")
+        final_critic = rec.vectors("critic")[1][-1]
+    row = {int(s): i for i, s in enumerate(train["step"])}
+    x = torch.tensor(train["state"][[row[int(s)] for s in land.sample_steps]], dtype=torch.float32)
+    critic = _critic_module(final_critic)
+    p = land.plane
+    for i, j in [(0, 0), (4, 2), (2, 1), (1, 2)]:
+        weights = p.origin + land.alphas[i] * p.directions[0] + land.betas[j] * p.directions[1]
+        with torch.no_grad():
+            expected = float(critic(x, _actor_module(weights)(x)).mean())
+        assert land.values[i, j] == pytest.approx(expected, rel=1e-4, abs=1e-6), (i, j)
+
+
+def _linear_recording(path: Path, w_star: np.ndarray, checkpoints: np.ndarray, samples: int = 200):
+    """A recording of a *linear* critic J(x, u) = w·[x, u] (no hidden layers), so that the match loss
+    on any plane is an exact quadratic in (α, β)."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(samples, 7))
+    u = rng.uniform(-0.5, 0.5, size=(samples, 3))
+    y = np.concatenate([x, u], axis=1) @ w_star
+    rec = Recorder(path, config={"task": {"dt": 0.01}})
+    rec.add_step_stream("train", [FieldSpec("state", (7,)), FieldSpec("action", (3,)), FieldSpec("td_target"),
+                                  FieldSpec("td_error")])
+    layout = {"mlp": {"sizes": [10, 1], "activation": "tanh", "output_activation": "identity",
+                      "output_scale": 1.0}, "dim": 11}
+    rec.add_vector_stream("critic", 11, layout)
+    rec.start()
+    for s in range(samples):
+        rec.record_step("train", s, 0, s * 0.01, state=x[s], action=u[s], td_target=y[s], td_error=0.0)
+    for s, w in enumerate(checkpoints):
+        rec.record_vector("critic", s, 0, 0.0, w)
+    rec.close()
+    return np.concatenate([x, u], axis=1), y
+
+
+def test_a_linear_critic_reproduces_the_analytic_quadratic_surface(tmp_path):
+    rng = np.random.default_rng(3)
+    w_star = np.concatenate([rng.normal(size=10), [0.0]])  # weights then bias
+    checkpoints = np.stack([w_star + rng.normal(scale=0.5, size=11) * (1 - t) for t in np.linspace(0, 1, 12)])
+    checkpoints[:, 10] = 0.0
+    checkpoints = checkpoints.astype(np.float32)
+    z, y = _linear_recording(tmp_path / "lin.mcap", w_star[:10], checkpoints)
+    with open_recording(tmp_path / "lin.mcap") as rec:
+        land = critic_landscape(rec, resolution=(9, 7), samples=200)
+    p = land.plane
+    zb = np.concatenate([z, np.ones((len(z), 1))], axis=1)  # features and the bias input
+    r0 = zb @ p.origin - y  # residual at the origin
+    g1, g2 = zb @ p.directions[0], zb @ p.directions[1]
+    aa, bb = np.meshgrid(land.alphas, land.betas, indexing="ij")
+    analytic = np.mean((r0[None, None] + aa[..., None] * g1 + bb[..., None] * g2) ** 2, axis=-1)
+    np.testing.assert_allclose(land.values, analytic, rtol=2e-4, atol=1e-5)
+    # the surface is asymmetric in general: a transposed grid would not match
+    assert not np.allclose(land.values[::-1], analytic, rtol=1e-3)
+
+
+def test_pca_plane_equals_sklearn_and_puts_the_final_checkpoint_at_the_origin():
+    rng = np.random.default_rng(1)
+    w = np.cumsum(rng.normal(size=(30, 40)), axis=0)
+    plane = pca_plane(w)
+    d = w - w[-1]
+    ref = PCA(2).fit(d)
+    for k in range(2):
+        assert abs(abs(plane.directions[k] @ ref.components_[k]) - 1) < 1e-10
+    np.testing.assert_allclose(np.linalg.norm(plane.directions, axis=1), 1.0)
+    np.testing.assert_allclose(plane.explained_variance_ratio, ref.explained_variance_ratio_)
+    np.testing.assert_allclose(plane.coords, d @ plane.directions.T)
+    np.testing.assert_allclose(plane.coords[-1], 0.0, atol=1e-12)
+    assert plane.residuals[-1] == 0.0 and np.all((plane.residuals >= 0) & (plane.residuals <= 1))
+    mean_plane = pca_plane(w, origin="mean")
+    np.testing.assert_allclose(mean_plane.origin, w.mean(axis=0))
+    streamed = streaming_pca_plane(iter(np.array_split(w, 4)), w[-1])
+    for k in range(2):
+        assert abs(abs(streamed.directions[k] @ plane.directions[k]) - 1) < 1e-8
+    np.testing.assert_allclose(streamed.explained_variance_ratio, plane.explained_variance_ratio, rtol=1e-8)
+
+
+def test_random_directions_are_filter_normalised():
+    spec = MLPSpec([10, 64, 64, 1], "identity", 1.0, np.ones(10, np.float32))
+    ref = np.random.default_rng(0).normal(size=spec.num_params).astype(np.float32)
+    plane = random_plane(ref, spec, seed=7)
+    again = random_plane(ref, spec, seed=7)
+    np.testing.assert_array_equal(plane.directions, again.directions)  # seeded
+    ref_t = torch.as_tensor(ref)[None]
+    for direction in plane.directions:
+        d = torch.as_tensor(direction, dtype=torch.float32)[None]
+        for (w_d, b_d), (w_r, _) in zip(spec.layers(d), spec.layers(ref_t)):
+            torch.testing.assert_close(w_d.norm(dim=2), w_r.norm(dim=2), rtol=1e-4, atol=1e-6)
+            assert torch.all(b_d == 0)
+    assert abs(plane.directions[0] @ plane.directions[1]) < 0.2 * np.linalg.norm(plane.directions[0]) ** 2
+
+
+def test_non_finite_values_are_masked_not_mistaken(tmp_path):
+    rng = np.random.default_rng(3)
+    w_star = rng.normal(size=10)
+    checkpoints = np.stack([np.concatenate([w_star + rng.normal(size=10) * (1 - t), [0.0]])
+                            for t in np.linspace(0, 1, 6)]).astype(np.float32)
+    checkpoints[0, 0] = 3e38  # a blown-up early checkpoint: far corners overflow to inf
+    _linear_recording(tmp_path / "inf.mcap", w_star, checkpoints)
+    with open_recording(tmp_path / "inf.mcap") as rec:
+        land = critic_landscape(rec, resolution=5, samples=50)
+    assert not land.finite.all() and land.finite.any()
+    assert np.all(np.isnan(land.values[~land.finite]))
+    assert np.all(land.values[land.finite] >= 0)
+    assert 0 < landscape_indices(land)["nonfinite_fraction"] < 1
+
+
+def test_grids_must_be_odd_and_recordings_must_have_checkpoints(tmp_path, run):
+    with pytest.raises(AnalysisError, match="odd"):
+        grid_axes(np.zeros((3, 2)), 50, 0.25)
+    with open_recording(run) as rec, pytest.raises(AnalysisError, match="odd"):
+        critic_landscape(rec, resolution=(5, 4))
+    path = tmp_path / "novec.mcap"
+    rec = Recorder(path)
+    rec.add_step_stream("train", [FieldSpec("state", (7,)), FieldSpec("td_error")])
+    rec.start()
+    rec.record_step("train", 0, 0, 0.0, state=np.zeros(7), td_error=0.0)
+    rec.close()
+    with open_recording(path) as r, pytest.raises(AnalysisError, match="no 'critic' weight vectors"):
+        critic_landscape(r)
+    few = tmp_path / "few.mcap"
+    _linear_recording(few, np.ones(10), np.ones((2, 11), np.float32))
+    with open_recording(few) as r, pytest.raises(AnalysisError, match="only 2 'critic' checkpoints"):
+        critic_landscape(r)
+    for args, text in ((["analyze", str(path)], "no 'critic' weight vectors"),
+                       (["analyze", str(few)], "need at least 3"),
+                       (["analyze", str(run), "--resolution", "50", "-o", str(tmp_path / "x.rrd")], "odd"),
+                       (["analyze", str(tmp_path / "missing.mcap")], "no such file")):
+        out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
+        assert out.returncode == 2, out.stderr
+        assert "Traceback" not in out.stderr and text in out.stderr.strip().splitlines()[-1]
+
+
+def test_trajectories(run):
+    with open_recording(run) as rec:
+        traj = actor_td_trajectory(rec)
+        st = state_td(rec)
+        steps = rec.vectors("actor")[0]
+        train = rec.scalars("train")
+    np.testing.assert_array_equal(traj.steps, steps)
+    assert 0 < traj.explained_variance <= 1 and np.isfinite(traj.td_error).all()
+    first_window = train["td_error"][: int(np.searchsorted(train["step"], steps[0], side="right"))]
+    assert traj.td_error[0] == pytest.approx(first_window.mean())
+    ref = PCA(1).fit(train["state"])
+    assert st.explained_variance == pytest.approx(ref.explained_variance_ratio_[0])
+
+
+def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path):
+    out = tmp_path / "analysis.rrd"
+    assert landscape_cli.main(["analyze", str(run), "-o", str(out), "--resolution", "21", "--samples", "256"]) == 0
+    verify = subprocess.run([*RERUN, "rrd", "verify", str(out)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    import rerun as rr
+
+    store = rr.chunk.RrdReader(str(out)).store()
+    entities = {str(c.entity_path) for c in store.stream()}
+    for name in ("critic_landscape", "actor_landscape"):
+        assert f"/analysis/{name}/surface" in entities and f"/analysis/{name}/trajectory" in entities
+    mesh = [c.to_record_batch() for c in store.stream().filter(content="/analysis/critic_landscape/surface")]
+    columns = " ".join(n for b in mesh for n in b.schema.names)
+    assert "vertex_positions" in columns and "triangle_indices" in columns
+    with open_recording(run) as rec:
+        run_id = rec.run_id
+    assert run_id in subprocess.run([*RERUN, "rrd", "print", str(out)], capture_output=True, text=True).stdout
+    arrays = np.load(out.with_suffix(".npz"))
+    assert arrays["critic_values"].shape == (21, 21)
+    report = out.with_suffix(".md").read_text()
+    assert "explained variance" in report and "sharpness" in report
+    again = subprocess.run([sys.executable, "-m", "landscape_cli", "analyze", str(run), "-o", str(out)],
+                           capture_output=True, text=True)
+    assert again.returncode == 2 and "refusing to overwrite" in again.stderr
