@@ -49,7 +49,9 @@ class MLPSpec:
             if mlp.get("activation", "tanh") != "tanh":
                 raise AnalysisError(f"unsupported activation {mlp['activation']!r}")
             scale = np.asarray(mlp.get("input_scale", [1.0] * sizes[0]), dtype=np.float32)
-            spec = cls(sizes, mlp.get("output_activation", "identity"), float(mlp.get("output_scale", 1.0)), scale)
+            spec = cls(
+                sizes, mlp.get("output_activation", "identity"), float(mlp.get("output_scale", 1.0)), scale
+            )
         except (KeyError, TypeError) as exc:
             raise AnalysisError(f"vector layout does not describe an MLP ({exc})") from None
         if spec.num_params != int(layout.get("dim", spec.num_params)):
@@ -75,12 +77,15 @@ class MLPSpec:
         h = inputs * torch.as_tensor(self.input_scale, dtype=inputs.dtype, device=inputs.device)
         layers = self.layers(flat)
         for n, (w, b) in enumerate(layers):
-            h = torch.baddbmm(b, h.expand(flat.shape[0], *h.shape[-2:]), w.transpose(1, 2))
+            if h.dim() == 2:  # shared inputs: one broadcast matmul, no G copies of the inputs
+                h = torch.matmul(h, w.transpose(1, 2)).add_(b)
+            else:
+                h = torch.baddbmm(b, h.expand(flat.shape[0], *h.shape[-2:]), w.transpose(1, 2))
             if n < len(layers) - 1:
-                h = torch.tanh(h)
+                h.tanh_()  # in place: these activations are fresh, and allocation costs as much as tanh
         if self.output_activation == "tanh":
-            h = torch.tanh(h)
-        return h * self.output_scale
+            h.tanh_()
+        return h * self.output_scale if self.output_scale != 1.0 else h
 
 
 def _device(name: str) -> torch.device:
@@ -182,8 +187,14 @@ def random_plane(reference: np.ndarray, spec: MLPSpec, seed: int, vectors: np.nd
         coords = (np.asarray(vectors, np.float64) - reference) @ directions.T / (directions**2).sum(1)
     else:
         coords = np.zeros((0, 2))
-    return Plane(np.asarray(reference, np.float64), directions, np.full(2, np.nan), coords,
-                 np.full(len(coords), np.nan), kind="random")
+    return Plane(
+        np.asarray(reference, np.float64),
+        directions,
+        np.full(2, np.nan),
+        coords,
+        np.full(len(coords), np.nan),
+        kind="random",
+    )
 
 
 # --- grids -------------------------------------------------------------------------------------------
@@ -206,7 +217,9 @@ class Landscape:
     info: dict = field(default_factory=dict)
 
 
-def grid_axes(coords: np.ndarray, resolution: int | tuple[int, int], margin: float) -> tuple[np.ndarray, np.ndarray]:
+def grid_axes(
+    coords: np.ndarray, resolution: int | tuple[int, int], margin: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Odd-sized axes centred on 0 spanning the projected trajectory times (1 + margin)."""
     res = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
     for r in res:
@@ -229,7 +242,7 @@ def evaluate_plane(
     *,
     device: torch.device,
     point_bytes: int,
-    memory_budget: int = 512 * 2**20,
+    memory_budget: int = 24 * 2**20,
 ) -> np.ndarray:
     """``loss_fn(weights (G, D) float32 tensor) -> (G,)`` on every (α, β) of the grid, in chunks
     sized so that one chunk's activations (``point_bytes`` per grid point) fit ``memory_budget``."""
@@ -256,8 +269,10 @@ def _spread(n_total: int, n: int) -> np.ndarray:
 
 def _vectors(recording: Recording, name: str) -> tuple[np.ndarray, np.ndarray, MLPSpec]:
     if name not in recording.vector_streams:
-        raise AnalysisError(f"{recording.path}: the recording has no {name!r} weight vectors "
-                            f"(vector streams: {sorted(recording.vector_streams) or 'none'})")
+        raise AnalysisError(
+            f"{recording.path}: the recording has no {name!r} weight vectors "
+            f"(vector streams: {sorted(recording.vector_streams) or 'none'})"
+        )
     steps, matrix = recording.vectors(name)
     if len(steps) < 3:
         raise AnalysisError(f"{recording.path}: only {len(steps)} {name!r} checkpoints; need at least 3")
@@ -287,7 +302,7 @@ def critic_landscape(
     directions: str = "pca",
     seed: int = 0,
     device: str = "cpu",
-    memory_budget: int = 512 * 2**20,
+    memory_budget: int = 24 * 2**20,
 ) -> Landscape:
     """Critic match loss L(α, β) = mean_t (J(x_t, u_t; w_r + αδ + βη) − y_t)² on the plane of the
     recorded critic weights, with ``samples`` recorded (state, action, TD target) triples spread
@@ -296,16 +311,30 @@ def critic_landscape(
     steps, matrix, spec = _vectors(recording, "critic")
     train = _train(recording)
     idx = _spread(len(train["step"]), samples)
-    inputs = torch.as_tensor(np.concatenate([train["state"][idx], train["action"][idx]], axis=1), dtype=torch.float32,
-                             device=dev)
+    inputs = torch.as_tensor(
+        np.concatenate([train["state"][idx], train["action"][idx]], axis=1), dtype=torch.float32, device=dev
+    )
     targets = torch.as_tensor(train["td_target"][idx], dtype=torch.float32, device=dev)
 
     def loss(weights: torch.Tensor) -> torch.Tensor:
-        values = spec.forward(weights, inputs)[..., 0]
-        return ((values - targets) ** 2).mean(dim=1)
+        return (spec.forward(weights, inputs)[..., 0] - targets).square_().mean(dim=1)
 
-    return _landscape("critic_match_loss", recording, steps, matrix, spec, loss, train["step"][idx], resolution,
-                      margin, directions, seed, dev, memory_budget, len(idx))
+    return _landscape(
+        "critic_match_loss",
+        recording,
+        steps,
+        matrix,
+        spec,
+        loss,
+        train["step"][idx],
+        resolution,
+        margin,
+        directions,
+        seed,
+        dev,
+        memory_budget,
+        len(idx),
+    )
 
 
 def actor_landscape(
@@ -317,7 +346,7 @@ def actor_landscape(
     directions: str = "pca",
     seed: int = 0,
     device: str = "cpu",
-    memory_budget: int = 512 * 2**20,
+    memory_budget: int = 24 * 2**20,
 ) -> Landscape:
     """Actor loss L(w_a) = mean_{x in D} Ĵ(x, π_{w_a}(x)) with the final recorded critic frozen, on the
     plane of the recorded actor weights; D is ``probes`` recorded states spread over the run."""
@@ -335,26 +364,71 @@ def actor_landscape(
         g, s = z.shape[:2]
         return critic_spec.forward(critic, z.reshape(1, g * s, -1))[0, :, 0].view(g, s).mean(dim=1)
 
-    return _landscape("actor_loss", recording, steps, matrix, spec, loss, train["step"][idx], resolution, margin,
-                      directions, seed, dev, memory_budget, len(idx))
+    return _landscape(
+        "actor_loss",
+        recording,
+        steps,
+        matrix,
+        spec,
+        loss,
+        train["step"][idx],
+        resolution,
+        margin,
+        directions,
+        seed,
+        dev,
+        memory_budget,
+        len(idx),
+    )
 
 
-def _landscape(name, recording, steps, matrix, spec, loss, sample_steps, resolution, margin, directions, seed,
-               dev, memory_budget, n_samples) -> Landscape:
+def _landscape(
+    name,
+    recording,
+    steps,
+    matrix,
+    spec,
+    loss,
+    sample_steps,
+    resolution,
+    margin,
+    directions,
+    seed,
+    dev,
+    memory_budget,
+    n_samples,
+) -> Landscape:
     plane = _make_plane(matrix, spec, directions, seed)
     alphas, betas = grid_axes(plane.coords, resolution, margin)
     point_bytes = 4 * n_samples * (sum(spec.sizes[1:]) + 16) * 3
-    values = evaluate_plane(plane, alphas, betas, loss, device=dev, point_bytes=point_bytes,
-                            memory_budget=memory_budget)
+    values = evaluate_plane(
+        plane, alphas, betas, loss, device=dev, point_bytes=point_bytes, memory_budget=memory_budget
+    )
     with torch.no_grad():
         true = loss(torch.as_tensor(matrix, device=dev)).double().cpu().numpy()
         projected = plane.points(plane.coords[:, 0], plane.coords[:, 1])
         on_plane = loss(torch.as_tensor(projected, dtype=torch.float32, device=dev)).double().cpu().numpy()
     finite = np.isfinite(values)
     values = np.where(finite, values, np.nan)
-    return Landscape(name, alphas, betas, values, finite, plane, steps, true, on_plane, np.asarray(sample_steps),
-                     info={"samples": n_samples, "directions": directions, "margin": margin,
-                           "device": str(dev), "run_id": recording.run_id})
+    return Landscape(
+        name,
+        alphas,
+        betas,
+        values,
+        finite,
+        plane,
+        steps,
+        true,
+        on_plane,
+        np.asarray(sample_steps),
+        info={
+            "samples": n_samples,
+            "directions": directions,
+            "margin": margin,
+            "device": str(dev),
+            "run_id": recording.run_id,
+        },
+    )
 
 
 # --- indices of a landscape ------------------------------------------------------------------------------
@@ -421,8 +495,14 @@ def actor_td_trajectory(recording: Recording) -> ActorTDTrajectory:
     cum_abs = np.concatenate([[0.0], np.cumsum(np.abs(np.nan_to_num(td)))])
     n = np.maximum(ends - starts, 1)
     dt = float(recording.config.get("task", {}).get("dt", 0.01))
-    return ActorTDTrajectory(steps, steps * dt, plane.coords[:, 0], (cum[ends] - cum[starts]) / n,
-                             (cum_abs[ends] - cum_abs[starts]) / n, float(plane.explained_variance_ratio[0]))
+    return ActorTDTrajectory(
+        steps,
+        steps * dt,
+        plane.coords[:, 0],
+        (cum[ends] - cum[starts]) / n,
+        (cum_abs[ends] - cum_abs[starts]) / n,
+        float(plane.explained_variance_ratio[0]),
+    )
 
 
 @dataclass
@@ -444,8 +524,12 @@ def state_td(recording: Recording, max_points: int = 20000) -> StateTD:
     pca = PCA(n_components=1).fit(states[ok])
     idx = _spread(len(states), max_points)
     idx = idx[ok[idx]]
-    return StateTD(train["step"][idx], pca.transform(states[idx])[:, 0], train["td_error"][idx],
-                   float(pca.explained_variance_ratio_[0]))
+    return StateTD(
+        train["step"][idx],
+        pca.transform(states[idx])[:, 0],
+        train["td_error"][idx],
+        float(pca.explained_variance_ratio_[0]),
+    )
 
 
 def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
@@ -453,24 +537,39 @@ def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
     if "episodes" in recording.step_streams:
         ep = recording.scalars("episodes")
         if len(ep["step"]):
-            return {"episode": ep["episode"], "mean_td": ep["mean_td"], "std_td": ep["std_td"],
-                    "mean_abs_td": ep["mean_abs_td"], "terminated": ep["terminated"],
-                    "saturation_fraction": ep["saturation_fraction"],
-                    "final_attitude_error": ep["final_attitude_error"]}
+            return {
+                "episode": ep["episode"],
+                "mean_td": ep["mean_td"],
+                "std_td": ep["std_td"],
+                "mean_abs_td": ep["mean_abs_td"],
+                "terminated": ep["terminated"],
+                "saturation_fraction": ep["saturation_fraction"],
+                "final_attitude_error": ep["final_attitude_error"],
+            }
     train = _train(recording)  # no summaries (e.g. a salvaged run): compute from the steps
     episodes = np.unique(train["episode"])
     rows = [train["td_error"][train["episode"] == e] for e in episodes]
-    return {"episode": episodes, "mean_td": np.array([r.mean() for r in rows]),
-            "std_td": np.array([r.std() for r in rows]), "mean_abs_td": np.array([np.abs(r).mean() for r in rows]),
-            "terminated": np.array([bool(train["terminal"][train["episode"] == e].any()) for e in episodes]),
-            "saturation_fraction": np.full(len(episodes), np.nan),
-            "final_attitude_error": np.array([train["attitude_error"][train["episode"] == e][-1] for e in episodes])}
+    return {
+        "episode": episodes,
+        "mean_td": np.array([r.mean() for r in rows]),
+        "std_td": np.array([r.std() for r in rows]),
+        "mean_abs_td": np.array([np.abs(r).mean() for r in rows]),
+        "terminated": np.array([bool(train["terminal"][train["episode"] == e].any()) for e in episodes]),
+        "saturation_fraction": np.full(len(episodes), np.nan),
+        "final_attitude_error": np.array(
+            [train["attitude_error"][train["episode"] == e][-1] for e in episodes]
+        ),
+    }
 
 
 def last_episode_traces(recording: Recording) -> dict[str, np.ndarray]:
     """The last episode's quaternion, angular velocity and applied torque against sim time."""
     train = _train(recording)
     last = train["episode"] == train["episode"].max()
-    return {"episode": int(train["episode"].max()), "sim_time": train["sim_time"][last],
-            "quaternion": train["state"][last, :4], "angular_velocity": train["state"][last, 4:],
-            "torque": train["action"][last]}
+    return {
+        "episode": int(train["episode"].max()),
+        "sim_time": train["sim_time"][last],
+        "quaternion": train["state"][last, :4],
+        "angular_velocity": train["state"][last, 4:],
+        "torque": train["action"][last],
+    }

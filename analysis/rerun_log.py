@@ -13,10 +13,20 @@ import rerun.blueprint as rrb
 from analysis.core import ActorTDTrajectory, Landscape, StateTD
 
 # viridis at 9 anchors (matplotlib's values), interpolated linearly
-_VIRIDIS = np.array([
-    [68, 1, 84], [71, 44, 122], [59, 81, 139], [44, 113, 142], [33, 144, 141],
-    [39, 173, 129], [92, 200, 99], [170, 220, 50], [253, 231, 37],
-], dtype=np.float64)
+_VIRIDIS = np.array(
+    [
+        [68, 1, 84],
+        [71, 44, 122],
+        [59, 81, 139],
+        [44, 113, 142],
+        [33, 144, 141],
+        [39, 173, 129],
+        [92, 200, 99],
+        [170, 220, 50],
+        [253, 231, 37],
+    ],
+    dtype=np.float64,
+)
 
 
 def colormap(t: np.ndarray) -> np.ndarray:
@@ -61,21 +71,33 @@ def log_landscape(rec: rr.RecordingStream, path: str, land: Landscape) -> dict:
     vertices = np.stack([aa.ravel(), bb.ravel(), z.ravel()], axis=1).astype(np.float32)
     na, nb = aa.shape
     idx = np.arange(na * nb).reshape(na, nb)
-    quads = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)
+    quads = np.stack(
+        [idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1
+    )
     triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]).astype(np.uint32)
     span = np.nanmax(heights) - np.nanmin(heights) if np.isfinite(heights).any() else 1.0
     colours = colormap((heights - np.nanmin(heights)) / (span if span > 0 else 1.0)).reshape(-1, 3)
-    rec.log(f"{path}/surface", rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles,
-                                          vertex_colors=colours), static=True)
+    rec.log(
+        f"{path}/surface",
+        rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles, vertex_colors=colours),
+        static=True,
+    )
     rec.log(f"{path}/grid", rr.Tensor(land.values.copy(), dim_names=["alpha", "beta"]), static=True)
     # The trajectory lies on the surface: the plane's loss at each checkpoint's projection.
     coords = land.plane.coords
     zc = (np.nan_to_num(_apply(rule, land.checkpoint_plane_values), nan=lo) - lo) * scale
     points = np.stack([coords[:, 0], coords[:, 1], zc], axis=1).astype(np.float32)
-    rec.log(f"{path}/trajectory", rr.LineStrips3D([points.copy()], colors=[[255, 80, 80]], radii=[0.004 * _w(land)]),
-            static=True)
+    rec.log(
+        f"{path}/trajectory",
+        rr.LineStrips3D([points.copy()], colors=[[255, 80, 80]], radii=[0.004 * _w(land)]),
+        static=True,
+    )
     t = np.linspace(0, 1, len(points))
-    rec.log(f"{path}/checkpoints", rr.Points3D(points.copy(), colors=colormap(t), radii=0.01 * _w(land)), static=True)
+    rec.log(
+        f"{path}/checkpoints",
+        rr.Points3D(points.copy(), colors=colormap(t), radii=0.01 * _w(land)),
+        static=True,
+    )
     return {"height_rule": rule, "height_scale": scale}
 
 
@@ -96,9 +118,14 @@ def log_actor_td(rec: rr.RecordingStream, path: str, traj: ActorTDTrajectory) ->
     cols = [traj.time, traj.td_error, traj.pc1]
     scaled = [(c - np.nanmin(c)) / (np.ptp(c) if np.ptp(c) > 0 else 1.0) for c in cols]
     points = np.stack(scaled, axis=1).astype(np.float32)
-    rec.log(f"{path}/trajectory", rr.LineStrips3D([points], colors=[[80, 160, 255]], radii=[0.004]), static=True)
-    rec.log(f"{path}/checkpoints", rr.Points3D(points.copy(), colors=colormap(np.linspace(0, 1, len(points))),
-                                               radii=0.008), static=True)
+    rec.log(
+        f"{path}/trajectory", rr.LineStrips3D([points], colors=[[80, 160, 255]], radii=[0.004]), static=True
+    )
+    rec.log(
+        f"{path}/checkpoints",
+        rr.Points3D(points.copy(), colors=colormap(np.linspace(0, 1, len(points))), radii=0.008),
+        static=True,
+    )
 
 
 def log_state_td(rec: rr.RecordingStream, path: str, st: StateTD) -> None:
@@ -106,29 +133,43 @@ def log_state_td(rec: rr.RecordingStream, path: str, st: StateTD) -> None:
     td = np.nan_to_num(st.td_error)
     scale_y = np.ptp(st.pc1) / np.ptp(td) if np.ptp(td) > 0 else 1.0
     pts = np.stack([st.pc1, -td * scale_y], axis=1).astype(np.float32)  # y down in 2-D views
-    rec.log(path, rr.Points2D(pts, colors=colormap(np.linspace(0, 1, len(pts))), radii=0.002 * np.ptp(st.pc1)),
-            static=True)
+    rec.log(
+        path,
+        rr.Points2D(pts, colors=colormap(np.linspace(0, 1, len(pts))), radii=0.002 * np.ptp(st.pc1)),
+        static=True,
+    )
 
 
 def log_td_by_episode(rec: rr.RecordingStream, path: str, td: dict) -> None:
     episodes = np.asarray(td["episode"], dtype=np.int64)
     times = [rr.TimeColumn("episode", sequence=episodes)]
     mean, std = np.asarray(td["mean_td"], float), np.asarray(td["std_td"], float)
-    for name, values in (("mean", mean), ("mean_plus_std", mean + std), ("mean_minus_std", mean - std),
-                         ("mean_abs", np.asarray(td["mean_abs_td"], float))):
+    for name, values in (
+        ("mean", mean),
+        ("mean_plus_std", mean + std),
+        ("mean_minus_std", mean - std),
+        ("mean_abs", np.asarray(td["mean_abs_td"], float)),
+    ):
         rec.send_columns(f"{path}/{name}", indexes=times, columns=rr.Scalars.columns(scalars=values.copy()))
 
 
 def log_traces(rec: rr.RecordingStream, path: str, traces: dict) -> None:
     """The last episode's q, ω and torque against sim time (timeline ``sim_time``)."""
     times = [rr.TimeColumn("sim_time", duration=np.asarray(traces["sim_time"], dtype=np.float64))]
-    for name, labels in (("quaternion", ["q0", "q1", "q2", "q3"]), ("angular_velocity", ["w1", "w2", "w3"]),
-                         ("torque", ["M1", "M2", "M3"])):
+    for name, labels in (
+        ("quaternion", ["q0", "q1", "q2", "q3"]),
+        ("angular_velocity", ["w1", "w2", "w3"]),
+        ("torque", ["M1", "M2", "M3"]),
+    ):
         values = np.asarray(traces[name], dtype=np.float64)
         rec.log(f"{path}/{name}", rr.SeriesLines(names=labels), static=True)
-        rec.send_columns(f"{path}/{name}", indexes=times,
-                         columns=rr.Scalars.columns(scalars=values.ravel().copy()).partition(
-                             np.full(len(values), values.shape[1])))
+        rec.send_columns(
+            f"{path}/{name}",
+            indexes=times,
+            columns=rr.Scalars.columns(scalars=values.ravel().copy()).partition(
+                np.full(len(values), values.shape[1])
+            ),
+        )
 
 
 def log_report(rec: rr.RecordingStream, path: str, markdown: str) -> None:

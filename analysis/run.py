@@ -47,8 +47,9 @@ class RunAnalysis:
     height_rules: dict
 
 
-def analyse(recording: Recording, *, resolution: int = 51, samples: int = 2048, probes: int = 512,
-            device: str = "cpu") -> RunAnalysis:
+def analyse(
+    recording: Recording, *, resolution: int = 51, samples: int = 2048, probes: int = 512, device: str = "cpu"
+) -> RunAnalysis:
     """Compute everything for one recording (no files written)."""
     critic = critic_landscape(recording, resolution=resolution, samples=samples, device=device)
     actor = actor_landscape(recording, resolution=resolution, probes=probes, device=device)
@@ -56,9 +57,19 @@ def analyse(recording: Recording, *, resolution: int = 51, samples: int = 2048, 
     if recording.seed is not None:
         label = f"{label}-seed{recording.seed}"
     return RunAnalysis(
-        recording.path, recording.run_id, "rl-landscape", label, critic, actor, landscape_indices(critic),
-        landscape_indices(actor), actor_td_trajectory(recording), state_td(recording), td_by_episode(recording),
-        last_episode_traces(recording), {},
+        recording.path,
+        recording.run_id,
+        "rl-landscape",
+        label,
+        critic,
+        actor,
+        landscape_indices(critic),
+        landscape_indices(actor),
+        actor_td_trajectory(recording),
+        state_td(recording),
+        td_by_episode(recording),
+        last_episode_traces(recording),
+        {},
     )
 
 
@@ -68,9 +79,16 @@ def _fmt(x: float) -> str:
 
 def report_markdown(a: RunAnalysis) -> str:
     """The run's report: explained variances, spans, grid ranges, residuals, min/max and indices."""
-    lines = [f"# Loss-landscape report: {a.label}", "", f"Recording `{a.recording_path}`, run id `{a.run_id}`.", ""]
-    for title, land, idx in (("Critic match loss", a.critic, a.critic_indices),
-                             ("Actor loss (final critic frozen)", a.actor, a.actor_indices)):
+    lines = [
+        f"# Loss-landscape report: {a.label}",
+        "",
+        f"Recording `{a.recording_path}`, run id `{a.run_id}`.",
+        "",
+    ]
+    for title, land, idx in (
+        ("Critic match loss", a.critic, a.critic_indices),
+        ("Actor loss (final critic frozen)", a.actor, a.actor_indices),
+    ):
         p = land.plane
         lines += [
             f"## {title}",
@@ -86,8 +104,10 @@ def report_markdown(a: RunAnalysis) -> str:
             f"; non-finite: {idx['nonfinite_fraction']:.1%}",
             f"- off-plane residual ‖d − Pd‖/‖d‖: median {np.median(p.residuals):.3f}, max {np.max(p.residuals):.3f}",
             f"- true loss vs loss at the projection (last 3 checkpoints): "
-            + ", ".join(f"{_fmt(t)} vs {_fmt(q)}" for t, q in zip(land.checkpoint_values[-3:],
-                                                                  land.checkpoint_plane_values[-3:])),
+            + ", ".join(
+                f"{_fmt(t)} vs {_fmt(q)}"
+                for t, q in zip(land.checkpoint_values[-3:], land.checkpoint_plane_values[-3:])
+            ),
             f"- sharpness {_fmt(idx['sharpness'])}; curvature α {_fmt(idx['curvature_alpha'])}, "
             f"β {_fmt(idx['curvature_beta'])}; anisotropy {_fmt(idx['anisotropy'])}; "
             f"basin (≤ min + 10% of range) {idx['basin_fraction']:.1%} of the grid",
@@ -114,16 +134,23 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
     """The results as ``.npz`` for scripts (keys are prefixed critic_/actor_/...)."""
     arrays = {}
     for prefix, land in (("critic", a.critic), ("actor", a.actor)):
-        arrays.update({
-            f"{prefix}_alphas": land.alphas, f"{prefix}_betas": land.betas, f"{prefix}_values": land.values,
-            f"{prefix}_finite": land.finite, f"{prefix}_origin": land.plane.origin,
-            f"{prefix}_directions": land.plane.directions,
-            f"{prefix}_explained_variance_ratio": land.plane.explained_variance_ratio,
-            f"{prefix}_coords": land.plane.coords, f"{prefix}_residuals": land.plane.residuals,
-            f"{prefix}_checkpoint_steps": land.checkpoint_steps, f"{prefix}_checkpoint_values": land.checkpoint_values,
-            f"{prefix}_checkpoint_plane_values": land.checkpoint_plane_values,
-            f"{prefix}_sample_steps": land.sample_steps,
-        })
+        arrays.update(
+            {
+                f"{prefix}_alphas": land.alphas,
+                f"{prefix}_betas": land.betas,
+                f"{prefix}_values": land.values,
+                f"{prefix}_finite": land.finite,
+                f"{prefix}_origin": land.plane.origin,
+                f"{prefix}_directions": land.plane.directions,
+                f"{prefix}_explained_variance_ratio": land.plane.explained_variance_ratio,
+                f"{prefix}_coords": land.plane.coords,
+                f"{prefix}_residuals": land.plane.residuals,
+                f"{prefix}_checkpoint_steps": land.checkpoint_steps,
+                f"{prefix}_checkpoint_values": land.checkpoint_values,
+                f"{prefix}_checkpoint_plane_values": land.checkpoint_plane_values,
+                f"{prefix}_sample_steps": land.sample_steps,
+            }
+        )
     arrays.update({f"actor_td_{k}": np.asarray(v) for k, v in vars(a.actor_td).items()})
     arrays.update({f"state_td_{k}": np.asarray(v) for k, v in vars(a.state_td).items()})
     arrays.update({f"td_by_episode_{k}": np.asarray(v) for k, v in a.td_by_episode.items()})
@@ -133,8 +160,12 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
 
 def log_run(rec: rr.RecordingStream, root: str, a: RunAnalysis) -> None:
     """Every view of one analysed run under entity ``root``."""
-    a.height_rules["critic_match_loss"] = rerun_log.log_landscape(rec, f"{root}/critic_landscape", a.critic)["height_rule"]
-    a.height_rules["actor_loss"] = rerun_log.log_landscape(rec, f"{root}/actor_landscape", a.actor)["height_rule"]
+    a.height_rules["critic_match_loss"] = rerun_log.log_landscape(rec, f"{root}/critic_landscape", a.critic)[
+        "height_rule"
+    ]
+    a.height_rules["actor_loss"] = rerun_log.log_landscape(rec, f"{root}/actor_landscape", a.actor)[
+        "height_rule"
+    ]
     rerun_log.log_actor_td(rec, f"{root}/time_td_actor_pc1", a.actor_td)
     rerun_log.log_state_td(rec, f"{root}/state_td", a.state_td)
     rerun_log.log_td_by_episode(rec, f"{root}/td_by_episode", a.td_by_episode)
@@ -149,8 +180,14 @@ def _claim(path: Path, force: bool) -> None:
 
 
 def analyse_file(
-    mcap: str | Path, out: str | Path | None = None, *, resolution: int = 51, samples: int = 2048,
-    probes: int = 512, device: str = "cpu", force: bool = False,
+    mcap: str | Path,
+    out: str | Path | None = None,
+    *,
+    resolution: int = 51,
+    samples: int = 2048,
+    probes: int = 512,
+    device: str = "cpu",
+    force: bool = False,
 ) -> tuple[RunAnalysis, Path]:
     """``landscape analyze``: write OUT.rrd (same application and recording id as the training run),
     OUT.npz and OUT.md; returns the analysis and the .rrd path."""
@@ -160,7 +197,9 @@ def analyse_file(
     for path in targets:
         _claim(path, force)
     if resolution < 3 or resolution % 2 == 0:
-        raise AnalysisError(f"--resolution must be odd and >= 3 so the origin is a grid point, got {resolution}")
+        raise AnalysisError(
+            f"--resolution must be odd and >= 3 so the origin is a grid point, got {resolution}"
+        )
     with open_recording(mcap) as recording:
         result = analyse(recording, resolution=resolution, samples=samples, probes=probes, device=device)
     out.parent.mkdir(parents=True, exist_ok=True)

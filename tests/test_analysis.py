@@ -100,10 +100,14 @@ def _linear_recording(path: Path, w_star: np.ndarray, checkpoints: np.ndarray, s
     u = rng.uniform(-0.5, 0.5, size=(samples, 3))
     y = np.concatenate([x, u], axis=1) @ w_star
     rec = Recorder(path, config={"task": {"dt": 0.01}})
-    rec.add_step_stream("train", [FieldSpec("state", (7,)), FieldSpec("action", (3,)), FieldSpec("td_target"),
-                                  FieldSpec("td_error")])
-    layout = {"mlp": {"sizes": [10, 1], "activation": "tanh", "output_activation": "identity",
-                      "output_scale": 1.0}, "dim": 11}
+    rec.add_step_stream(
+        "train",
+        [FieldSpec("state", (7,)), FieldSpec("action", (3,)), FieldSpec("td_target"), FieldSpec("td_error")],
+    )
+    layout = {
+        "mlp": {"sizes": [10, 1], "activation": "tanh", "output_activation": "identity", "output_scale": 1.0},
+        "dim": 11,
+    }
     rec.add_vector_stream("critic", 11, layout)
     rec.start()
     for s in range(samples):
@@ -173,8 +177,9 @@ def test_random_directions_are_filter_normalised():
 def test_non_finite_values_are_masked_not_mistaken(tmp_path):
     rng = np.random.default_rng(3)
     w_star = rng.normal(size=10)
-    checkpoints = np.stack([np.concatenate([w_star + rng.normal(size=10) * (1 - t), [0.0]])
-                            for t in np.linspace(0, 1, 6)]).astype(np.float32)
+    checkpoints = np.stack(
+        [np.concatenate([w_star + rng.normal(size=10) * (1 - t), [0.0]]) for t in np.linspace(0, 1, 6)]
+    ).astype(np.float32)
     checkpoints[0, 0] = 3e38  # a blown-up early checkpoint: far corners overflow to inf
     _linear_recording(tmp_path / "inf.mcap", w_star, checkpoints)
     with open_recording(tmp_path / "inf.mcap") as rec:
@@ -202,10 +207,12 @@ def test_grids_must_be_odd_and_recordings_must_have_checkpoints(tmp_path, run):
     _linear_recording(few, np.ones(10), np.ones((2, 11), np.float32))
     with open_recording(few) as r, pytest.raises(AnalysisError, match="only 2 'critic' checkpoints"):
         critic_landscape(r)
-    for args, text in ((["analyze", str(path)], "no 'critic' weight vectors"),
-                       (["analyze", str(few)], "need at least 3"),
-                       (["analyze", str(run), "--resolution", "50", "-o", str(tmp_path / "x.rrd")], "odd"),
-                       (["analyze", str(tmp_path / "missing.mcap")], "no such file")):
+    for args, text in (
+        (["analyze", str(path)], "no 'critic' weight vectors"),
+        (["analyze", str(few)], "need at least 3"),
+        (["analyze", str(run), "--resolution", "50", "-o", str(tmp_path / "x.rrd")], "odd"),
+        (["analyze", str(tmp_path / "missing.mcap")], "no such file"),
+    ):
         out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
         assert out.returncode == 2, out.stderr
         assert "Traceback" not in out.stderr and text in out.stderr.strip().splitlines()[-1]
@@ -227,7 +234,10 @@ def test_trajectories(run):
 
 def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path):
     out = tmp_path / "analysis.rrd"
-    assert landscape_cli.main(["analyze", str(run), "-o", str(out), "--resolution", "21", "--samples", "256"]) == 0
+    assert (
+        landscape_cli.main(["analyze", str(run), "-o", str(out), "--resolution", "21", "--samples", "256"])
+        == 0
+    )
     verify = subprocess.run([*RERUN, "rrd", "verify", str(out)], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
     import rerun as rr
@@ -246,6 +256,9 @@ def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path)
     assert arrays["critic_values"].shape == (21, 21)
     report = out.with_suffix(".md").read_text()
     assert "explained variance" in report and "sharpness" in report
-    again = subprocess.run([sys.executable, "-m", "landscape_cli", "analyze", str(run), "-o", str(out)],
-                           capture_output=True, text=True)
+    again = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "analyze", str(run), "-o", str(out)],
+        capture_output=True,
+        text=True,
+    )
     assert again.returncode == 2 and "refusing to overwrite" in again.stderr

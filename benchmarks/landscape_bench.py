@@ -1,0 +1,176 @@
+"""Loss-grid speed against this machine's arithmetic roofline, measured in the same run.
+
+1. Measures batched-matmul throughput (FLOP/s) at the grid's own shapes and tanh throughput
+   (elements/s) with torch on this machine.
+2. Derives the roofline time of a critic-match-loss grid: per (grid point, sample) the critic does
+   2·(10·64 + 64·64 + 64·1) FLOPs of matmul and 128 tanh.
+3. Times ``analysis.critic_landscape`` at the default settings (51×51 grid, 2048 samples) on a
+   synthetic recording and prints the achieved fraction of the roofline (target >= 60 %).
+4. Times the whole ``landscape analyze`` of a recording shaped like a paper run (1,100 checkpoints
+   of critic and actor, 500k steps) — target under a minute.
+
+Run: python benchmarks/landscape_bench.py
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents.networks import layout, num_params
+from analysis import critic_landscape
+from analysis.run import analyse_file
+from telemetry import FieldSpec, Recorder, open_recording
+
+HIDDEN, INPUTS, SAMPLES, RES = 64, 10, 2048, 51
+
+
+def best(fn, repeat=5) -> float:
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def machine_rates(chunk: int) -> tuple[float, float]:
+    g = torch.randn(chunk, SAMPLES, HIDDEN)
+    w = torch.randn(chunk, HIDDEN, HIDDEN)
+    b = torch.randn(chunk, 1, HIDDEN)
+    t = best(lambda: torch.baddbmm(b, g, w))
+    flops = 2 * chunk * SAMPLES * HIDDEN * HIDDEN / t
+    x = torch.randn(chunk, SAMPLES, HIDDEN)
+    t = best(lambda: torch.tanh(x))
+    return flops, x.numel() / t
+
+
+def synthetic_run(path: Path, steps: int, checkpoints: int) -> None:
+    rng = np.random.default_rng(0)
+    rec = Recorder(path, config={"task": {"dt": 0.01}}, weights_every=max(1, steps // checkpoints))
+    rec.add_step_stream(
+        "train",
+        [
+            FieldSpec("state", (7,)),
+            FieldSpec("action", (3,)),
+            FieldSpec("td_target"),
+            FieldSpec("td_error"),
+            FieldSpec("attitude_error"),
+            FieldSpec("terminal", (), "bool"),
+        ],
+    )
+    rec.add_step_stream(
+        "episodes",
+        [
+            FieldSpec("mean_td"),
+            FieldSpec("std_td"),
+            FieldSpec("mean_abs_td"),
+            FieldSpec("terminated", (), "bool"),
+            FieldSpec("saturation_fraction"),
+            FieldSpec("final_attitude_error"),
+        ],
+    )
+    for name in ("actor", "critic"):
+        rec.add_vector_stream(name, num_params(name, HIDDEN), layout(name, HIDDEN, 0.5))
+    rec.start()
+    walk = {
+        n: rng.normal(scale=0.1, size=num_params(n, HIDDEN)).astype(np.float32) for n in ("actor", "critic")
+    }
+    block = 5000
+    for start in range(0, steps, block):
+        n = min(block, steps - start)
+        s = np.arange(start, start + n)
+        ep = s // 5000
+        vals = {
+            "state": rng.normal(size=(n, 7)),
+            "action": rng.uniform(-0.5, 0.5, (n, 3)),
+            "td_target": rng.normal(size=n),
+            "td_error": rng.normal(size=n),
+            "attitude_error": rng.random(n),
+            "terminal": np.zeros(n, bool),
+        }
+        rec.record_steps("train", s, ep, (s % 5000) * 0.01, np.full(n, rec.now_ns()), vals)
+        rec.record_step(
+            "episodes",
+            int(s[-1]),
+            int(ep[-1]),
+            50.0,
+            mean_td=0.1,
+            std_td=0.2,
+            mean_abs_td=0.3,
+            terminated=False,
+            saturation_fraction=0.5,
+            final_attitude_error=0.1,
+        )
+        for c in range(0, n, max(1, steps // checkpoints)):
+            for name, w in walk.items():
+                w += rng.normal(scale=0.01, size=w.size).astype(np.float32) * (1 + start / steps)
+                rec.record_vector(name, int(s[c]), int(ep[c]), 0.0, w)
+    rec.close()
+
+
+def main() -> None:
+    torch.set_num_threads(2)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        run = tmp / "paper-shaped.mcap"
+        synthetic_run(run, 500_000, 1_100)
+        with open_recording(run) as rec:
+            critic_landscape(rec, resolution=5, samples=64)  # warm-up
+            land = critic_landscape(rec, resolution=RES, samples=SAMPLES)
+            # time the grid alone (the same call the analyzer makes), without PCA and checkpoint losses
+            from analysis.core import MLPSpec, evaluate_plane
+
+            train = rec.scalars("train")
+            idx = np.linspace(0, len(train["step"]) - 1, SAMPLES).astype(int)
+            inputs = torch.as_tensor(
+                np.concatenate([train["state"][idx], train["action"][idx]], 1), dtype=torch.float32
+            )
+            targets = torch.as_tensor(train["td_target"][idx], dtype=torch.float32)
+            spec = MLPSpec.from_layout(rec.layouts["critic"])
+
+            def loss(w):
+                return ((spec.forward(w, inputs)[..., 0] - targets) ** 2).mean(dim=1)
+
+            point_bytes = 4 * SAMPLES * (sum(spec.sizes[1:]) + 16) * 3
+            t0 = time.perf_counter()
+            evaluate_plane(
+                land.plane,
+                land.alphas,
+                land.betas,
+                loss,
+                device=torch.device("cpu"),
+                point_bytes=point_bytes,
+                memory_budget=24 * 2**20,
+            )
+            grid_s = time.perf_counter() - t0
+        # the same chunk of grid points per batched call as the analyzer (its default memory budget)
+        chunk = max(1, (24 * 2**20) // (4 * SAMPLES * (HIDDEN * 2 + 1 + 16) * 3))
+        flops, tanhs = machine_rates(chunk)
+        evals = RES * RES * SAMPLES
+        matmul_flops = 2 * (INPUTS * HIDDEN + HIDDEN * HIDDEN + HIDDEN)
+        roof = evals * matmul_flops / flops + evals * 2 * HIDDEN / tanhs
+        print(
+            f"machine, at the grid's shapes ({chunk} grid points x {SAMPLES} samples per call, 2 threads): "
+            f"batched matmul {flops / 1e9:.1f} GFLOP/s, tanh {tanhs / 1e6:.0f} M/s"
+        )
+        print(
+            f"grid {RES}x{RES} x {SAMPLES} samples = {evals / 1e6:.1f} M critic evaluations: {grid_s:.2f} s "
+            f"({evals / grid_s / 1e6:.2f} M evals/s)"
+        )
+        print(f"roofline {roof:.2f} s -> achieved {roof / grid_s:.0%} of the roofline (target >= 60%)")
+        assert np.isfinite(land.values).all()
+        t0 = time.perf_counter()
+        analyse_file(run, tmp / "out.rrd")
+        print(
+            f"landscape analyze of a paper-shaped run (500k steps, 1,100 checkpoints): "
+            f"{time.perf_counter() - t0:.1f} s (target < 60 s)"
+        )
+
+
+if __name__ == "__main__":
+    main()
