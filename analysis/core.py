@@ -158,7 +158,7 @@ def streaming_pca_plane(batches: Iterator[np.ndarray], final: np.ndarray) -> Pla
         raise AnalysisError(f"need at least 3 checkpoints for a PCA plane, got {n}")
     mean = total / n
     cov = (scatter - n * np.outer(mean, mean)) / (n - 1)
-    from scipy.sparse.linalg import eigsh  # noqa: PLC0415 (only the streaming path needs it)
+    from scipy.sparse.linalg import eigsh
 
     values, vectors = eigsh(cov, k=2, which="LA")
     order = np.argsort(values)[::-1]

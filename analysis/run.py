@@ -95,15 +95,19 @@ def report_markdown(a: RunAnalysis) -> str:
             "",
             f"- plane: {p.kind}, origin = final checkpoint; {len(land.checkpoint_steps)} checkpoints "
             f"(steps {land.checkpoint_steps[0]}–{land.checkpoint_steps[-1]})",
-            f"- explained variance: PC1 {p.explained_variance_ratio[0]:.1%}, PC2 {p.explained_variance_ratio[1]:.1%}",
-            f"- grid {len(land.alphas)}×{len(land.betas)}, α ∈ ±{land.alphas[-1]:.4g}, β ∈ ±{land.betas[-1]:.4g} "
+            f"- explained variance: PC1 {p.explained_variance_ratio[0]:.1%}, "
+            f"PC2 {p.explained_variance_ratio[1]:.1%}",
+            f"- grid {len(land.alphas)}×{len(land.betas)}, "
+            f"α ∈ ±{land.alphas[-1]:.4g}, β ∈ ±{land.betas[-1]:.4g} "
             f"(weight units; trajectory span × {1 + land.info['margin']:.2f})",
             f"- {land.info['samples']} {'samples' if land.name.startswith('critic') else 'probe states'} "
             f"spread over steps {land.sample_steps[0]}–{land.sample_steps[-1]}",
-            f"- loss range on the grid: {_fmt(idx['min'])} … {_fmt(idx['max'])}; at the origin {_fmt(idx['loss_at_origin'])}"
+            f"- loss range on the grid: {_fmt(idx['min'])} … {_fmt(idx['max'])}; "
+            f"at the origin {_fmt(idx['loss_at_origin'])}"
             f"; non-finite: {idx['nonfinite_fraction']:.1%}",
-            f"- off-plane residual ‖d − Pd‖/‖d‖: median {np.median(p.residuals):.3f}, max {np.max(p.residuals):.3f}",
-            f"- true loss vs loss at the projection (last 3 checkpoints): "
+            f"- off-plane residual ‖d − Pd‖/‖d‖: median {np.median(p.residuals):.3f}, "
+            f"max {np.max(p.residuals):.3f}",
+            "- true loss vs loss at the projection (last 3 checkpoints): "
             + ", ".join(
                 f"{_fmt(t)} vs {_fmt(q)}"
                 for t, q in zip(land.checkpoint_values[-3:], land.checkpoint_plane_values[-3:])
