@@ -98,7 +98,13 @@ def _add_analyze(sub):
     return add_analyze(sub)
 
 
-_SUBCOMMANDS = [_add_simulate, _add_train, _add_analyze, _add_inspect, _add_recover]
+def _add_study(sub):
+    from landscape_study import add_study
+
+    return add_study(sub)
+
+
+_SUBCOMMANDS = [_add_study, _add_train, _add_analyze, _add_inspect, _add_recover, _add_simulate]
 
 
 def _input_errors() -> tuple[type[Exception], ...]:

@@ -121,6 +121,7 @@ def _recorder(
     rrd: bool,
     force: bool,
     lockstep: list[str],
+    live_url: str | None = None,
 ) -> Recorder:
     c = agent.config
     config = {
@@ -147,6 +148,7 @@ def _recorder(
         weights_every=weights_every,
         overwrite=force,
         extra_metadata={"variant": c.name, "producer": "agents.train"},
+        live_url=live_url,
     )
     rec.add_step_stream("train", TRAIN_FIELDS)
     rec.add_step_stream("episodes", EPISODE_FIELDS)
@@ -171,6 +173,7 @@ def train_agents(
     progress: bool = True,
     on_step: Callable[[int], None] | None = None,
     step_limit: int | None = None,
+    live_url: str | None = None,
 ) -> list[RunSummary]:
     """Train all ``agents`` in lockstep for ``episodes`` episodes of at most ``steps`` steps each
     (or until ``step_limit`` lockstep steps, for benchmarks). ``on_step(step)`` is called after each."""
@@ -181,13 +184,15 @@ def train_agents(
     # training, then restore the default (the flag is per thread and affects numpy too).
     torch.set_flush_denormal(True)
     try:
-        return _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit)
+        return _train(
+            agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit, live_url
+        )
     finally:
         torch.set_flush_denormal(False)
         torch.set_num_threads(threads)
 
 
-def _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit):
+def _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit, live_url):
     task = AttitudeTask(max_steps=steps, max_torque=agents[0].config.max_torque)
     labels = [a.label for a in agents]
     learner = StackedADHDP([a.config for a in agents], [a.seed for a in agents])
@@ -195,7 +200,7 @@ def _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step
     recorders: list[Recorder] = []
     try:
         for agent in agents:
-            recorders.append(_recorder(agent, task, episodes, weights_every, rrd, force, labels))
+            recorders.append(_recorder(agent, task, episodes, weights_every, rrd, force, labels, live_url))
         _loop(learner, agents, recorders, summaries, task, episodes, progress, on_step, step_limit)
     finally:
         for rec in recorders:

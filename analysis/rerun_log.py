@@ -140,8 +140,38 @@ def log_state_td(rec: rr.RecordingStream, path: str, st: StateTD) -> None:
     )
 
 
+def td_plot_strips(episodes: np.ndarray, series: list[np.ndarray], height: float) -> tuple[list, float]:
+    """2-D polylines (x = episode, y = value scaled to ``height``, y pointing up) and the scale used.
+
+    TD by episode lives on the ``episode`` timeline, but a viewer shows one timeline at a time
+    (the traces use ``sim_time``), so the figure is also drawn as static lines that always show.
+    """
+    finite = np.concatenate([s[np.isfinite(s)] for s in series]) if series else np.zeros(1)
+    span = float(np.ptp(finite)) if finite.size else 1.0
+    scale = height / span if span > 0 else 1.0
+    base = float(finite.min()) if finite.size else 0.0
+    strips = [
+        np.stack([episodes.astype(np.float32), -(np.nan_to_num(s, nan=base) - base) * scale], 1).astype(
+            np.float32
+        )
+        for s in series
+    ]
+    return strips, scale
+
+
 def log_td_by_episode(rec: rr.RecordingStream, path: str, td: dict) -> None:
     episodes = np.asarray(td["episode"], dtype=np.int64)
+    mean0, std0 = np.asarray(td["mean_td"], float), np.asarray(td["std_td"], float)
+    strips, _ = td_plot_strips(episodes, [mean0, mean0 + std0, mean0 - std0], max(len(episodes), 2) * 0.5)
+    rec.log(
+        f"{path}/plot",
+        rr.LineStrips2D(
+            strips,
+            colors=[[80, 160, 255], [80, 160, 255, 90], [80, 160, 255, 90]],
+            labels=["mean TD", "mean + std", "mean − std"],
+        ),
+        static=True,
+    )
     times = [rr.TimeColumn("episode", sequence=episodes)]
     mean, std = np.asarray(td["mean_td"], float), np.asarray(td["std_td"], float)
     for name, values in (
@@ -185,7 +215,7 @@ def run_views(root: str, name: str) -> list:
             name=f"{name}: loss surfaces",
         ),
         rrb.Horizontal(
-            rrb.TimeSeriesView(origin=f"{root}/td_by_episode", name="TD by episode"),
+            rrb.Spatial2DView(origin=f"{root}/td_by_episode/plot", name="TD by episode (mean ± std)"),
             rrb.Spatial3DView(origin=f"{root}/time_td_actor_pc1", name="Time – TD – actor PC1"),
             rrb.Spatial2DView(origin=f"{root}/state_td", name="State PC1 – TD"),
             name=f"{name}: TD",

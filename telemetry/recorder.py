@@ -264,7 +264,12 @@ class _RrdSink(_Sink):
         self.rr = rr
         _open_exclusive(path, overwrite).close()  # claim the path with the same no-overwrite rule
         self.rec = rr.RecordingStream(recorder.application_id, recording_id=recorder.run_id)
-        self.rec.save(str(path), default_blueprint=recorder.blueprint())
+        if recorder.live_url:  # also stream to a running viewer (`rerun` or rr.spawn) while writing the file
+            self.rec.set_sinks(
+                rr.FileSink(str(path)), rr.GrpcSink(recorder.live_url), default_blueprint=recorder.blueprint()
+            )
+        else:
+            self.rec.save(str(path), default_blueprint=recorder.blueprint())
         self.rec.log(
             "run/metadata",
             rr.TextDocument(recorder.metadata_markdown(), media_type=rr.MediaType.MARKDOWN),
@@ -352,6 +357,8 @@ class Recorder:
         block_rows: records per step-stream block handed to the writers.
         queue_blocks: bound of each writer's queue, in blocks.
         flush_interval: seconds after which a partial block is handed off anyway.
+        live_url: a Rerun gRPC URL (e.g. ``rerun+http://127.0.0.1:9876/proxy``) to stream the .rrd
+            data to a live viewer as well.
     """
 
     def __init__(
@@ -369,6 +376,7 @@ class Recorder:
         block_rows: int = 8192,
         queue_blocks: int = 8,
         flush_interval: float = 1.0,
+        live_url: str | None = None,
     ) -> None:
         if int(weights_every) != weights_every or weights_every < 1:
             raise ValueError(f"weights_every must be a positive integer, got {weights_every!r}")
@@ -384,6 +392,7 @@ class Recorder:
         self.block_rows = block_rows
         self.queue_blocks = queue_blocks
         self.flush_interval = flush_interval
+        self.live_url = live_url
         self.step_codecs: dict[str, StepCodec] = {}
         self.vector_dims: dict[str, int] = {}
         self.vector_layouts: dict[str, dict] = {}
