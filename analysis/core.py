@@ -285,8 +285,14 @@ def _train(recording: Recording) -> dict[str, np.ndarray]:
     return recording.scalars("train")
 
 
+def _moves(vectors: np.ndarray) -> bool:
+    return bool(np.any(vectors != vectors[-1]))
+
+
 def _make_plane(vectors, spec, directions: str, seed: int) -> Plane:
     if directions == "pca":
+        if not _moves(vectors):  # e.g. an actor frozen for the whole run: no trajectory to take PCA of
+            return random_plane(vectors[-1], spec, seed, vectors)
         return pca_plane(vectors)
     if directions == "random":
         return random_plane(vectors[-1], spec, seed, vectors)
@@ -410,6 +416,8 @@ def _landscape(
         on_plane = loss(torch.as_tensor(projected, dtype=torch.float32, device=dev)).double().cpu().numpy()
     finite = np.isfinite(values)
     values = np.where(finite, values, np.nan)
+    if plane.kind != directions:
+        directions = f"{plane.kind} (the {len(matrix)} checkpoints never moved, so PCA has no plane)"
     return Landscape(
         name,
         alphas,
@@ -486,7 +494,11 @@ class ActorTDTrajectory:
 def actor_td_trajectory(recording: Recording) -> ActorTDTrajectory:
     """Time – TD – actor-weight PC1 (the paper's third index)."""
     steps, matrix, _ = _vectors(recording, "actor")
-    plane = pca_plane(matrix)
+    if _moves(matrix):
+        plane = pca_plane(matrix)
+        pc1, explained = plane.coords[:, 0], float(plane.explained_variance_ratio[0])
+    else:  # a frozen actor: no direction of change
+        pc1, explained = np.zeros(len(steps)), float("nan")
     train = _train(recording)
     td, rec_steps = train["td_error"], train["step"]
     ends = np.searchsorted(rec_steps, steps, side="right")
@@ -498,10 +510,10 @@ def actor_td_trajectory(recording: Recording) -> ActorTDTrajectory:
     return ActorTDTrajectory(
         steps,
         steps * dt,
-        plane.coords[:, 0],
+        pc1,
         (cum[ends] - cum[starts]) / n,
         (cum_abs[ends] - cum_abs[starts]) / n,
-        float(plane.explained_variance_ratio[0]),
+        explained,
     )
 
 

@@ -93,7 +93,8 @@ def report_markdown(a: RunAnalysis) -> str:
         lines += [
             f"## {title}",
             "",
-            f"- plane: {p.kind}, origin = final checkpoint; {len(land.checkpoint_steps)} checkpoints "
+            f"- plane: {land.info['directions']}, origin = final checkpoint; "
+            f"{len(land.checkpoint_steps)} checkpoints "
             f"(steps {land.checkpoint_steps[0]}–{land.checkpoint_steps[-1]})",
             f"- explained variance: PC1 {p.explained_variance_ratio[0]:.1%}, "
             f"PC2 {p.explained_variance_ratio[1]:.1%}",

@@ -1,0 +1,97 @@
+"""`landscape study`: a tiny study end to end, and its refusals."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+import pytest
+
+import landscape_cli
+
+RERUN = [sys.executable, "-m", "rerun"]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("s") / "study"
+    code = landscape_cli.main(
+        [
+            "study",
+            "--episodes",
+            "2",
+            "--steps",
+            "150",
+            "--seeds",
+            "0-1",
+            "--out",
+            str(out),
+            "--resolution",
+            "11",
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    return out
+
+
+def test_tiny_study_writes_a_verified_recording_with_every_surface(study):
+    rrd = study / "study.rrd"
+    verify = subprocess.run([*RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    import rerun as rr
+
+    store = rr.chunk.RrdReader(str(rrd)).store()
+    entities = {str(c.entity_path) for c in store.stream()}
+    for variant in ("basic", "target", "stabilized-tps", "stabilized"):
+        for seed in (0, 1):
+            for land in ("critic_landscape", "actor_landscape"):
+                assert f"/{variant}/seed{seed}/{land}/surface" in entities
+            assert (study / f"{variant}-seed{seed}.mcap").exists()
+    assert "/comparison/td_plot" in entities and "/report" in entities
+    printed = subprocess.run([*RERUN, "rrd", "print", "-v", str(rrd)], capture_output=True, text=True).stdout
+    assert "blueprint" in printed.lower()  # the default blueprint travels with the file
+    assert not list(study.parent.glob("study.partial-*"))
+
+
+def test_report_has_a_row_per_variant_with_finite_numbers(study):
+    report = (study / "report.md").read_text()
+    for variant in ("basic", "target", "stabilized-tps", "stabilized"):
+        rows = [line for line in report.splitlines() if line.startswith(f"| {variant} |")]
+        assert len(rows) == 1, variant
+        cells = [c.strip() for c in rows[0].strip("|").split("|")]
+        assert len(cells) == 10
+        numbers = [float(x) for c in cells[2:6] for x in re.findall(r"-?\d+(?:\.\d+)?(?:e-?\d+)?", c)]
+        assert numbers and all(n == n and abs(n) != float("inf") for n in numbers)
+    assert "Against the paper" in report and "TPS and critic sharpness" in report
+    assert "2 seeds" in report
+
+
+def test_study_refuses_unknown_variants_and_a_previous_study(study, tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "study", "--variants", "nope", "--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "unknown variant" in out.stderr and "Traceback" not in out.stderr
+    before = {p.name: p.stat().st_mtime_ns for p in study.iterdir()}
+    again = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "landscape_cli",
+            "study",
+            "--episodes",
+            "1",
+            "--steps",
+            "20",
+            "--out",
+            str(study),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert again.returncode == 2 and "previous study" in again.stderr
+    assert len(again.stderr.strip().splitlines()) == 1
+    assert {p.name: p.stat().st_mtime_ns for p in study.iterdir()} == before  # untouched
