@@ -17,16 +17,6 @@ class CommandError(Exception):
     """Bad input detected by a subcommand: printed as one line, exit status 2."""
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
 # --- landscape simulate ---------------------------------------------------------------------------
 
 
@@ -37,7 +27,9 @@ def _add_simulate(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespa
         description="Run SpacecraftAttitude-v0 from the paper's start (20° about [1, -0.5, 0.2]) under "
         "quaternion PD feedback M = -kp·sign(q0)·q_v - kd·ω, and print the attitude error over time.",
     )
-    p.add_argument("--steps", type=_positive_int, default=1500, help="steps of 0.01 s (default 1500)")
+    from agents.cli import positive_int
+
+    p.add_argument("--steps", type=positive_int, default=1500, help="steps of 0.01 s (default 1500)")
     p.add_argument("--kp", type=float, default=2.0, help="attitude gain (default 2.0)")
     p.add_argument("--kd", type=float, default=2.0, help="rate gain (default 2.0)")
     return _run_simulate

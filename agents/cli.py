@@ -46,7 +46,8 @@ def parse_variants(text: str) -> list[str]:
     return names
 
 
-def _count(text: str) -> int:
+def positive_int(text: str) -> int:
+    """argparse type: a positive integer, with a one-line error otherwise."""
     try:
         value = int(text)
     except ValueError:
@@ -64,14 +65,14 @@ def add_train(sub: argparse._SubParsersAction):
         "(variant, seed) runs train in lockstep; each writes DIR/VARIANT-seedN.mcap (+ .rrd).",
     )
     p.add_argument("--variant", default="basic", help=f"one of {', '.join(VARIANTS)}, a comma list, or all")
-    p.add_argument("--episodes", type=_count, default=100, help="episodes per run (default 100)")
-    p.add_argument("--steps", type=_count, default=5000, help="steps per episode (default 5000)")
+    p.add_argument("--episodes", type=positive_int, default=100, help="episodes per run (default 100)")
+    p.add_argument("--steps", type=positive_int, default=5000, help="steps per episode (default 5000)")
     p.add_argument("--seed", type=int, default=None, help="one seed (default 0)")
     p.add_argument("--seeds", default=None, help="several seeds: 0-7 or 0,2,5 (trained in lockstep)")
     p.add_argument("--out", type=Path, default=Path("runs/train"), help="output folder (default runs/train)")
     p.add_argument(
         "--weights-every",
-        type=_count,
+        type=positive_int,
         default=DEFAULT_WEIGHTS_EVERY,
         help=f"record weight vectors every N steps and at each episode end (default {DEFAULT_WEIGHTS_EVERY})",
     )

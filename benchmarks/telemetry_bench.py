@@ -34,6 +34,23 @@ FIELDS = [
 DIM = 5000
 
 
+STEP_VALUES = dict(
+    state=np.zeros(7),
+    action=np.zeros(3),
+    noise=np.zeros(3),
+    cost=1.0,
+    scaled_cost=0.1,
+    td_error=0.5,
+    td_target=0.3,
+    critic_value=0.2,
+    terminal=False,
+)
+
+
+def record_one_step(rec: Recorder, step: int) -> None:
+    rec.record_step("train", step, step // 5000, (step % 5000) * 0.01, **STEP_VALUES)
+
+
 def fake_step(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """~100 µs of numpy work standing in for one training step."""
     for _ in range(30):
@@ -106,21 +123,7 @@ def main() -> None:
         rec = make_recorder(tmp / "every.mcap", 1, rrd=False)
         t0 = time.perf_counter()
         for s in range(n):
-            rec.record_step(
-                "train",
-                s,
-                0,
-                0.0,
-                state=np.zeros(7),
-                action=np.zeros(3),
-                noise=np.zeros(3),
-                cost=1.0,
-                scaled_cost=0.1,
-                td_error=0.5,
-                td_target=0.3,
-                critic_value=0.2,
-                terminal=False,
-            )
+            record_one_step(rec, s)
             weights += drift[s % 64]  # every weight drifts a little each step, as in training
             rec.record_vector("actor", s, 0, 0.0, weights)
             rec.record_vector("critic", s, 0, 0.0, weights[::-1])
@@ -135,21 +138,7 @@ def main() -> None:
         # 3. read throughput
         rec = make_recorder(tmp / "scalars.mcap", 10**9, rrd=False)
         for s in range(n):
-            rec.record_step(
-                "train",
-                s,
-                0,
-                0.0,
-                state=np.zeros(7),
-                action=np.zeros(3),
-                noise=np.zeros(3),
-                cost=1.0,
-                scaled_cost=0.1,
-                td_error=0.5,
-                td_target=0.3,
-                critic_value=0.2,
-                terminal=False,
-            )
+            record_one_step(rec, s)
         rec.close()
         with open_recording(tmp / "every.mcap") as r:
             t0 = time.perf_counter()
