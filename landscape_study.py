@@ -41,6 +41,21 @@ FAIL_ERROR_DEG = 5.0
 #: Our reading of "torques saturate": at least this share of the last episode's torques at the limit.
 SATURATION_SHARE = 0.5
 STUDY_FILES = ("study.rrd", "report.md")
+SPAWN_PORT = 9876
+
+
+def _listening(host: str, port: int, timeout: float) -> bool:
+    """Whether something accepts TCP connections on host:port within ``timeout`` seconds."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.2)
+    return False
 
 
 @dataclass
@@ -100,8 +115,15 @@ def _build(variants, seeds, episodes, steps, work, spawn, resolution, samples, p
 
     live_url = None
     if spawn:
-        rr.spawn(connect=False, port=9876)
-        live_url = "rerun+http://127.0.0.1:9876/proxy"
+        rr.init("rl-landscape")  # spawn() is a no-op until the SDK is initialised
+        rr.spawn(connect=False, port=SPAWN_PORT)
+        if not _listening("127.0.0.1", SPAWN_PORT, timeout=10.0):
+            raise RecordingExistsError(
+                out,
+                f"--spawn: no Rerun viewer came up on 127.0.0.1:{SPAWN_PORT} (no "
+                "display?); run without --spawn and open study.rrd afterwards",
+            )
+        live_url = f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"
     agents = output_paths(work, [VARIANTS[v] for v in variants], seeds)
     print(
         f"[1/3] training {len(agents)} runs in lockstep ({len(variants)} variants × {len(seeds)} seeds, "
