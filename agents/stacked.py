@@ -126,10 +126,6 @@ class _StackedNoise:
         return self._buffers[name][:, pos]
 
 
-def _column(values: Sequence[float]) -> torch.Tensor:
-    return torch.tensor(values, dtype=torch.float32).view(-1, 1, 1)
-
-
 class StackedADHDP:
     """K ADHDP agents trained in lockstep. Agent k has ``configs[k]`` and ``seeds[k]``."""
 

@@ -172,6 +172,20 @@ def test_step_streams_and_vectors_never_share_a_chunk(tmp_path):
     assert all(len(k) == 1 for k in kinds)  # so reading scalars never decompresses weights
 
 
+def test_vectorised_vector_records_equal_the_one_message_encoder():
+    from telemetry.wire import encode_vector, vector_records
+
+    rng = np.random.default_rng(2)
+    matrix = rng.normal(size=(5, 300)).astype(np.float32)
+    matrix[0, :6] = SPECIAL32
+    steps, episodes = np.array([0, 7, 2**40, 9, 10], np.uint64), np.array([0, 1, 2, 3, 2**31], np.uint32)
+    sim, wall = rng.random(5), 1.7e9 + rng.random(5)
+    records = vector_records(steps, episodes, sim, wall, list(matrix))
+    for i in range(5):
+        expected = encode_vector(int(steps[i]), int(episodes[i]), sim[i], wall[i], matrix[i])
+        assert records[i].tobytes() == expected
+
+
 # --- Third-party readers -------------------------------------------------------------------------
 
 
@@ -280,7 +294,7 @@ def _start_writer(tmp_path: Path):
         [sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env
     )
     last, t0 = 0, time.monotonic()
-    while time.monotonic() - t0 < 3.5:
+    while last < 5000 and time.monotonic() - t0 < 60:  # ~2.5 s of recording, however slow the start
         line = proc.stdout.readline()
         if line:
             last = int(line)
