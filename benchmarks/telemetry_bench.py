@@ -18,19 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from telemetry import FieldSpec, Recorder, open_recording
+from agents.train import TRAIN_FIELDS
+from telemetry import Recorder, open_recording
 
-FIELDS = [
-    FieldSpec("state", (7,)),
-    FieldSpec("action", (3,)),
-    FieldSpec("noise", (3,)),
-    FieldSpec("cost"),
-    FieldSpec("scaled_cost"),
-    FieldSpec("td_error"),
-    FieldSpec("td_target"),
-    FieldSpec("critic_value"),
-    FieldSpec("terminal", (), "bool"),
-]
+FIELDS = TRAIN_FIELDS  # exactly what training records per step
 DIM = 5000
 
 
@@ -43,7 +34,9 @@ STEP_VALUES = dict(
     td_error=0.5,
     td_target=0.3,
     critic_value=0.2,
+    attitude_error=0.1,
     terminal=False,
+    actor_updated=False,
 )
 
 
@@ -61,26 +54,11 @@ def fake_step(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def training_loop(steps: int, recorder: Recorder | None, weights: np.ndarray) -> float:
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(8, 64)), rng.normal(size=(64, 64)) / 8
-    state, action = np.zeros(7), np.zeros(3)
     t0 = time.perf_counter()
     for s in range(steps):
         a = fake_step(a, b)
         if recorder is not None:
-            recorder.record_step(
-                "train",
-                s,
-                s // 5000,
-                (s % 5000) * 0.01,
-                state=state,
-                action=action,
-                noise=action,
-                cost=1.0,
-                scaled_cost=0.1,
-                td_error=0.5,
-                td_target=0.3,
-                critic_value=0.2,
-                terminal=False,
-            )
+            record_one_step(recorder, s)
             if recorder.wants_vector(s, (s % 5000) == 4999):
                 recorder.record_vector("actor", s, s // 5000, 0.0, weights)
                 recorder.record_vector("critic", s, s // 5000, 0.0, weights)
