@@ -270,7 +270,7 @@ class StackedADHDP:
 
         # 2. Critic step: dL/dJ = clamp(J − y, ±κ) (κ = ∞ for ½e²), explicit backward, clip, Adam.
         d_out = torch.from_numpy(np.clip(value_np - target_np, -self._kappa_np, self._kappa_np)).view(k, 1, 1)
-        grad = self._critic_backward(d_out, z_all[:k], h1_all[:k], h2_all[:k])
+        grad = self._param_grad(d_out, z_all[:k], h1_all[:k], h2_all[:k], self._online_layers)
         _clip_rows(grad, self.grad_clip)
         self.critic_opt.step(grad)
         self.target.lerp_(self.critic, self.tau)
@@ -293,32 +293,23 @@ class StackedADHDP:
             "actor_updated": updating,
         }
 
-    def _critic_backward(self, d_out, z, h1, h2, layers: _Layers | None = None) -> torch.Tensor:
-        """Gradient of the critic parameters (K, P) for output gradients d_out (K, 1, 1)."""
-        layers = layers or self._online_layers
+    @staticmethod
+    def _param_grad(d_top, inputs, h1, h2, layers: _Layers) -> torch.Tensor:
+        """Flat parameter gradient (K, P) of a 3-layer tanh MLP (actor or critic), given the gradient
+        ``d_top`` (K, 1, out) at its last layer's pre-activation and the forward activations."""
         w2, w3 = layers.weights[1], layers.weights[2]
-        g_w3 = torch.bmm(d_out.transpose(1, 2), h2)
-        d_h2 = torch.bmm(d_out, w3)
-        d_z2 = torch.addcmul(d_h2, d_h2 * h2, h2, value=-1.0)
+        g_w3 = torch.bmm(d_top.transpose(1, 2), h2)
+        d_h2 = torch.bmm(d_top, w3)
+        d_z2 = torch.addcmul(d_h2, d_h2 * h2, h2, value=-1.0)  # through tanh: × (1 − h²)
         g_w2 = torch.bmm(d_z2.transpose(1, 2), h1)
         d_h1 = torch.bmm(d_z2, w2)
         d_z1 = torch.addcmul(d_h1, d_h1 * h1, h1, value=-1.0)
-        g_w1 = torch.bmm(d_z1.transpose(1, 2), z)
-        k = d_out.shape[0]
-        return torch.cat(
-            [
-                g_w1.view(k, -1),
-                d_z1.view(k, -1),
-                g_w2.view(k, -1),
-                d_z2.view(k, -1),
-                g_w3.view(k, -1),
-                d_out.view(k, -1),
-            ],
-            dim=1,
-        )
+        g_w1 = torch.bmm(d_z1.transpose(1, 2), inputs)
+        k = d_top.shape[0]
+        parts = (g_w1, d_z1, g_w2, d_z2, g_w3, d_top)  # weight, bias per layer: torch parameter order
+        return torch.cat([p.reshape(k, -1) for p in parts], dim=1)
 
     def _actor_step(self, acts: list[torch.Tensor], updating: np.ndarray) -> None:
-        k = self.k
         x, a1, a2, a_out = acts
         action = a_out * self.max_torque
         # Critic (already updated) at (x, π(x)), differentiated with respect to its input.
@@ -332,27 +323,9 @@ class StackedADHDP:
         d_out = (
             d_z[:, :, STATE_DIM:] * (1.0 / self.max_torque) * self.max_torque
         )  # through u/u_max, then u_max·tanh
-        # Actor backward.
-        (_w1a, w2a, w3a) = self._actor_layers.weights
+        # Actor backward: through u_max·tanh at the output, then the shared MLP gradient.
         d_z3 = torch.addcmul(d_out, d_out * a_out, a_out, value=-1.0)
-        g_w3 = torch.bmm(d_z3.transpose(1, 2), a2)
-        d_a2 = torch.bmm(d_z3, w3a)
-        d_za2 = torch.addcmul(d_a2, d_a2 * a2, a2, value=-1.0)
-        g_w2 = torch.bmm(d_za2.transpose(1, 2), a1)
-        d_a1 = torch.bmm(d_za2, w2a)
-        d_za1 = torch.addcmul(d_a1, d_a1 * a1, a1, value=-1.0)
-        g_w1 = torch.bmm(d_za1.transpose(1, 2), x)
-        grad = torch.cat(
-            [
-                g_w1.view(k, -1),
-                d_za1.view(k, -1),
-                g_w2.view(k, -1),
-                d_za2.view(k, -1),
-                g_w3.view(k, -1),
-                d_z3.view(k, -1),
-            ],
-            dim=1,
-        )
+        grad = self._param_grad(d_z3, x, a1, a2, self._actor_layers)
         grad.add_(self.actor * self.actor_l2)
         _clip_rows(grad, self.grad_clip)
         if updating.all():
