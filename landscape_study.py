@@ -152,8 +152,9 @@ def _build(variants, seeds, episodes, steps, work, spawn, resolution, samples, p
     analysis_s = time.perf_counter() - t0
     print("[3/3] writing study.rrd and report.md", file=sys.stderr)
     result = StudyResult(work, analyses, train_s, analysis_s)
-    write_study_rrd(result, work / "study.rrd", live_url)
-    (work / "report.md").write_text(report(result, episodes, steps, seeds))
+    markdown = report(result, episodes, steps, seeds)
+    write_study_rrd(result, work / "study.rrd", markdown, live_url)
+    (work / "report.md").write_text(markdown)
     return result
 
 
@@ -169,7 +170,7 @@ def _root(variant: str, seed: int) -> str:
     return f"{variant}/seed{seed}"
 
 
-def write_study_rrd(result: StudyResult, path: Path, live_url: str | None = None) -> None:
+def write_study_rrd(result: StudyResult, path: Path, markdown: str, live_url: str | None = None) -> None:
     import rerun as rr
 
     rec = rr.RecordingStream("rl-landscape", recording_id=f"study-{time.strftime('%Y%m%dT%H%M%S')}")
@@ -185,7 +186,7 @@ def write_study_rrd(result: StudyResult, path: Path, live_url: str | None = None
     log_comparison(rec, result)
     rec.log(
         "report",
-        rr.TextDocument(report(result, None, None, None), media_type=rr.MediaType.MARKDOWN),
+        rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN),
         static=True,
     )
     rec.flush()
@@ -308,13 +309,12 @@ def _agreement(hits: int, total: int) -> str:
 
 def report(result: StudyResult, episodes, steps, seeds) -> str:
     lines = ["# rl-landscape study: ADHDP variants on spacecraft attitude control", ""]
-    if episodes is not None:
-        lines += [
-            f"{len(result.analyses)} variants × {len(seeds)} seed(s) ({', '.join(map(str, seeds))}), "
-            f"{episodes} episodes × {steps} steps of 0.01 s; training {result.train_seconds:.0f} s, "
-            f"analysis {result.analysis_seconds:.0f} s.",
-            "",
-        ]
+    lines += [
+        f"{len(result.analyses)} variants × {len(seeds)} seed(s) ({', '.join(map(str, seeds))}), "
+        f"{episodes} episodes × {steps} steps of 0.01 s; training {result.train_seconds:.0f} s, "
+        f"analysis {result.analysis_seconds:.0f} s.",
+        "",
+    ]
     lines += [
         "Values are mean ± spread over seeds. 'Fails' means the last episode terminated or ended more than "
         f"{FAIL_ERROR_DEG:g}° from the target; 'saturates' means ≥ {SATURATION_SHARE:.0%} of the last "

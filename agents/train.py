@@ -19,7 +19,7 @@ import dataclasses
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +96,6 @@ class RunSummary:
     terminated: bool = False
     diverged: str | None = None
     seconds: float = 0.0
-    history: list[dict] = field(default_factory=list)
 
 
 def output_paths(out_dir: Path, configs: Sequence[ADHDPConfig], seeds: Sequence[int]) -> list[AgentSpec]:
@@ -382,7 +381,6 @@ def _end_episode(rec, summary: RunSummary, st: EpisodeStats, step, episode, task
     summary.saturation_fraction = row["saturation_fraction"]
     summary.mean_abs_td = row["mean_abs_td"]
     summary.terminated = row["terminated"]
-    summary.history.append(row)
 
 
 def format_summary(summaries: Sequence[RunSummary]) -> str:

@@ -59,7 +59,7 @@ def analyse(
     return RunAnalysis(
         recording.path,
         recording.run_id,
-        "rl-landscape",
+        recording.metadata.get("application_id", "rl-landscape"),  # the training run's, so both merge
         label,
         critic,
         actor,

@@ -185,8 +185,9 @@ def _chunk_records(f, chunk: _Chunk, path: Path) -> bytes:
     return data
 
 
-def _messages(data: bytes, wanted: set[int], layout: _Layout | None = None):
-    """Yield ``(channel_id, log_time, payload memoryview)`` of the wanted channels in a chunk."""
+def _messages(data: bytes, wanted: set[int] | None, layout: _Layout | None = None):
+    """Yield ``(channel_id, log_time, payload memoryview)`` of the wanted channels in a chunk
+    (``wanted=None``: every channel)."""
     view = memoryview(data)
     pos, size = 0, len(data)
     while pos + 9 <= size:
@@ -195,7 +196,7 @@ def _messages(data: bytes, wanted: set[int], layout: _Layout | None = None):
         body = pos + 9
         if opcode == _OP_MESSAGE:
             cid, _seq, log_time, _pub = _MSG_HEAD.unpack_from(data, body)
-            if cid in wanted:
+            if wanted is None or cid in wanted:
                 yield cid, log_time, view[body + 22 : body + length]
         elif layout is not None and opcode == _OP_SCHEMA:
             _parse_schema(bytes(view[body : body + length]), layout)
@@ -309,7 +310,7 @@ class Recording:
                 bad += 1
                 continue
             # Without a summary, schemas and channels are only found inside the chunks.
-            seen = {cid for cid, _, _ in _messages(data, set(range(65536)), self._layout)}
+            seen = {cid for cid, _, _ in _messages(data, None, self._layout)}
             if chunk.channels is None:
                 chunk.channels = seen
             good.append(chunk)
@@ -543,7 +544,7 @@ def recover_recording(src: str | Path, dst: str | Path, *, overwrite: bool = Fal
                 dropped += 1
                 continue
             # Scanning also picks up schemas/channels written inside chunks.
-            chunk_data.append(list(_messages(data, set(range(65536)), layout)))
+            chunk_data.append(list(_messages(data, None, layout)))
             kept += 1
         fd, tmp = tempfile.mkstemp(prefix=dst.name + ".", suffix=".partial", dir=dst.parent)
         try:

@@ -307,9 +307,9 @@ class _RrdSink(_Sink):
         by_name: dict[str, list] = {}
         for record in batch.vectors:
             by_name.setdefault(record[0], []).append(record)
-        for name, records in by_name.items():
+        if by_name:
             import pyarrow as pa
-
+        for name, records in by_name.items():
             _, steps, episodes, sim_times, log_ns, _ = zip(*records)
             matrix = np.stack([r[5] for r in records]).astype(np.float32)  # stack copies
             offsets = np.arange(0, matrix.size + 1, matrix.shape[1], dtype=np.int32)
@@ -443,6 +443,7 @@ class Recorder:
             "versions": json.dumps(dict(package_versions()), sort_keys=True),
             "config": json.dumps(self.config, sort_keys=True, default=str),
             "weights_every": str(self.weights_every),
+            "application_id": self.application_id,
             "step_streams": json.dumps(streams),
             "vector_streams": json.dumps(self.vector_dims),
             **self.extra_metadata,
