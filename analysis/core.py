@@ -15,7 +15,7 @@ Numerics (after Li et al. 2018 and the pitfalls of its reference implementations
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,6 +23,10 @@ import torch
 from sklearn.decomposition import PCA
 
 from telemetry import Recording
+
+# Activation bytes per chunk of grid points. With reused buffers (``Workspace``) larger chunks only cut
+# per-call overhead until the chunk stops fitting the caches; 32 MB measured best on 2-core machines.
+GRID_MEMORY_BUDGET = 32 * 2**20
 
 
 class AnalysisError(ValueError):
@@ -72,20 +76,55 @@ class MLPSpec:
             offset += o
         return out
 
-    def forward(self, flat: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
-        """Outputs (G, S, out) of G networks (rows of ``flat``) on S inputs (S, in) or (G, S, in)."""
+    def forward(
+        self, flat: torch.Tensor, inputs: torch.Tensor, workspace: Workspace | None = None
+    ) -> torch.Tensor:
+        """Outputs (G, S, out) of G networks (rows of ``flat``) on S inputs (S, in) or (G, S, in).
+
+        With a ``workspace`` the hidden activations land in its reused buffers, so the result is
+        only valid until the next call with the same workspace."""
+        ws = workspace if workspace is not None else Workspace()
+        g = flat.shape[0]
         h = inputs * torch.as_tensor(self.input_scale, dtype=inputs.dtype, device=inputs.device)
         layers = self.layers(flat)
         for n, (w, b) in enumerate(layers):
-            if h.dim() == 2:  # shared inputs: one broadcast matmul, no G copies of the inputs
-                h = torch.matmul(h, w.transpose(1, 2)).add_(b)
+            key, width = (id(self), n), w.shape[1]
+            if h.dim() == 2:  # shared inputs: one broadcast matmul over [h, 1] that adds the bias too
+                h = torch.cat([h, h.new_ones(len(h), 1)], dim=1)
+                h = torch.matmul(
+                    h,
+                    torch.cat([w, b.transpose(1, 2)], dim=2).transpose(1, 2),
+                    out=ws.take(key, (g, len(h), width), h),
+                )
+            elif width == 1:  # a batched GEMV runs ~2.5x faster as w (1, in) @ hᵀ (in, S)
+                s = h.shape[1]
+                h = torch.baddbmm(b, w, h.expand(g, s, -1).transpose(1, 2), out=ws.take(key, (g, 1, s), h))
+                h = h.transpose(1, 2)
             else:
-                h = torch.baddbmm(b, h.expand(flat.shape[0], *h.shape[-2:]), w.transpose(1, 2))
+                s = h.shape[1]
+                h = torch.baddbmm(
+                    b, h.expand(g, s, -1), w.transpose(1, 2), out=ws.take(key, (g, s, width), h)
+                )
             if n < len(layers) - 1:
-                h.tanh_()  # in place: these activations are fresh, and allocation costs as much as tanh
+                h.tanh_()
         if self.output_activation == "tanh":
             h.tanh_()
         return h * self.output_scale if self.output_scale != 1.0 else h
+
+
+class Workspace:
+    """Activation buffers reused from one chunk of grid points to the next: fresh multi-megabyte
+    tensors per chunk cost page faults that take about as long as the matmuls themselves."""
+
+    def __init__(self) -> None:
+        self._buffers: dict = {}
+
+    def take(self, key, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        n = math.prod(shape)
+        buf = self._buffers.get(key)
+        if buf is None or buf.numel() < n or buf.dtype != like.dtype or buf.device != like.device:
+            buf = self._buffers[key] = torch.empty(n, dtype=like.dtype, device=like.device)
+        return buf[:n].view(shape)
 
 
 def _device(name: str) -> torch.device:
@@ -242,22 +281,69 @@ def evaluate_plane(
     *,
     device: torch.device,
     point_bytes: int,
-    memory_budget: int = 24 * 2**20,
+    memory_budget: int = GRID_MEMORY_BUDGET,
 ) -> np.ndarray:
     """``loss_fn(weights (G, D) float32 tensor) -> (G,)`` on every (α, β) of the grid, in chunks
     sized so that one chunk's activations (``point_bytes`` per grid point) fit ``memory_budget``."""
     aa, bb = np.meshgrid(alphas, betas, indexing="ij")
-    flat_a, flat_b = aa.ravel(), bb.ravel()
-    chunk = max(1, memory_budget // max(point_bytes, 1))
-    out = np.empty(flat_a.size)
+    coords = torch.as_tensor(np.stack([aa.ravel(), bb.ravel()], axis=1), dtype=torch.float64, device=device)
     origin = torch.as_tensor(plane.origin, dtype=torch.float64, device=device)
     dirs = torch.as_tensor(plane.directions, dtype=torch.float64, device=device)
-    for start in range(0, flat_a.size, chunk):
-        a = torch.as_tensor(flat_a[start : start + chunk], device=device)
-        b = torch.as_tensor(flat_b[start : start + chunk], device=device)
-        weights = (origin + a[:, None] * dirs[0] + b[:, None] * dirs[1]).float()  # fresh, in float64
-        out[start : start + chunk] = loss_fn(weights).double().cpu().numpy()
-    return out.reshape(aa.shape)
+
+    def grid_points(start: int, stop: int) -> torch.Tensor:  # origin + α δ + β η, fresh, in float64
+        return torch.addmm(origin, coords[start:stop], dirs).float()
+
+    return evaluate_rows(
+        grid_points, len(coords), loss_fn, max(1, memory_budget // max(point_bytes, 1))
+    ).reshape(aa.shape)
+
+
+def evaluate_rows(rows, n: int, loss_fn, chunk: int) -> np.ndarray:
+    """``loss_fn`` on ``rows(start, stop)`` (a (G, D) float32 weight tensor) for chunks of ``chunk`` rows."""
+    out = np.empty(n)
+    with torch.no_grad():
+        for start in range(0, n, chunk):
+            stop = min(n, start + chunk)
+            out[start:stop] = loss_fn(rows(start, stop)).double().cpu().numpy()
+    return out
+
+
+@dataclass
+class WeightLoss:
+    """A loss over rows of a (G, D) float32 weight tensor, returning (G,), and the activation bytes
+    one row costs to evaluate (what chunking to a memory budget needs to know)."""
+
+    fn: Callable[[torch.Tensor], torch.Tensor]
+    point_bytes: int
+
+    def __call__(self, weights: torch.Tensor) -> torch.Tensor:
+        return self.fn(weights)
+
+
+def critic_match_loss(spec: MLPSpec, inputs: torch.Tensor, targets: torch.Tensor) -> WeightLoss:
+    """L(w) = mean_t (J(x_t, u_t; w) − y_t)² for each row w of a (G, D) critic-weight tensor, on the
+    (state, action) ``inputs`` (S, 10) and recorded TD ``targets`` (S,)."""
+    workspace = Workspace()
+
+    def loss(weights: torch.Tensor) -> torch.Tensor:
+        return (spec.forward(weights, inputs, workspace)[..., 0] - targets).square_().mean(dim=1)
+
+    return WeightLoss(loss, 4 * len(inputs) * sum(spec.sizes[1:]))
+
+
+def actor_loss(spec: MLPSpec, states: torch.Tensor, critic_spec: MLPSpec, critic: torch.Tensor) -> WeightLoss:
+    """L(w) = mean_x Ĵ(x, π_w(x)) for each row w of a (G, D) actor-weight tensor, on probe ``states``
+    (S, 7), under one frozen ``critic`` weight row (1, D_c)."""
+    workspace = Workspace()
+
+    def loss(weights: torch.Tensor) -> torch.Tensor:
+        actions = spec.forward(weights, states, workspace)  # (G, S, 3)
+        z = torch.cat([states.expand(len(weights), *states.shape), actions], dim=-1)
+        g, s = z.shape[:2]
+        values = critic_spec.forward(critic, z.reshape(1, g * s, -1), workspace)
+        return values[0, :, 0].view(g, s).mean(dim=1)
+
+    return WeightLoss(loss, 4 * len(states) * (sum(spec.sizes[1:]) + sum(critic_spec.sizes)))
 
 
 def _spread(n_total: int, n: int) -> np.ndarray:
@@ -308,7 +394,7 @@ def critic_landscape(
     directions: str = "pca",
     seed: int = 0,
     device: str = "cpu",
-    memory_budget: int = 24 * 2**20,
+    memory_budget: int = GRID_MEMORY_BUDGET,
 ) -> Landscape:
     """Critic match loss L(α, β) = mean_t (J(x_t, u_t; w_r + αδ + βη) − y_t)² on the plane of the
     recorded critic weights, with ``samples`` recorded (state, action, TD target) triples spread
@@ -321,17 +407,13 @@ def critic_landscape(
         np.concatenate([train["state"][idx], train["action"][idx]], axis=1), dtype=torch.float32, device=dev
     )
     targets = torch.as_tensor(train["td_target"][idx], dtype=torch.float32, device=dev)
-
-    def loss(weights: torch.Tensor) -> torch.Tensor:
-        return (spec.forward(weights, inputs)[..., 0] - targets).square_().mean(dim=1)
-
     return _landscape(
         "critic_match_loss",
         recording,
         steps,
         matrix,
         spec,
-        loss,
+        critic_match_loss(spec, inputs, targets),
         train["step"][idx],
         resolution,
         margin,
@@ -352,7 +434,7 @@ def actor_landscape(
     directions: str = "pca",
     seed: int = 0,
     device: str = "cpu",
-    memory_budget: int = 24 * 2**20,
+    memory_budget: int = GRID_MEMORY_BUDGET,
 ) -> Landscape:
     """Actor loss L(w_a) = mean_{x in D} Ĵ(x, π_{w_a}(x)) with the final recorded critic frozen, on the
     plane of the recorded actor weights; D is ``probes`` recorded states spread over the run."""
@@ -363,20 +445,13 @@ def actor_landscape(
     train = _train(recording)
     idx = _spread(len(train["step"]), probes)
     states = torch.as_tensor(train["state"][idx], dtype=torch.float32, device=dev)
-
-    def loss(weights: torch.Tensor) -> torch.Tensor:
-        actions = spec.forward(weights, states)  # (G, S, 3)
-        z = torch.cat([states.expand(len(weights), *states.shape), actions], dim=-1)
-        g, s = z.shape[:2]
-        return critic_spec.forward(critic, z.reshape(1, g * s, -1))[0, :, 0].view(g, s).mean(dim=1)
-
     return _landscape(
         "actor_loss",
         recording,
         steps,
         matrix,
         spec,
-        loss,
+        actor_loss(spec, states, critic_spec, critic),
         train["step"][idx],
         resolution,
         margin,
@@ -406,14 +481,18 @@ def _landscape(
 ) -> Landscape:
     plane = _make_plane(matrix, spec, directions, seed)
     alphas, betas = grid_axes(plane.coords, resolution, margin)
-    point_bytes = 4 * n_samples * (sum(spec.sizes[1:]) + 16) * 3
     values = evaluate_plane(
-        plane, alphas, betas, loss, device=dev, point_bytes=point_bytes, memory_budget=memory_budget
+        plane, alphas, betas, loss, device=dev, point_bytes=loss.point_bytes, memory_budget=memory_budget
     )
-    with torch.no_grad():
-        true = loss(torch.as_tensor(matrix, device=dev)).double().cpu().numpy()
-        projected = plane.points(plane.coords[:, 0], plane.coords[:, 1])
-        on_plane = loss(torch.as_tensor(projected, dtype=torch.float32, device=dev)).double().cpu().numpy()
+    chunk = max(1, memory_budget // loss.point_bytes)
+    true = evaluate_rows(lambda a, b: torch.as_tensor(matrix[a:b], device=dev), len(matrix), loss, chunk)
+    projected = plane.points(plane.coords[:, 0], plane.coords[:, 1])
+    on_plane = evaluate_rows(
+        lambda a, b: torch.as_tensor(projected[a:b], dtype=torch.float32, device=dev),
+        len(projected),
+        loss,
+        chunk,
+    )
     finite = np.isfinite(values)
     values = np.where(finite, values, np.nan)
     if plane.kind != directions:

@@ -1,7 +1,8 @@
 """Loss-grid speed against this machine's arithmetic roofline, measured in the same run.
 
-1. Measures batched-matmul throughput (FLOP/s) at the grid's own shapes and tanh throughput
-   (elements/s) with torch on this machine.
+1. Measures batched-matmul throughput (FLOP/s) at the grid's own layer shapes and tanh throughput
+   (elements/s) with torch on this machine: the best over several chunk sizes, outputs preallocated,
+   interleaved with the grid timings (best of three each), since this machine's speed drifts.
 2. Derives the roofline time of a critic-match-loss grid: per (grid point, sample) the critic does
    2·(10·64 + 64·64 + 64·1) FLOPs of matmul and 128 tanh.
 3. Times ``analysis.critic_landscape`` at the default settings (51×51 grid, 2048 samples) on a
@@ -14,6 +15,7 @@ Run: python benchmarks/landscape_bench.py
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +25,7 @@ import torch
 
 from agents.networks import layout, num_params
 from analysis import critic_landscape
+from analysis.core import GRID_MEMORY_BUDGET, MLPSpec, critic_match_loss, evaluate_plane
 from analysis.run import analyse_file
 from telemetry import FieldSpec, Recorder, open_recording
 
@@ -39,14 +42,15 @@ def best(fn, repeat=5) -> float:
 
 
 def machine_rates(chunk: int) -> tuple[float, float]:
+    """Best-case rates: outputs into preallocated tensors, so no allocation is charged to the machine."""
     g = torch.randn(chunk, SAMPLES, HIDDEN)
     w = torch.randn(chunk, HIDDEN, HIDDEN)
     b = torch.randn(chunk, 1, HIDDEN)
-    t = best(lambda: torch.baddbmm(b, g, w))
+    out = torch.empty(chunk, SAMPLES, HIDDEN)
+    t = best(lambda: torch.baddbmm(b, g, w, out=out))
     flops = 2 * chunk * SAMPLES * HIDDEN * HIDDEN / t
-    x = torch.randn(chunk, SAMPLES, HIDDEN)
-    t = best(lambda: torch.tanh(x))
-    return flops, x.numel() / t
+    t = best(lambda: torch.tanh(g, out=out))
+    return flops, g.numel() / t
 
 
 def synthetic_run(path: Path, steps: int, checkpoints: int) -> None:
@@ -123,40 +127,40 @@ def main() -> None:
             critic_landscape(rec, resolution=5, samples=64)  # warm-up
             land = critic_landscape(rec, resolution=RES, samples=SAMPLES)
             # time the grid alone (the same call the analyzer makes), without PCA and checkpoint losses
-            from analysis.core import MLPSpec, evaluate_plane
-
             train = rec.scalars("train")
             idx = np.linspace(0, len(train["step"]) - 1, SAMPLES).astype(int)
             inputs = torch.as_tensor(
                 np.concatenate([train["state"][idx], train["action"][idx]], 1), dtype=torch.float32
             )
             targets = torch.as_tensor(train["td_target"][idx], dtype=torch.float32)
-            spec = MLPSpec.from_layout(rec.layouts["critic"])
+            loss = critic_match_loss(MLPSpec.from_layout(rec.layouts["critic"]), inputs, targets)
 
-            def loss(w):
-                return ((spec.forward(w, inputs)[..., 0] - targets) ** 2).mean(dim=1)
+            def grid():
+                evaluate_plane(
+                    land.plane,
+                    land.alphas,
+                    land.betas,
+                    loss,
+                    device=torch.device("cpu"),
+                    point_bytes=loss.point_bytes,
+                )
 
-            point_bytes = 4 * SAMPLES * (sum(spec.sizes[1:]) + 16) * 3
-            t0 = time.perf_counter()
-            evaluate_plane(
-                land.plane,
-                land.alphas,
-                land.betas,
-                loss,
-                device=torch.device("cpu"),
-                point_bytes=point_bytes,
-                memory_budget=24 * 2**20,
-            )
-            grid_s = time.perf_counter() - t0
-        # the same chunk of grid points per batched call as the analyzer (its default memory budget)
-        chunk = max(1, (24 * 2**20) // (4 * SAMPLES * (HIDDEN * 2 + 1 + 16) * 3))
-        flops, tanhs = machine_rates(chunk)
+            # the same chunk of grid points per batched call as the analyzer (its default memory budget)
+            chunk = max(1, GRID_MEMORY_BUDGET // loss.point_bytes)
+            # interleaved, best of each: this machine's speed drifts by tens of percent within a minute
+            grid_s, flops, tanhs = math.inf, 0.0, 0.0
+            for _ in range(3):
+                grid_s = min(grid_s, best(grid, repeat=1))
+                # the machine's best over chunk sizes, so a cache-friendlier chunk would not beat the roofline
+                for c in sorted({1, 4, 8, 16, chunk}):
+                    f, t = machine_rates(c)
+                    flops, tanhs = max(flops, f), max(tanhs, t)
         evals = RES * RES * SAMPLES
         matmul_flops = 2 * (INPUTS * HIDDEN + HIDDEN * HIDDEN + HIDDEN)
         roof = evals * matmul_flops / flops + evals * 2 * HIDDEN / tanhs
         print(
-            f"machine, at the grid's shapes ({chunk} grid points x {SAMPLES} samples per call, 2 threads): "
-            f"batched matmul {flops / 1e9:.1f} GFLOP/s, tanh {tanhs / 1e6:.0f} M/s"
+            f"machine, best at the grid's layer shapes (1-{chunk} grid points x {SAMPLES} samples per call, "
+            f"2 threads): batched matmul {flops / 1e9:.1f} GFLOP/s, tanh {tanhs / 1e6:.0f} M/s"
         )
         print(
             f"grid {RES}x{RES} x {SAMPLES} samples = {evals / 1e6:.1f} M critic evaluations: {grid_s:.2f} s "

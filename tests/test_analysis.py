@@ -28,6 +28,7 @@ from analysis import (
     state_td,
     streaming_pca_plane,
 )
+from analysis.core import GRID_MEMORY_BUDGET
 from telemetry import FieldSpec, Recorder, open_recording
 
 RERUN = [sys.executable, "-m", "rerun"]
@@ -54,9 +55,11 @@ def _actor_module(vector):
     return actor
 
 
-def test_critic_grid_equals_a_plain_per_point_evaluation_on_a_non_square_grid(run):
+# one chunk for the whole grid, and chunks of 4 grid points (the last one partial) that reuse buffers
+@pytest.mark.parametrize("memory_budget", [GRID_MEMORY_BUDGET, 4 * (4 * 300 * 129)])
+def test_critic_grid_equals_a_plain_per_point_evaluation_on_a_non_square_grid(run, memory_budget):
     with open_recording(run) as rec:
-        land = critic_landscape(rec, resolution=(7, 5), samples=300)
+        land = critic_landscape(rec, resolution=(7, 5), samples=300, memory_budget=memory_budget)
         train = rec.scalars("train")
     assert land.values.shape == (7, 5) and land.alphas.shape == (7,) and land.betas.shape == (5,)
     row = {int(s): i for i, s in enumerate(train["step"])}
@@ -76,9 +79,10 @@ def test_critic_grid_equals_a_plain_per_point_evaluation_on_a_non_square_grid(ru
     assert land.checkpoint_values[-1] == pytest.approx(land.values[3, 2], rel=1e-4)
 
 
-def test_actor_grid_equals_a_plain_per_point_evaluation(run):
+@pytest.mark.parametrize("memory_budget", [GRID_MEMORY_BUDGET, 3 * (4 * 64 * (131 + 139))])
+def test_actor_grid_equals_a_plain_per_point_evaluation(run, memory_budget):
     with open_recording(run) as rec:
-        land = actor_landscape(rec, resolution=(5, 3), probes=64)
+        land = actor_landscape(rec, resolution=(5, 3), probes=64, memory_budget=memory_budget)
         train = rec.scalars("train")
         final_critic = rec.vectors("critic")[1][-1]
     row = {int(s): i for i, s in enumerate(train["step"])}
