@@ -3,10 +3,12 @@
 The ``mcap`` package's ``Writer`` builds every message through several Python calls (~4 µs each);
 at one record per training step plus weight vectors that CPU time holds the GIL against the training
 thread. Our records have a fixed size per channel, so a whole chunk of message records - opcode,
-length, channel, sequence, times and payload - is one numpy structured array and one ``tobytes()``.
-Everything that is not on that hot path (header, schemas, channels, metadata, attachments, chunk and
-summary records, footer) is written with the ``mcap`` package's own record classes, and the files are
-checked by third-party readers in the tests (``mcap``'s reader with CRCs on, ``rerun mcap convert``).
+length, channel, sequence, times and payload - is one numpy structured array.
+Chunk records are framed here too (a struct header in front of the records' own memory, so a 4 MB
+vector chunk is written without a copy); everything else (header, schemas, channels, metadata,
+attachments, summary records, footer) is written with the ``mcap`` package's own record classes,
+and the files are checked by third-party readers in the tests (``mcap``'s reader with CRCs on,
+``rerun mcap convert``).
 """
 
 from __future__ import annotations
@@ -24,7 +26,6 @@ from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -47,6 +48,14 @@ _MESSAGE_HEAD = [
 ]
 _MESSAGE_HEAD_SIZE = 31  # bytes of the fields above
 _MESSAGE_INDEX = struct.Struct("<BQHI")
+_CHUNK_HEAD = struct.Struct(
+    "<BQQQQII"
+)  # opcode, length, start, end, uncompressed size, CRC, len(compression)
+
+
+def message_dtype(payload: np.dtype) -> np.dtype:
+    """One MCAP Message record (opcode, length, channel, sequence, times) around a fixed-size payload."""
+    return np.dtype([*_MESSAGE_HEAD, ("data", payload)])
 
 
 class ChunkedMcapWriter:
@@ -140,34 +149,51 @@ class ChunkedMcapWriter:
         if n == 0:
             return
         size = payloads.dtype.itemsize
-        records = np.empty(n, dtype=np.dtype([*_MESSAGE_HEAD, ("data", f"V{size}")]))
-        records["opcode"] = Opcode.MESSAGE
-        records["length"] = _MESSAGE_HEAD_SIZE - 9 + size
-        records["channel"] = channel_id
-        records["sequence"] = sequences
+        records = np.empty(n, dtype=message_dtype(np.dtype(f"V{size}")))
         records["log_time"] = log_times
-        records["publish_time"] = log_times
+        records["sequence"] = sequences
         records["data"] = payloads.view(f"V{size}").reshape(n)
-        data = records.tobytes()
+        self.add_message_records(channel_id, records, compress=compress)
+
+    def add_message_records(self, channel_id: int, records: np.ndarray, *, compress: bool = True) -> None:
+        """Write one chunk from message records built in place (an array of :func:`message_dtype`
+        whose ``log_time``, ``sequence`` and ``data`` are filled): the chunk's bytes are the array's
+        own memory, so an uncompressed chunk is written without a copy."""
+        n = len(records)
+        if n == 0:
+            return
+        records["opcode"] = Opcode.MESSAGE
+        records["length"] = _MESSAGE_HEAD_SIZE - 9 + records.dtype["data"].itemsize
+        records["channel"] = channel_id
+        log_times = records["log_time"]
+        records["publish_time"] = log_times
+        data = np.ascontiguousarray(records).view(np.uint8)
         start, end = int(log_times.min()), int(log_times.max())
-        compressed = self._compressor.compress(data) if compress else data
-        chunk = Chunk(
-            message_start_time=start,
-            message_end_time=end,
-            uncompressed_size=len(data),
-            uncompressed_crc=zlib.crc32(data),
-            compression="zstd" if compress else "",
-            data=compressed,
+        compression = b"zstd" if compress else b""
+        body = self._compressor.compress(data) if compress else data
+        # The Chunk record (MCAP spec): start, end, uncompressed size and CRC, compression, records.
+        head = _CHUNK_HEAD.pack(
+            Opcode.CHUNK,
+            8 + 8 + 8 + 4 + 4 + len(compression) + 8 + len(body),
+            start,
+            end,
+            len(data),
+            zlib.crc32(data),
+            len(compression),
         )
-        chunk_offset, chunk_length = self._write_record(chunk)
+        chunk_offset = self._offset
+        self._write(head + compression + struct.pack("<Q", len(body)))
+        self._write(body)
+        chunk_length = self._offset - chunk_offset
         # Message index: (log time, offset of the record inside the chunk) per message.
         index = np.empty((n, 2), dtype="<u8")
         index[:, 0] = log_times
         index[:, 1] = np.arange(n, dtype=np.uint64) * records.dtype.itemsize
-        body = index.tobytes()
+        index_body = index.tobytes()
         index_offset = self._offset
         self._write(
-            _MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(body), channel_id, len(body)) + body
+            _MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(index_body), channel_id, len(index_body))
+            + index_body
         )
         self._chunk_indexes.append(
             ChunkIndex(
@@ -177,8 +203,8 @@ class ChunkedMcapWriter:
                 chunk_length=chunk_length,
                 message_index_offsets={channel_id: index_offset},
                 message_index_length=self._offset - index_offset,
-                compression=chunk.compression,
-                compressed_size=len(compressed),
+                compression=compression.decode(),
+                compressed_size=len(body),
                 uncompressed_size=len(data),
             )
         )

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from telemetry.errors import RecorderError, RecordingExistsError
-from telemetry.mcap_writer import ChunkedMcapWriter
+from telemetry.mcap_writer import ChunkedMcapWriter, message_dtype
 from telemetry.wire import (
     EVENT_MESSAGE,
     EVENT_SCHEMA,
@@ -39,7 +39,8 @@ from telemetry.wire import (
     FieldSpec,
     StepCodec,
     encode_event,
-    vector_records,
+    fill_vector_records,
+    vector_record_dtype,
 )
 
 FORMAT_VERSION = 1
@@ -123,12 +124,26 @@ class _StepBlock:
         self.log_time = np.empty(self.rows, np.int64)
 
 
+class _VectorBlock:
+    """Up to ``capacity`` vectors of one stream, copied straight into the MCAP message records of
+    one chunk (the values' only copy on the training thread); the writer fills in the headers."""
+
+    def __init__(self, name: str, dim: int, capacity: int) -> None:
+        self.name, self.capacity, self.count = name, capacity, 0
+        self.records = np.empty(capacity, message_dtype(vector_record_dtype(dim)))
+        self.values = self.records["data"]["values"]  # (capacity, dim) view into the records
+        self.steps = np.empty(capacity, np.uint64)
+        self.episodes = np.empty(capacity, np.uint32)
+        self.sim_times = np.empty(capacity, np.float64)
+        self.log_ns = np.empty(capacity, np.int64)
+
+
 @dataclass
 class _Batch:
     """What one hand-off carries to the writers. Arrays are never touched again by the producer."""
 
     steps: dict[str, _StepBlock]
-    vectors: list[tuple[str, int, int, float, int, np.ndarray]]  # name, step, episode, t, log_ns, values
+    vectors: list[_VectorBlock]
     events: list[tuple[int, int, float, int, str, str]]
 
 
@@ -170,9 +185,6 @@ class _Sink:
 
 class _McapSink(_Sink):
     name = "mcap"
-    #: Vector chunks are cut at about this many bytes, so reading one never inflates a huge buffer.
-    vector_chunk_bytes = 4 * 2**20
-    _buffers: dict[str, np.ndarray]
 
     def __init__(self, path: Path, queue_size: int, recorder: Recorder, overwrite: bool) -> None:
         super().__init__(path, queue_size)
@@ -181,7 +193,6 @@ class _McapSink(_Sink):
             self.file, profile=PROFILE, library=f"rl-landscape {package_versions().get('rl-landscape', '')}"
         )
         self.channels: dict[str, int] = {}
-        self._buffers = {}
         for stream, codec in recorder.step_codecs.items():
             sid = self.writer.register_schema(codec.message_name, "protobuf", codec.schema)
             self.channels[stream] = self.writer.register_channel(
@@ -221,30 +232,18 @@ class _McapSink(_Sink):
             self.writer.add_chunk(
                 self.channels["events"], np.array([log_ns]), np.array([step & 0xFFFFFFFF]), payload
             )
-        by_name: dict[str, list] = {}
-        for record in batch.vectors:
-            by_name.setdefault(record[0], []).append(record)
-        for name, records in by_name.items():
-            per_chunk = max(1, self.vector_chunk_bytes // (4 * records[0][5].size))
-            for i in range(0, len(records), per_chunk):
-                part = records[i : i + per_chunk]
-                steps = np.array([r[1] for r in part], dtype=np.uint64)
-                episodes = np.array([r[2] for r in part], dtype=np.uint32)
-                sim_times = np.array([r[3] for r in part], dtype=np.float64)
-                log_ns = np.array([r[4] for r in part], dtype=np.int64)
-                payloads = vector_records(
-                    steps,
-                    episodes,
-                    sim_times,
-                    log_ns / 1e9,
-                    [r[5] for r in part],
-                    out=self._buffers.get(name),
-                )
-                self._buffers[name] = payloads  # written out below, so free for the next chunk
-                channel = self.channels["vector:" + name]
-                # Trained float32 weights barely compress (~7 % with zstd) and zstd would halve the
-                # write rate: vector chunks are stored uncompressed (each chunk names its compression).
-                self.writer.add_chunk(channel, log_ns, steps & 0xFFFFFFFF, payloads, compress=False)
+        for block in batch.vectors:
+            n = block.count
+            records = block.records[:n]
+            steps = block.steps[:n]
+            fill_vector_records(
+                records["data"], steps, block.episodes[:n], block.sim_times[:n], block.log_ns[:n] / 1e9
+            )
+            records["log_time"] = block.log_ns[:n]
+            records["sequence"] = steps & 0xFFFFFFFF
+            # Trained float32 weights barely compress (~7 % with zstd) and zstd would halve the
+            # write rate: vector chunks are stored uncompressed (each chunk names its compression).
+            self.writer.add_message_records(self.channels["vector:" + block.name], records, compress=False)
         self.writer.flush()
 
     def finish(self) -> None:
@@ -304,20 +303,25 @@ class _RrdSink(_Sink):
                 if spec.shape:
                     scalars = scalars.partition(np.full(n, spec.width))
                 rec.send_columns(f"{stream}/{spec.name}", indexes=times, columns=scalars)
-        by_name: dict[str, list] = {}
-        for record in batch.vectors:
-            by_name.setdefault(record[0], []).append(record)
-        if by_name:
+        if batch.vectors:
             import pyarrow as pa
-        for name, records in by_name.items():
-            _, steps, episodes, sim_times, log_ns, _ = zip(*records)
-            matrix = np.stack([r[5] for r in records]).astype(np.float32)  # stack copies
+        for block in batch.vectors:
+            n = block.count
+            # A fresh, aligned copy: Rerun aliases buffers, and arrow aborts the process on a float32
+            # buffer at the records' unaligned offsets (ascontiguousarray would not copy a single row).
+            matrix = np.array(block.values[:n], dtype=np.float32, copy=True)
             offsets = np.arange(0, matrix.size + 1, matrix.shape[1], dtype=np.int32)
             values = pa.ListArray.from_arrays(pa.array(offsets), pa.array(matrix.ravel()))
-            times = self._time_columns(steps, episodes, sim_times, log_ns)
-            rec.send_columns(f"vectors/{name}", indexes=times, columns=rr.AnyValues.columns(values=values))
+            times = self._time_columns(
+                block.steps[:n], block.episodes[:n], block.sim_times[:n], block.log_ns[:n]
+            )
+            rec.send_columns(
+                f"vectors/{block.name}", indexes=times, columns=rr.AnyValues.columns(values=values)
+            )
             norms = np.linalg.norm(matrix.astype(np.float64), axis=1)
-            rec.send_columns(f"vectors/{name}/norm", indexes=times, columns=rr.Scalars.columns(scalars=norms))
+            rec.send_columns(
+                f"vectors/{block.name}/norm", indexes=times, columns=rr.Scalars.columns(scalars=norms)
+            )
         for step, episode, sim_time, log_ns, kind, message in batch.events:
             rec.set_time("step", sequence=step)
             rec.set_time("episode", sequence=episode)
@@ -398,7 +402,9 @@ class Recorder:
         self.vector_layouts: dict[str, dict] = {}
         self._sinks: list[_Sink] = []
         self._blocks: dict[str, _StepBlock] = {}
-        self._vectors: list = []
+        self._vector_blocks: dict[str, _VectorBlock] = {}  # the block each stream is filling
+        self._full_vector_blocks: list[_VectorBlock] = []
+        self._vector_capacity: dict[str, int] = {}  # grows while a stream fills its blocks
         self._vector_bytes = 0
         self._events: list = []
         self._started = False
@@ -501,7 +507,7 @@ class Recorder:
         self._started = True
         self._t0_wall_ns = time.time_ns()
         self._t0_mono_ns = time.monotonic_ns()
-        self._last_handoff = time.monotonic()
+        self._last_handoff_ns = self._t0_mono_ns
         return self
 
     def __enter__(self) -> Recorder:
@@ -525,19 +531,18 @@ class Recorder:
         block = self._blocks[stream]
         row = block.count
         columns = block.columns
-        now = self._now_ns()
+        mono = time.monotonic_ns()  # one clock read serves the timestamp and the flush deadline
+        block.log_time[row] = self._t0_wall_ns + (mono - self._t0_mono_ns)
         columns["step"][row] = step
         columns["episode"][row] = episode
         columns["sim_time"][row] = sim_time
-        columns["wall_time"][row] = now / 1e9
-        block.log_time[row] = now
         if len(values) != len(block.codec.fields):
             missing = {f.name for f in block.codec.fields} - set(values)
             raise ValueError(f"stream {stream!r}: missing fields {sorted(missing)} or unknown ones given")
         for name, value in values.items():
             columns[name][row] = value
         block.count = row + 1
-        if block.count == block.rows or time.monotonic() - self._last_handoff >= self.flush_interval:
+        if block.count == block.rows or mono - self._last_handoff_ns >= self.flush_interval * 1e9:
             self._handoff()
 
     def record_steps(
@@ -565,13 +570,15 @@ class Recorder:
             columns["step"][row:end] = steps[start : start + take]
             columns["episode"][row:end] = episodes[start : start + take]
             columns["sim_time"][row:end] = sim_times[start : start + take]
-            columns["wall_time"][row:end] = log_times[start : start + take] / 1e9
             block.log_time[row:end] = log_times[start : start + take]
             for name, value in values.items():
                 columns[name][row:end] = value[start : start + take]
             block.count = end
             start += take
-            if block.count == block.rows or time.monotonic() - self._last_handoff >= self.flush_interval:
+            if (
+                block.count == block.rows
+                or time.monotonic_ns() - self._last_handoff_ns >= self.flush_interval * 1e9
+            ):
                 self._handoff()
                 block = self._blocks[stream]
 
@@ -579,14 +586,30 @@ class Recorder:
         """The recorder's clock: wall-clock nanoseconds that never go backwards."""
         return self._now_ns()
 
+    #: Vector chunks are cut at about this many bytes, so reading one never inflates a huge buffer.
+    vector_chunk_bytes = 4 * 2**20
+
     def record_vector(self, name: str, step: int, episode: int, sim_time: float, values: Any) -> None:
         """Record one vector (copied now, so the caller may keep mutating its buffer)."""
         dim = self.vector_dims[name]
-        array = np.array(values, dtype=np.float32, copy=True).reshape(-1)
-        if array.size != dim:
-            raise ValueError(f"vector {name!r} has {dim} values, got {array.size}")
-        self._vectors.append((name, int(step), int(episode), float(sim_time), self._now_ns(), array))
-        self._vector_bytes += array.nbytes
+        source = np.asarray(values)
+        if source.size != dim:
+            raise ValueError(f"vector {name!r} has {dim} values, got {source.size}")
+        block = self._vector_blocks.get(name)
+        if block is None:
+            capacity = self._vector_capacity.get(name, 16)
+            block = self._vector_blocks[name] = _VectorBlock(name, dim, capacity)
+        i = block.count
+        block.values[i] = source.reshape(-1)
+        block.steps[i], block.episodes[i], block.sim_times[i] = step, episode, sim_time
+        block.log_ns[i] = self._now_ns()
+        block.count = i + 1
+        if block.count == block.capacity:  # one full chunk; the next block of this stream is larger
+            self._full_vector_blocks.append(self._vector_blocks.pop(name))
+            self._vector_capacity[name] = min(
+                2 * block.capacity, max(1, self.vector_chunk_bytes // (4 * dim))
+            )
+        self._vector_bytes += 4 * dim
         if self._vector_bytes >= 16 * 2**20:
             self._handoff()
 
@@ -601,13 +624,22 @@ class Recorder:
             if sink.error is not None:
                 raise RecorderError(sink.path, f"writing failed: {type(sink.error).__name__}: {sink.error}")
 
-    def _handoff(self) -> None:
-        self.check()
-        batch = _Batch(self._blocks, self._vectors, self._events)
+    def _take_batch(self) -> _Batch:
+        """Everything recorded since the last hand-off; the producer starts on fresh blocks."""
+        for block in self._blocks.values():  # the wall_time timeline, from the log times in one go
+            np.divide(block.log_time[: block.count], 1e9, out=block.columns["wall_time"][: block.count])
+        vectors = self._full_vector_blocks + [b for b in self._vector_blocks.values() if b.count]
+        batch = _Batch(self._blocks, vectors, self._events)
         self.records_written += sum(b.count for b in self._blocks.values())
         self._blocks = {name: _StepBlock(codec, self.block_rows) for name, codec in self.step_codecs.items()}
-        self._vectors, self._vector_bytes, self._events = [], 0, []
-        self._last_handoff = time.monotonic()
+        self._vector_blocks, self._full_vector_blocks = {}, []
+        self._vector_bytes, self._events = 0, []
+        return batch
+
+    def _handoff(self) -> None:
+        self.check()
+        batch = self._take_batch()
+        self._last_handoff_ns = time.monotonic_ns()
         for sink in self._sinks:
             self._put(sink, batch)
 
@@ -634,9 +666,13 @@ class Recorder:
             return
         self._closed = True
         try:
-            if any(b.count for b in self._blocks.values()) or self._vectors or self._events:
-                batch = _Batch(self._blocks, self._vectors, self._events)
-                self.records_written += sum(b.count for b in self._blocks.values())
+            if (
+                any(b.count for b in self._blocks.values())
+                or self._vector_blocks
+                or self._full_vector_blocks
+                or self._events
+            ):
+                batch = self._take_batch()
                 for sink in self._sinks:
                     self._put(sink, batch)
         finally:

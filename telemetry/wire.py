@@ -176,19 +176,10 @@ def encode_vector(step: int, episode: int, sim_time: float, wall_time: float, va
     return head + VALUES_TAG + varint(len(payload)) + payload
 
 
-def vector_records(
-    steps: np.ndarray,
-    episodes: np.ndarray,
-    sim_times: np.ndarray,
-    wall_times: np.ndarray,
-    matrix,
-    out: np.ndarray | None = None,
-) -> np.ndarray:
-    """Many VectorRecords at once (``matrix``: rows of equal length, e.g. a list of arrays),
-    byte-identical to :func:`encode_vector`."""
-    n, dim = len(matrix), len(matrix[0])
+def vector_record_dtype(dim: int) -> np.dtype:
+    """The packed structured dtype of one VectorRecord of ``dim`` float32 values (wire bytes)."""
     length = varint(4 * dim)
-    dtype = np.dtype(
+    return np.dtype(
         [
             ("t1", "u1"),
             ("step", "<u8"),
@@ -202,14 +193,31 @@ def vector_records(
             ("values", "<f4", (dim,)),
         ]
     )
-    # Reusing ``out`` (same n and dim) spares the page faults of a fresh multi-MB buffer per chunk.
-    records = out if out is not None and out.dtype == dtype and len(out) == n else np.empty(n, dtype=dtype)
+
+
+def fill_vector_records(records: np.ndarray, steps, episodes, sim_times, wall_times) -> None:
+    """Write the tags and timelines of VectorRecords (``records`` of :func:`vector_record_dtype`)
+    whose ``values`` are already in place."""
+    dim = records.dtype["values"].shape[0]
     for name, tag in zip(("t1", "t2", "t3", "t4"), _VECTOR_TAGS):
         records[name] = tag
-    records["values_tag"] = np.frombuffer(VALUES_TAG + length, dtype=np.uint8)
+    records["values_tag"] = np.frombuffer(VALUES_TAG + varint(4 * dim), dtype=np.uint8)
     records["step"], records["episode"] = steps, episodes
     records["sim_time"], records["wall_time"] = sim_times, wall_times
+
+
+def vector_records(
+    steps: np.ndarray,
+    episodes: np.ndarray,
+    sim_times: np.ndarray,
+    wall_times: np.ndarray,
+    matrix,
+) -> np.ndarray:
+    """Many VectorRecords at once (``matrix``: rows of equal length, e.g. a list of arrays),
+    byte-identical to :func:`encode_vector`."""
+    records = np.empty(len(matrix), dtype=vector_record_dtype(len(matrix[0])))
     records["values"] = matrix
+    fill_vector_records(records, steps, episodes, sim_times, wall_times)
     return records
 
 

@@ -258,6 +258,45 @@ def test_rrd_holds_the_streams_losslessly(run):
     assert {"/train/td_error", "/train/state", "/vectors/actor/norm"} <= names
 
 
+_SINGLE_VECTOR_HANDOFFS = """
+import sys
+import numpy as np
+from telemetry import FieldSpec, Recorder
+rec = Recorder(sys.argv[1], rrd_path=sys.argv[1] + ".rrd", weights_every=1, flush_interval=0.0)
+rec.add_step_stream("train", [FieldSpec("x")])
+rec.add_vector_stream("w", 5)
+rec.start()
+for s in range(3):  # flush_interval 0: every step hands off a block holding exactly one vector
+    rec.record_vector("w", s, 0, 0.0, np.arange(5, dtype=np.float32) + s)
+    rec.record_step("train", s, 0, 0.0, x=float(s))
+rec.close()
+"""
+
+
+def test_single_vector_hand_offs_reach_the_rrd_intact(tmp_path):
+    # A one-vector block is a view at an unaligned offset inside the MCAP records; the .rrd writer
+    # must copy it (arrow aborts the whole process on unaligned float32 buffers). In a subprocess,
+    # so that such an abort fails this test instead of killing the test run.
+    import pyarrow as pa
+    import rerun as rr
+
+    path = tmp_path / "one.mcap"
+    out = subprocess.run(
+        [sys.executable, "-c", _SINGLE_VECTOR_HANDOFFS, str(path)], capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    store = rr.chunk.RrdReader(str(path) + ".rrd").store()
+    table = pa.Table.from_batches(
+        [c.to_record_batch() for c in store.stream().filter(content="/vectors/w", is_static=False)]
+    )
+    values = next(n for n in table.column_names if "values" in n)
+    rows = dict(zip(table.column("step").to_pylist(), table.column(values).to_pylist()))
+    assert rows == {s: (np.arange(5) + s).tolist() for s in range(3)}
+    with open_recording(path) as rec:
+        steps, matrix = rec.vectors("w")
+    assert steps.tolist() == [0, 1, 2] and matrix.tolist() == [(np.arange(5) + s).tolist() for s in range(3)]
+
+
 # --- Crashes, interrupts and recovery ------------------------------------------------------------
 
 _WRITER = textwrap.dedent(
