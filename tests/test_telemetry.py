@@ -301,8 +301,12 @@ def test_single_vector_hand_offs_reach_the_rrd_intact(tmp_path):
 
 _WRITER = textwrap.dedent(
     """
-    import sys, time, numpy as np
+    import faulthandler, signal, sys, time, numpy as np
     from telemetry import Recorder, FieldSpec
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # stacks on demand, if it ever hangs
+    # A process started in the background by a non-interactive shell (`pytest &`) inherits SIGINT
+    # ignored, and Python then installs no KeyboardInterrupt handler: ask for one, as a terminal has.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     rec = Recorder(sys.argv[1], rrd_path=sys.argv[1] + ".rrd", weights_every=50)
     rec.add_step_stream("train", [FieldSpec("x"), FieldSpec("state", (7,))])
     rec.add_vector_stream("w", 200)
@@ -330,7 +334,11 @@ def _start_writer(tmp_path: Path):
     path = tmp_path / "killed.mcap"
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     proc = subprocess.Popen(
-        [sys.executable, str(script), str(path)], stdout=subprocess.PIPE, text=True, env=env
+        [sys.executable, str(script), str(path)],
+        stdout=subprocess.PIPE,
+        stderr=(tmp_path / "writer.err").open("w"),  # a file: a full stderr pipe could stall the writer
+        text=True,
+        env=env,
     )
     last, t0 = 0, time.monotonic()
     while last < 5000 and time.monotonic() - t0 < 60:  # ~2.5 s of recording, however slow the start
@@ -373,7 +381,20 @@ def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
 def test_ctrl_c_finishes_both_files_cleanly(tmp_path):
     proc, path, _ = _start_writer(tmp_path)
     proc.send_signal(signal.SIGINT)
-    proc.wait(timeout=30)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGUSR1)  # the writer's thread stacks go to its stderr
+        time.sleep(1)
+        with open(tmp_path / "writer.err", "a") as err:  # and each thread's signal masks
+            for task in Path(f"/proc/{proc.pid}/task").glob("*"):
+                lines = (task / "status").read_text().splitlines()
+                err.write(
+                    f"{task.name}: " + " ".join(x for x in lines if x.startswith(("Name", "Sig"))) + "\n"
+                )
+        proc.kill()
+        proc.wait()
+        pytest.fail(f"no exit 30 s after Ctrl-C; thread stacks:\n{(tmp_path / 'writer.err').read_text()}")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         with open_recording(path) as rec:
