@@ -14,6 +14,8 @@ numpy only: this module must never import torch.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = [
@@ -79,32 +81,54 @@ def attitude_error(q: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
 
 
+@functools.lru_cache(maxsize=16)
+def _quadratic_dynamics(inertia_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q (49, 7), T (3, 7))`` with ẋ = vec(x xᵀ) Q + M T for stacked states x = [q, ω].
+
+    Kinematics ½ q ⊗ [0, ω] is bilinear in (q, ω) and ω̇ = J⁻¹(M − ω × Jω) is quadratic in ω
+    plus linear in M, so the whole derivative is one constant quadratic form: three numpy calls
+    per evaluation whatever K is, instead of a few dozen column operations.
+    """
+    inertia = np.frombuffer(inertia_bytes, dtype=np.float64).reshape(3, 3)
+    inertia_inv = np.linalg.inv(inertia)
+    form = np.zeros((7, 7, 7))  # form[i, j, k]: coefficient of x_j x_k in ẋ_i
+    w = 4  # ω starts at index 4
+    for i, terms in enumerate(
+        [  # q ⊗ [0, ω] / 2: (sign, q index, ω component) per term
+            [(-1, 1, 0), (-1, 2, 1), (-1, 3, 2)],
+            [(1, 0, 0), (1, 2, 2), (-1, 3, 1)],
+            [(1, 0, 1), (1, 3, 0), (-1, 1, 2)],
+            [(1, 0, 2), (1, 1, 1), (-1, 2, 0)],
+        ]
+    ):
+        for sign, qi, wi in terms:
+            form[i, qi, w + wi] = 0.5 * sign
+    levi = np.zeros((3, 3, 3))
+    levi[0, 1, 2] = levi[1, 2, 0] = levi[2, 0, 1] = 1.0
+    levi[0, 2, 1] = levi[2, 1, 0] = levi[1, 0, 2] = -1.0
+    gyro = np.einsum("ijk,kl->ijl", levi, inertia)  # (ω × Jω)_i = Σ gyro[i, j, l] ω_j ω_l
+    form[w:, w:, w:] = -np.einsum("mi,ijl->mjl", inertia_inv, gyro)
+    torque_map = np.zeros((3, 7))
+    torque_map[:, w:] = inertia_inv.T
+    return form.reshape(7, 49).T.copy(), torque_map
+
+
+def _state_derivative(x: np.ndarray, torque_term: np.ndarray, form: np.ndarray) -> np.ndarray:
+    """ẋ of stacked states ``x = [q, ω]`` (K, 7) with the torque's part ``torque_term`` (K, 7)."""
+    return (x[:, :, None] * x[:, None, :]).reshape(len(x), 49) @ form + torque_term
+
+
 def rigid_body_derivative(
     q: np.ndarray, omega: np.ndarray, torque: np.ndarray, inertia: np.ndarray, inertia_inv: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Time derivatives ``(q_dot, omega_dot)`` for batches ``q (K,4)``, ``omega, torque (K,3)``."""
-    x_dot = _state_derivative(np.concatenate([q, omega], axis=1), torque, inertia, inertia_inv)
-    return x_dot[:, :4], x_dot[:, 4:]
-
-
-def _state_derivative(x: np.ndarray, torque: np.ndarray, inertia: np.ndarray, inertia_inv: np.ndarray):
-    """Derivative of stacked states ``x = [q, omega]`` (K, 7), written out per component.
-
-    Written with column arithmetic rather than ``np.cross``/quaternion helpers: this runs four times
-    per step in the training loop and per-call overhead dominates for small K.
-    """
-    q0, q1, q2, q3, w1, w2, w3 = x.T
-    h = x[:, 4:] @ inertia.T  # body angular momentum J ω
-    h1, h2, h3 = h.T
-    x_dot = np.empty_like(x)
-    # q ⊗ [0, ω]: scalar part −q_v·ω, vector part q0 ω + q_v × ω.
-    x_dot[:, 0] = -0.5 * (q1 * w1 + q2 * w2 + q3 * w3)
-    x_dot[:, 1] = 0.5 * (q0 * w1 + q2 * w3 - q3 * w2)
-    x_dot[:, 2] = 0.5 * (q0 * w2 + q3 * w1 - q1 * w3)
-    x_dot[:, 3] = 0.5 * (q0 * w3 + q1 * w2 - q2 * w1)
-    gyro = np.stack([w2 * h3 - w3 * h2, w3 * h1 - w1 * h3, w1 * h2 - w2 * h1], axis=1)  # ω × Jω
-    x_dot[:, 4:] = (torque - gyro) @ inertia_inv.T
-    return x_dot
+    """Time derivatives ``(q_dot, omega_dot)`` for batches ``q (K,4)``, ``omega, torque (K,3)``,
+    written out term by term (the reference the fast quadratic form is tested against)."""
+    q0, qv = q[:, :1], q[:, 1:]
+    q_dot = 0.5 * np.concatenate(
+        [-np.sum(qv * omega, axis=1, keepdims=True), q0 * omega + np.cross(qv, omega)], 1
+    )
+    omega_dot = (torque - np.cross(omega, omega @ inertia.T)) @ inertia_inv.T
+    return q_dot, omega_dot
 
 
 def rk4_step(
@@ -117,14 +141,15 @@ def rk4_step(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Advance batches ``(q, omega)`` by ``dt`` with classical RK4, torque held constant (zero-order
     hold). The quaternion is renormalised after the step. Inputs are not modified.
+    ``inertia_inv`` is accepted for compatibility; the inverse is computed (once) from ``inertia``.
     """
-    if inertia_inv is None:
-        inertia_inv = np.linalg.inv(inertia)
+    form, torque_map = _quadratic_dynamics(np.ascontiguousarray(inertia, dtype=np.float64).tobytes())
     x = np.concatenate([q, omega], axis=1)
-    k1 = _state_derivative(x, torque, inertia, inertia_inv)
-    k2 = _state_derivative(x + (0.5 * dt) * k1, torque, inertia, inertia_inv)
-    k3 = _state_derivative(x + (0.5 * dt) * k2, torque, inertia, inertia_inv)
-    k4 = _state_derivative(x + dt * k3, torque, inertia, inertia_inv)
+    torque_term = torque @ torque_map  # constant over the step (zero-order hold)
+    k1 = _state_derivative(x, torque_term, form)
+    k2 = _state_derivative(x + (0.5 * dt) * k1, torque_term, form)
+    k3 = _state_derivative(x + (0.5 * dt) * k2, torque_term, form)
+    k4 = _state_derivative(x + dt * k3, torque_term, form)
     x_next = x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return quat_normalize(x_next[:, :4]), x_next[:, 4:]
 

@@ -27,8 +27,9 @@ __all__ = [
 #: The inertia matrix of the combined spacecraft (kg·m², paper Section 3.2, "Common simulation setup").
 PAPER_INERTIA = np.array([[1.0, 0.02, 0.02], [0.02, 0.8, 0.03], [0.02, 0.03, 0.9]])
 
-#: Up to this many spacecraft, a batch steps row by row on Python floats (faster than numpy there).
-SCALAR_PATH_MAX_ENVS = 8
+#: Up to this many spacecraft, a batch steps row by row on Python floats (faster than numpy there;
+#: measured: the float path wins for 1 and 2 spacecraft, numpy's quadratic form from about 4).
+SCALAR_PATH_MAX_ENVS = 2
 
 #: The paper's start: a 20° rotation about [1.0, -0.5, 0.2], at rest.
 DEFAULT_START_AXIS = np.array([1.0, -0.5, 0.2])
@@ -180,17 +181,19 @@ class SpacecraftBatch:
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape != (self.num_envs, 3):
             raise ValueError(f"actions must have shape ({self.num_envs}, 3), got {actions.shape}")
-        if not np.all(np.isfinite(actions)):
-            bad = np.flatnonzero(~np.all(np.isfinite(actions), axis=1)).tolist()
+        finite = np.isfinite(actions)
+        if not finite.all():
+            bad = np.flatnonzero(~finite.all(axis=1)).tolist()
             raise ValueError(f"actions must be finite; non-finite torque in rows {bad}")
-        if np.any(self.done):
+        if self.done.any():
             raise ValueError(
                 f"rows {np.flatnonzero(self.done).tolist()} are finished or never reset: reset them first"
             )
         task = self.task
-        torque = np.clip(actions, -task.max_torque, task.max_torque)
+        # minimum/maximum, not np.clip: the same values at a fraction of the call overhead
+        torque = np.minimum(np.maximum(actions, -task.max_torque), task.max_torque)
         if self.num_envs <= SCALAR_PATH_MAX_ENVS:
-            # Float arithmetic beats numpy's per-call overhead for a few spacecraft (~10 µs each).
+            # Float arithmetic beats numpy's per-call overhead for one or two spacecraft.
             states = [
                 rk4_step_single(q + w, m, task.dt, self._inertia_rows, self._inertia_inv_rows)
                 for q, w, m in zip(self.q.tolist(), self.omega.tolist(), torque.tolist())
@@ -202,12 +205,20 @@ class SpacecraftBatch:
                 self.q, self.omega, torque, task.dt, self._inertia, self._inertia_inv
             )
         self.steps += 1
-        error = attitude_error(self.q)
-        rate = np.linalg.norm(self.omega, axis=1)
-        terminated = (error > task.attitude_limit) | (rate > task.rate_limit)
+        q, omega = self.q, self.omega
+        q_vector_sq = np.einsum("ij,ij->i", q[:, 1:], q[:, 1:])
+        rate_sq = np.einsum("ij,ij->i", omega, omega)
+        error = 2.0 * np.arctan2(np.sqrt(q_vector_sq), np.abs(q[:, 0]))  # = attitude_error(q)
+        terminated = (error > task.attitude_limit) | (rate_sq > task.rate_limit * task.rate_limit)
         truncated = ~terminated & (self.steps >= task.max_steps)
         penalty = np.where(terminated, task.terminal_penalty, 0.0)
-        cost = attitude_cost(self.q, self.omega, torque, task.k_att, task.k_rate, task.k_torque) + penalty
+        # = attitude_cost(q, ω, M), from the squares already at hand
+        cost = (
+            task.k_att * (1.0 - q[:, 0] * q[:, 0])
+            + task.k_rate * rate_sq
+            + task.k_torque * np.einsum("ij,ij->i", torque, torque)
+            + penalty
+        )
         self.done = terminated | truncated
         info = {"cost": cost, "penalty": penalty, "attitude_error": error, "applied_torque": torque}
         return self.observation(), cost, terminated, truncated, info

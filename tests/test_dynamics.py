@@ -18,9 +18,11 @@ from dynamics import (
     SpacecraftAttitudeEnv,
     SpacecraftBatch,
     body_to_inertial_matrix,
+    quat_multiply,
     rk4_step,
     rk4_step_single,
 )
+from dynamics.spacecraft import SCALAR_PATH_MAX_ENVS
 
 ANISOTROPIC = np.diag([500.0, 200.0, 300.0])
 # A setting in which nothing terminates, so long runs test the integrator alone.
@@ -349,8 +351,27 @@ def test_importing_dynamics_does_not_import_torch():
 # --- The batched simulator -------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("k", [3, 12], ids=["float-path", "numpy-path"])
+@pytest.mark.parametrize("inertia", [PAPER_INERTIA, ANISOTROPIC], ids=["paper", "diag"])
+def test_the_quadratic_form_derivative_equals_the_equations_of_motion(inertia):
+    # The batched RK4 evaluates ẋ as one constant quadratic form; check it against the equations
+    # written the textbook way: ½ q ⊗ [0, ω] and J⁻¹(M − ω × Jω).
+    from dynamics.rigid_body import _quadratic_dynamics, _state_derivative
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(9, 4))
+    omega = rng.normal(scale=2.0, size=(9, 3))
+    torque = rng.normal(size=(9, 3))
+    form, torque_map = _quadratic_dynamics(np.ascontiguousarray(inertia, dtype=np.float64).tobytes())
+    fast = _state_derivative(np.concatenate([q, omega], 1), torque @ torque_map, form)
+    q_dot = 0.5 * quat_multiply(q, np.concatenate([np.zeros((9, 1)), omega], 1))
+    omega_dot = np.linalg.solve(inertia, (torque - np.cross(omega, omega @ inertia.T)).T).T
+    np.testing.assert_allclose(fast[:, :4], q_dot, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(fast[:, 4:], omega_dot, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("k", [2, 12], ids=["float-path", "numpy-path"])
 def test_batched_simulator_equals_k_single_envs(k):
+    assert (k <= SCALAR_PATH_MAX_ENVS) == (k == 2)  # the two ids really take the two paths
     rng = np.random.default_rng(7)
     task = dict(max_steps=150)
     starts_q = rng.normal(size=(k, 4))
