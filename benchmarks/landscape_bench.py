@@ -2,7 +2,7 @@
 
 1. Measures batched-matmul throughput (FLOP/s) at the grid's own layer shapes and tanh throughput
    (elements/s) with torch on this machine: the best over several chunk sizes, outputs preallocated,
-   interleaved with the grid timings (best of three each), since this machine's speed drifts.
+   interleaved with the grid timings (best of five each), since this machine's speed drifts.
 2. Derives the roofline time of a critic-match-loss grid: per (grid point, sample) the critic does
    2·(10·64 + 64·64 + 64·1) FLOPs of matmul and 128 tanh.
 3. Times ``analysis.critic_landscape`` at the default settings (51×51 grid, 2048 samples) on a
@@ -149,7 +149,7 @@ def main() -> None:
             chunk = max(1, GRID_MEMORY_BUDGET // loss.point_bytes)
             # interleaved, best of each: this machine's speed drifts by tens of percent within a minute
             grid_s, flops, tanhs = math.inf, 0.0, 0.0
-            for _ in range(3):
+            for _ in range(5):
                 grid_s = min(grid_s, best(grid, repeat=1))
                 # the machine's best over chunk sizes, so a cache-friendlier chunk would not beat the roofline
                 for c in sorted({1, 4, 8, 16, chunk}):
