@@ -294,12 +294,21 @@ def evaluate_plane(
         return torch.addmm(origin, coords[start:stop], dirs).float()
 
     return evaluate_rows(
-        grid_points, len(coords), loss_fn, max(1, memory_budget // max(point_bytes, 1))
+        grid_points, len(coords), loss_fn, point_bytes=point_bytes, memory_budget=memory_budget
     ).reshape(aa.shape)
 
 
-def evaluate_rows(rows, n: int, loss_fn, chunk: int) -> np.ndarray:
-    """``loss_fn`` on ``rows(start, stop)`` (a (G, D) float32 weight tensor) for chunks of ``chunk`` rows."""
+def grid_chunk(point_bytes: int, memory_budget: int = GRID_MEMORY_BUDGET) -> int:
+    """Rows of weights per batched call so that their activations fit ``memory_budget``."""
+    return max(1, memory_budget // max(point_bytes, 1))
+
+
+def evaluate_rows(
+    rows, n: int, loss_fn, *, point_bytes: int, memory_budget: int = GRID_MEMORY_BUDGET
+) -> np.ndarray:
+    """``loss_fn`` on ``rows(start, stop)`` (a (G, D) float32 weight tensor) for all ``n`` rows, in
+    chunks of :func:`grid_chunk` rows."""
+    chunk = grid_chunk(point_bytes, memory_budget)
     out = np.empty(n)
     with torch.no_grad():
         for start in range(0, n, chunk):
@@ -421,7 +430,6 @@ def critic_landscape(
         seed,
         dev,
         memory_budget,
-        len(idx),
     )
 
 
@@ -459,7 +467,6 @@ def actor_landscape(
         seed,
         dev,
         memory_budget,
-        len(idx),
     )
 
 
@@ -477,21 +484,20 @@ def _landscape(
     seed,
     dev,
     memory_budget,
-    n_samples,
 ) -> Landscape:
     plane = _make_plane(matrix, spec, directions, seed)
     alphas, betas = grid_axes(plane.coords, resolution, margin)
     values = evaluate_plane(
         plane, alphas, betas, loss, device=dev, point_bytes=loss.point_bytes, memory_budget=memory_budget
     )
-    chunk = max(1, memory_budget // loss.point_bytes)
-    true = evaluate_rows(lambda a, b: torch.as_tensor(matrix[a:b], device=dev), len(matrix), loss, chunk)
+    chunking = dict(point_bytes=loss.point_bytes, memory_budget=memory_budget)
+    true = evaluate_rows(lambda a, b: torch.as_tensor(matrix[a:b], device=dev), len(matrix), loss, **chunking)
     projected = plane.points(plane.coords[:, 0], plane.coords[:, 1])
     on_plane = evaluate_rows(
         lambda a, b: torch.as_tensor(projected[a:b], dtype=torch.float32, device=dev),
         len(projected),
         loss,
-        chunk,
+        **chunking,
     )
     finite = np.isfinite(values)
     values = np.where(finite, values, np.nan)
@@ -509,7 +515,7 @@ def _landscape(
         on_plane,
         np.asarray(sample_steps),
         info={
-            "samples": n_samples,
+            "samples": len(sample_steps),
             "directions": directions,
             "margin": margin,
             "device": str(dev),

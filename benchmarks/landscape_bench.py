@@ -25,7 +25,7 @@ import torch
 
 from agents.networks import layout, num_params
 from analysis import critic_landscape
-from analysis.core import GRID_MEMORY_BUDGET, MLPSpec, critic_match_loss, evaluate_plane
+from analysis.core import MLPSpec, critic_match_loss, evaluate_plane, grid_chunk
 from analysis.run import analyse_file
 from telemetry import FieldSpec, Recorder, open_recording
 
@@ -146,7 +146,7 @@ def main() -> None:
                 )
 
             # the same chunk of grid points per batched call as the analyzer (its default memory budget)
-            chunk = max(1, GRID_MEMORY_BUDGET // loss.point_bytes)
+            chunk = grid_chunk(loss.point_bytes)
             # interleaved, best of each: this machine's speed drifts by tens of percent within a minute
             grid_s, flops, tanhs = math.inf, 0.0, 0.0
             for _ in range(5):

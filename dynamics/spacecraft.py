@@ -48,10 +48,10 @@ def attitude_cost(
 
     ``1 - q0² = sin²(θ/2)`` is the same for ``q`` and ``-q``.
     """
-    return (
+    return (  # einsum for the squared norms: a fraction of np.sum's call overhead on small arrays
         k_att * (1.0 - q[..., 0] ** 2)
-        + k_rate * np.sum(omega * omega, axis=-1)
-        + k_torque * np.sum(torque * torque, axis=-1)
+        + k_rate * np.einsum("...i,...i->...", omega, omega)
+        + k_torque * np.einsum("...i,...i->...", torque, torque)
     )
 
 
@@ -205,20 +205,12 @@ class SpacecraftBatch:
                 self.q, self.omega, torque, task.dt, self._inertia, self._inertia_inv
             )
         self.steps += 1
-        q, omega = self.q, self.omega
-        q_vector_sq = np.einsum("ij,ij->i", q[:, 1:], q[:, 1:])
-        rate_sq = np.einsum("ij,ij->i", omega, omega)
-        error = 2.0 * np.arctan2(np.sqrt(q_vector_sq), np.abs(q[:, 0]))  # = attitude_error(q)
+        error = attitude_error(self.q)
+        rate_sq = np.einsum("ij,ij->i", self.omega, self.omega)
         terminated = (error > task.attitude_limit) | (rate_sq > task.rate_limit * task.rate_limit)
         truncated = ~terminated & (self.steps >= task.max_steps)
         penalty = np.where(terminated, task.terminal_penalty, 0.0)
-        # = attitude_cost(q, ω, M), from the squares already at hand
-        cost = (
-            task.k_att * (1.0 - q[:, 0] * q[:, 0])
-            + task.k_rate * rate_sq
-            + task.k_torque * np.einsum("ij,ij->i", torque, torque)
-            + penalty
-        )
+        cost = attitude_cost(self.q, self.omega, torque, task.k_att, task.k_rate, task.k_torque) + penalty
         self.done = terminated | truncated
         info = {"cost": cost, "penalty": penalty, "attitude_error": error, "applied_torque": torque}
         return self.observation(), cost, terminated, truncated, info

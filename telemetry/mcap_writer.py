@@ -48,9 +48,9 @@ _MESSAGE_HEAD = [
 ]
 _MESSAGE_HEAD_SIZE = 31  # bytes of the fields above
 _MESSAGE_INDEX = struct.Struct("<BQHI")
-_CHUNK_HEAD = struct.Struct(
-    "<BQQQQII"
-)  # opcode, length, start, end, uncompressed size, CRC, len(compression)
+# Chunk record up to its compression string: opcode, length, start, end, uncompressed size, CRC,
+# len(compression)
+_CHUNK_HEAD = struct.Struct("<BQQQQII")
 
 
 def message_dtype(payload: np.dtype) -> np.dtype:

@@ -507,7 +507,7 @@ class Recorder:
         self._started = True
         self._t0_wall_ns = time.time_ns()
         self._t0_mono_ns = time.monotonic_ns()
-        self._last_handoff_ns = self._t0_mono_ns
+        self._last_handoff_ns = self._t0_wall_ns  # on the recorder's clock (see _now_ns)
         return self
 
     def __enter__(self) -> Recorder:
@@ -531,8 +531,8 @@ class Recorder:
         block = self._blocks[stream]
         row = block.count
         columns = block.columns
-        mono = time.monotonic_ns()  # one clock read serves the timestamp and the flush deadline
-        block.log_time[row] = self._t0_wall_ns + (mono - self._t0_mono_ns)
+        now = self._now_ns()  # one clock read serves the timestamp and the flush deadline
+        block.log_time[row] = now
         columns["step"][row] = step
         columns["episode"][row] = episode
         columns["sim_time"][row] = sim_time
@@ -542,7 +542,7 @@ class Recorder:
         for name, value in values.items():
             columns[name][row] = value
         block.count = row + 1
-        if block.count == block.rows or mono - self._last_handoff_ns >= self.flush_interval * 1e9:
+        if block.count == block.rows or now - self._last_handoff_ns >= self.flush_interval * 1e9:
             self._handoff()
 
     def record_steps(
@@ -577,7 +577,7 @@ class Recorder:
             start += take
             if (
                 block.count == block.rows
-                or time.monotonic_ns() - self._last_handoff_ns >= self.flush_interval * 1e9
+                or self._now_ns() - self._last_handoff_ns >= self.flush_interval * 1e9
             ):
                 self._handoff()
                 block = self._blocks[stream]
@@ -639,7 +639,7 @@ class Recorder:
     def _handoff(self) -> None:
         self.check()
         batch = self._take_batch()
-        self._last_handoff_ns = time.monotonic_ns()
+        self._last_handoff_ns = self._now_ns()
         for sink in self._sinks:
             self._put(sink, batch)
 
@@ -666,13 +666,8 @@ class Recorder:
             return
         self._closed = True
         try:
-            if (
-                any(b.count for b in self._blocks.values())
-                or self._vector_blocks
-                or self._full_vector_blocks
-                or self._events
-            ):
-                batch = self._take_batch()
+            batch = self._take_batch()
+            if batch.vectors or batch.events or any(b.count for b in batch.steps.values()):
                 for sink in self._sinks:
                     self._put(sink, batch)
         finally:

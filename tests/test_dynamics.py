@@ -19,6 +19,7 @@ from dynamics import (
     SpacecraftBatch,
     body_to_inertial_matrix,
     quat_multiply,
+    rigid_body_derivative,
     rk4_step,
     rk4_step_single,
 )
@@ -355,18 +356,15 @@ def test_importing_dynamics_does_not_import_torch():
 def test_the_quadratic_form_derivative_equals_the_equations_of_motion(inertia):
     # The batched RK4 evaluates ẋ as one constant quadratic form; check it against the equations
     # written the textbook way: ½ q ⊗ [0, ω] and J⁻¹(M − ω × Jω).
-    from dynamics.rigid_body import _quadratic_dynamics, _state_derivative
-
     rng = np.random.default_rng(3)
     q = rng.normal(size=(9, 4))
     omega = rng.normal(scale=2.0, size=(9, 3))
     torque = rng.normal(size=(9, 3))
-    form, torque_map = _quadratic_dynamics(np.ascontiguousarray(inertia, dtype=np.float64).tobytes())
-    fast = _state_derivative(np.concatenate([q, omega], 1), torque @ torque_map, form)
+    fast_q_dot, fast_omega_dot = rigid_body_derivative(q, omega, torque, inertia, np.linalg.inv(inertia))
     q_dot = 0.5 * quat_multiply(q, np.concatenate([np.zeros((9, 1)), omega], 1))
     omega_dot = np.linalg.solve(inertia, (torque - np.cross(omega, omega @ inertia.T)).T).T
-    np.testing.assert_allclose(fast[:, :4], q_dot, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(fast[:, 4:], omega_dot, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(fast_q_dot, q_dot, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(fast_omega_dot, omega_dot, rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("k", [2, 12], ids=["float-path", "numpy-path"])
