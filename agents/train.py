@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agents import kernels
 from agents.config import ADHDPConfig
 from agents.networks import layout, num_params
 from agents.stacked import StackedADHDP, select_agents
@@ -191,8 +193,25 @@ def train_agents(
         torch.set_num_threads(threads)
 
 
+def _prepare_kernels(hidden: int) -> None:
+    """Compile the learner's kernels now (numba caches them: only a machine's first run waits), and
+    say so if it takes a while."""
+    notice = threading.Timer(
+        1.0,
+        lambda: print(
+            "compiling the learner's kernels for this machine (first run only, ~20 s) ...", file=sys.stderr
+        ),
+    )
+    notice.start()
+    try:
+        kernels.warm_up(hidden)
+    finally:
+        notice.cancel()
+
+
 def _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit, live_url):
     task = AttitudeTask(max_steps=steps, max_torque=agents[0].config.max_torque)
+    _prepare_kernels(agents[0].config.hidden)
     labels = [a.label for a in agents]
     learner = StackedADHDP([a.config for a in agents], [a.seed for a in agents])
     summaries = [RunSummary(a.label, a.path) for a in agents]
@@ -231,13 +250,14 @@ def _loop(learner, agents, recorders, summaries, task, episodes, progress, on_st
     try:
         while active and (step_limit is None or step < step_limit):
             actions, noise = learner.act(x, step)
-            sane = np.isfinite(actions).all(axis=1)  # a diverged actor must not reach the simulator
-            if not sane.all():
+            sane = np.isfinite(actions).all()  # a diverged actor must not reach the simulator
+            if not sane:
+                sane = np.logical_and.reduce(np.isfinite(actions), axis=1)
                 actions = np.where(sane[:, None], actions, 0.0)
             x_next, cost, terminated, truncated, info = env.step(actions)
             out = learner.update(x, info["applied_torque"], cost, x_next, terminated, step)
-            applied, error = info["applied_torque"], info["attitude_error"]
-            finite = sane & np.isfinite(out["td_error"]) & np.isfinite(out["critic_value"])
+            applied, error, td = info["applied_torque"], info["attitude_error"], out["td_error"]
+            finite = np.isfinite(td) & sane  # a finite TD error means a finite value and target
             if step % 100 == 0 or not finite.all():
                 finite &= learner.finite()
             sim_time = stats.steps * task.dt
@@ -250,26 +270,31 @@ def _loop(learner, agents, recorders, summaries, task, episodes, progress, on_st
                 noise=noise,
                 cost=cost,
                 scaled_cost=out["scaled_cost"],
-                td_error=out["td_error"],
+                td_error=td,
                 td_target=out["td_target"],
                 critic_value=out["critic_value"],
                 attitude_error=error,
                 terminal=terminated,
                 actor_updated=out["actor_updated"],
             )
-            stats.add(cost, np.count_nonzero(np.abs(applied) >= limit, axis=1), out["td_error"])
+            stats.add(cost, np.add.reduce(np.abs(applied) >= limit, axis=1), td)
             done = terminated | truncated
+            ended = done | ~finite
+            any_ended = ended.any()
             # Every recorder shares one weights_every: all rows at the stride, else the rows that ended.
-            vector_rows = range(k) if recorders[active[0]].wants_vector(step) else np.flatnonzero(done)
+            if recorders[active[0]].wants_vector(step):
+                vector_rows = range(k)
+            else:
+                vector_rows = np.flatnonzero(done) if any_ended else ()
             finished: list[int] = []
-            if len(vector_rows) or not finite.all() or done.any():
+            if len(vector_rows) or any_ended:
                 group.flush()  # keep each recording in step order
             for row in vector_rows:
                 if finite[row]:
                     a = active[row]
                     for name, vec in learner.vectors(row).items():
                         recorders[a].record_vector(name, step, int(episode[row]), sim_time[row], vec)
-            for row in np.flatnonzero(done | ~finite):
+            for row in np.flatnonzero(ended) if any_ended else ():
                 a = active[row]
                 rec = recorders[a]
                 if not finite[row]:
@@ -312,7 +337,7 @@ def _loop(learner, agents, recorders, summaries, task, episodes, progress, on_st
                 env.steps, env.done = old_env.steps[keep].copy(), old_env.done[keep].copy()
                 x_next, done = x_next[keep], done[keep]
                 k = len(keep)
-            x = env.reset(mask=done) if done.any() else x_next
+            x = env.reset(mask=done) if any_ended and done.any() else x_next
             if step % 2000 == 0:
                 bar.set_postfix_str(f"{step * k / (time.perf_counter() - t0):,.0f} agent-steps/s")
     finally:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from agents import kernels
 from agents.config import VARIANTS
 from agents.networks import Actor, Critic, NoiseStream
 from agents.reference import ReferenceADHDP
@@ -51,7 +52,15 @@ def _modules(vectors, config):
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_fast_update_equals_the_autograd_reference(variant):
-    config = _quick(VARIANTS[variant])
+    _assert_fast_equals_reference(_quick(VARIANTS[variant]))
+
+
+def test_fast_update_equals_the_autograd_reference_at_another_hidden_size():
+    # Other sizes run a second compilation of the kernel (the paper's 64 is a compile-time constant).
+    _assert_fast_equals_reference(_quick(VARIANTS["stabilized-tps"]).replace(hidden=24))
+
+
+def _assert_fast_equals_reference(config):
     ref, fast = ReferenceADHDP(config, seed=5), StackedADHDP([config], [5])
     env = SpacecraftAttitudeEnv()
     x, _ = env.reset()
@@ -82,6 +91,20 @@ def test_fast_update_equals_the_autograd_reference(variant):
         moved = np.abs(ref_vectors[name] - StackedADHDP([config], [5]).vectors(0)[name]).max()
         assert moved > 1e-3, name  # training really changed the weights
         np.testing.assert_allclose(fast_vectors[name], ref_vectors[name], rtol=0, atol=1e-5)
+
+
+def test_compiled_tanh_is_within_8_ulp_of_the_exact_value():
+    # Checked against float64 numpy, on a dense grid, near 0 (where tanh x ≈ x) and into saturation.
+    x = np.concatenate(
+        [np.linspace(-12, 12, 400_001), np.geomspace(1e-30, 1.0, 20_001), [0.0, 7.9, 7.91, 50.0, 1e30]]
+    )
+    x = np.concatenate([x, -x]).astype(np.float32)
+    got = np.empty_like(x)
+    kernels.tanh_into(x, got)
+    exact = np.tanh(x.astype(np.float64))
+    ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
+    assert np.all(np.abs(got - exact) <= 8 * ulp)  # measured: 6.5 ulp at most (with FMA)
+    assert np.all(np.abs(got) <= 1.0) and np.array_equal(np.sign(got), np.sign(x))
 
 
 def test_lockstep_agents_equal_agents_trained_alone():
@@ -115,7 +138,7 @@ def test_lockstep_agents_equal_agents_trained_alone():
     # Dropping an agent from the lockstep keeps the others' state.
     kept = select_agents(together, [0, 2])
     np.testing.assert_array_equal(kept.vectors(1)["actor"], together.vectors(2)["actor"])
-    assert kept.actor_opt.steps.tolist() == [together.actor_opt.steps[0], together.actor_opt.steps[2]]
+    assert kept.actor_steps.tolist() == [together.actor_steps[0], together.actor_steps[2]]
 
 
 def _one_update(config, x, u, cost, x_next, terminated, step=0, seed=3):
@@ -164,7 +187,7 @@ def test_polyak_update_of_the_target_critic_and_basic_bootstraps_from_itself():
     # basic: no target network; its bootstrap is the online critic before the update (τ = 1).
     basic = VARIANTS["basic"]
     learner, before, out = _one_update(basic, X, U, 3.0, X_NEXT, terminated=False)
-    np.testing.assert_array_equal(learner.target[0].numpy(), learner.critic[0].numpy())
+    np.testing.assert_array_equal(learner.target[0], learner.critic[0])
     actor, critic, _ = _modules(before, basic)
     with torch.no_grad():
         x_next = torch.tensor(X_NEXT, dtype=torch.float32)[None]
@@ -264,6 +287,9 @@ def test_a_recorded_run_reads_back_with_every_stream(tmp_path):
             assert rec.metadata["variant"] == agent.config.name
             assert rec.config["agent"] == agent.config.to_dict()
         assert agent.path.with_suffix(".rrd").exists()
+    # Agents dropping out of the lockstep (K = 4, 3, ...) reuse the one compiled specialisation: a
+    # second one would cost a user ~20 s of compiling in the middle of training.
+    assert len(kernels._adhdp_update_paper.signatures) == 1
 
 
 def test_divergence_ends_that_run_cleanly_and_the_others_go_on(tmp_path):

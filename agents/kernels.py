@@ -1,0 +1,483 @@
+"""The ADHDP update as one compiled (numba) pass per agent: explicit forward/backward, fused Adam.
+
+Why compiled: the networks are tiny (64 hidden units), so the work of a step is a few thousand
+multiply-adds per network. Run as ~60 separate torch ops, the step costs ~1 µs of dispatch per op and
+~15 passes over the stacked parameters, optimiser state and gradients (several MB for 32 agents, so
+each pass goes out to L3). Here one call runs the whole step for every agent, each agent's arrays
+staying in L1/L2 for its update: gradients are formed in a small scratch buffer, clipped, and Adam
+and the Polyak update touch every weight once.
+
+The math is :mod:`agents.reference` (autograd + ``torch.optim.Adam``) written out; tests hold the two
+to a tight tolerance. The networks compute in float32 like the torch ones (states, torques and costs
+come in as float64 and are rounded where torch would round them). ``fastmath`` allows only
+reassociation and fused multiply-add, so that dot products vectorise; one compiled function gives
+the same bits on every run. numba caches the compiled code beside this file (the first run on a
+machine compiles for ~20 s; :func:`warm_up` does it up front).
+
+Flat parameter vectors are in torch ``parameters_to_vector`` order (see :mod:`agents.networks`):
+``W1 (H, n_in), b1 (H), W2 (H, H), b2 (H), W3 (n_out, H), b3 (n_out)``, row-major.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_FAST = {"reassoc", "contract"}
+_JIT = dict(cache=True, fastmath=_FAST, boundscheck=False, error_model="numpy")
+
+STATE_DIM, ACTION_DIM = 7, 3
+CRITIC_IN = STATE_DIM + ACTION_DIM
+BETA1, BETA2, EPS = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
+
+# Columns of the per-agent hyperparameter table ``hyper`` (K, N_HYPER), float64 (see ADHDPConfig).
+(
+    GAMMA,
+    COST_SCALE,
+    KAPPA,  # Huber κ; ∞ for ½e²
+    TAU,  # Polyak rate; 1 for the basic variant (bootstrap from the online critic)
+    ACTOR_L2,
+    GRAD_CLIP,
+    CRITIC_LR,
+    ACTOR_LR,
+    MAX_TORQUE,
+    ACTOR_FREEZE,
+    ACTOR_EVERY,
+    N_HYPER,
+) = range(12)
+
+
+@njit(inline="always", **_JIT)
+def _tanh(x):
+    """float32 tanh as Eigen (and XLA on CPU) computes it: a [13/6] rational function, within 6.5 ulp
+    of the exact value, and branch-free so that a layer's activations vectorise (libm's ``tanhf``
+    would be half of the whole update)."""
+    x = min(max(x, np.float32(-7.90531110763549805)), np.float32(7.90531110763549805))
+    x2 = x * x
+    p = x2 * np.float32(-2.76076847742355e-16) + np.float32(2.00018790482477e-13)
+    p = x2 * p + np.float32(-8.60467152213735e-11)
+    p = x2 * p + np.float32(5.12229709037114e-08)
+    p = x2 * p + np.float32(1.48572235717979e-05)
+    p = x2 * p + np.float32(6.37261928875436e-04)
+    p = x2 * p + np.float32(4.89352455891786e-03)
+    q = x2 * np.float32(1.19825839466702e-06) + np.float32(1.18534705686654e-04)
+    q = x2 * q + np.float32(2.26843463243900e-03)
+    q = x2 * q + np.float32(4.89352518554385e-03)
+    return x * p / q
+
+
+@njit(inline="always", **_JIT)
+def _dense(p, w_off, b_off, n_in, n_out, x, out, activate):
+    """out = W x + b (tanh'd when ``activate``), with W (n_out, n_in) and b stored in ``p``."""
+    for o in range(n_out):
+        acc = np.float32(0.0)
+        row = w_off + o * n_in
+        for i in range(n_in):
+            acc += p[row + i] * x[i]
+        out[o] = acc + p[b_off + o]
+    if activate:
+        for o in range(n_out):
+            out[o] = _tanh(out[o])
+
+
+@njit(inline="always", **_JIT)
+def _mlp(p, n_in, hidden, n_out, x, h1, h2, y):
+    """The 3-layer tanh MLP: activations h1, h2 and the last layer's pre-activation y."""
+    w2 = hidden * n_in + hidden
+    w3 = w2 + hidden * hidden + hidden
+    _dense(p, 0, hidden * n_in, n_in, hidden, x, h1, True)
+    _dense(p, w2, w2 + hidden * hidden, hidden, hidden, h1, h2, True)
+    _dense(p, w3, w3 + n_out * hidden, hidden, n_out, h2, y, False)
+
+
+@njit(inline="always", **_JIT)
+def _back_dense(p, w_off, n_in, n_out, d_out, d_in):
+    """d_in = Wᵀ d_out (row by row, so the inner loop runs over contiguous weights)."""
+    for i in range(n_in):
+        d_in[i] = 0.0
+    for o in range(n_out):
+        row = w_off + o * n_in
+        d = d_out[o]
+        for i in range(n_in):
+            d_in[i] += p[row + i] * d
+
+
+@njit(inline="always", **_JIT)
+def _through_tanh(d, h, n):
+    """d ← d · (1 − h²): back through h = tanh(·)."""
+    for i in range(n):
+        d[i] = d[i] - d[i] * h[i] * h[i]
+
+
+@njit(inline="always", **_JIT)
+def _outer_into(g, off, d_out, x, n_out, n_in):
+    """g[W] = d_out ⊗ x for a weight (n_out, n_in) at ``off``, then its bias g[b] = d_out."""
+    for o in range(n_out):
+        row = off + o * n_in
+        d = d_out[o]
+        for i in range(n_in):
+            g[row + i] = d * x[i]
+    b = off + n_out * n_in
+    for o in range(n_out):
+        g[b + o] = d_out[o]
+
+
+@njit(inline="always", **_JIT)
+def _mlp_grad(p, n_in, hidden, n_out, x, h1, h2, d_y, d2, d1, g):
+    """Parameter gradient ``g`` of the MLP given d_y at its last pre-activation (d2, d1: scratch).
+
+    Returns nothing; ``g`` is in the same flat order as ``p``."""
+    w2 = hidden * n_in + hidden
+    w3 = w2 + hidden * hidden + hidden
+    _outer_into(g, w3, d_y, h2, n_out, hidden)
+    _back_dense(p, w3, hidden, n_out, d_y, d2)
+    _through_tanh(d2, h2, hidden)
+    _outer_into(g, w2, d2, h1, hidden, hidden)
+    _back_dense(p, w2, hidden, hidden, d2, d1)
+    _through_tanh(d1, h1, hidden)
+    _outer_into(g, 0, d1, x, hidden, n_in)
+
+
+@njit(inline="always", **_JIT)
+def _clip_coefficient(g, max_norm):
+    """``clip_grad_norm_``'s factor: min(1, max_norm / (‖g‖ + 1e-6))."""
+    sq = np.float32(0.0)
+    for j in range(g.shape[0]):
+        sq += g[j] * g[j]
+    return min(1.0, max_norm / (math.sqrt(sq) + 1e-6))
+
+
+@njit(inline="always", **_JIT)
+def _adam(p, m, v, g, scale, step, lr):
+    """One ``torch.optim.Adam`` step (defaults) on p with gradient ``scale · g``."""
+    bias1 = 1.0 - BETA1**step
+    bias2_sqrt = math.sqrt(1.0 - BETA2**step)
+    step_size = np.float32(lr / bias1)
+    inv_bias2_sqrt = np.float32(1.0 / bias2_sqrt)
+    one_m_b1, b2, one_m_b2 = np.float32(1.0 - BETA1), np.float32(BETA2), np.float32(1.0 - BETA2)
+    s = np.float32(scale)
+    for j in range(p.shape[0]):
+        gj = g[j] * s
+        mj = m[j] + one_m_b1 * (gj - m[j])
+        vj = v[j] * b2 + one_m_b2 * gj * gj
+        m[j] = mj
+        v[j] = vj
+        p[j] -= step_size * mj / (math.sqrt(vj) * inv_bias2_sqrt + np.float32(EPS))
+
+
+@njit(inline="always", **_JIT)
+def _polyak(target, online, tau):
+    """target ← lerp(target, online, τ), as ``torch.lerp`` computes it (exact copy at τ = 1)."""
+    t = np.float32(tau)
+    if tau < 0.5:
+        for j in range(target.shape[0]):
+            target[j] += t * (online[j] - target[j])
+    else:
+        r = np.float32(1.0) - t
+        for j in range(target.shape[0]):
+            target[j] = online[j] - (online[j] - target[j]) * r
+
+
+@njit(inline="always", **_JIT)
+def _actor_means(hidden, actor, max_torque, x, out):
+    """π(x_k) for every agent: ``actor`` (K, P), ``x`` (K, 7) float32 → ``out`` (K, 3) float32."""
+    h1 = np.empty(hidden, np.float32)
+    h2 = np.empty(hidden, np.float32)
+    y = np.empty(ACTION_DIM, np.float32)
+    for k in range(actor.shape[0]):
+        u_max = np.float32(max_torque)
+        _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, x[k], h1, h2, y)
+        for a in range(ACTION_DIM):
+            out[k, a] = _tanh(y[a]) * u_max
+
+
+@njit(inline="always", **_JIT)
+def _adhdp_update(
+    hidden,
+    actor,
+    critic,
+    target,
+    actor_m,
+    actor_v,
+    critic_m,
+    critic_v,
+    actor_steps,
+    critic_steps,
+    step,
+    x,
+    u,
+    x_next,
+    cost,
+    terminated,
+    smoothing,
+    hyper,
+    value_out,
+    target_out,
+    td_out,
+    scaled_cost_out,
+    updated_out,
+    mean_next_out,
+):
+    """One online ADHDP update at global step ``step`` of each agent k on its transition
+    (x_k, u_k) → x'_k with cost c_k.
+
+    In, per agent k: actor, critic, target (K, P) float32 flat weights and *_m, *_v their Adam
+    moments, all updated in place; *_steps (K,) int64 Adam step counts; x, x_next (K, 7), u (K, 3)
+    the applied torque, cost (K,) and smoothing (K, 3) the TPS noise with σ applied (0 without
+    TPS), all float64; terminated (K,) bool; hyper (K, N_HYPER) float64.
+    Out, per agent: value_out J(x, u) and target_out y (critic before the update), td_out y − J,
+    scaled_cost_out c / α_cost (float64); updated_out: did the actor step (bool); mean_next_out
+    π(x') (float32) with the actor after the update.
+    """
+    n_actor, n_critic = actor.shape[1], critic.shape[1]
+    a1 = np.empty(hidden, np.float32)
+    a2 = np.empty(hidden, np.float32)
+    a_out = np.empty(ACTION_DIM, np.float32)
+    h1 = np.empty(hidden, np.float32)
+    h2 = np.empty(hidden, np.float32)
+    d1 = np.empty(hidden, np.float32)
+    d2 = np.empty(hidden, np.float32)
+    d_z = np.empty(CRITIC_IN, np.float32)
+    d_a = np.empty(ACTION_DIM, np.float32)
+    j = np.empty(1, np.float32)
+    d_j = np.empty(1, np.float32)
+    z = np.empty(CRITIC_IN, np.float32)
+    xs = np.empty(STATE_DIM, np.float32)
+    xs_next = np.empty(STATE_DIM, np.float32)
+    g_critic = np.empty(n_critic, np.float32)
+    g_actor = np.empty(n_actor, np.float32)
+    for k in range(actor.shape[0]):
+        u_max = np.float32(hyper[k, MAX_TORQUE])
+        inv_u_max = np.float32(1.0 / hyper[k, MAX_TORQUE])
+        for i in range(STATE_DIM):
+            xs[i] = x[k, i]
+            xs_next[i] = x_next[k, i]
+
+        # 1. TD target y = c' + γ J̄(x', ũ'), ũ' = clip(π(x') + σ_tps ε, ±u_max) (γ = 0 at termination).
+        _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs_next, a1, a2, a_out)
+        for i in range(STATE_DIM):
+            z[i] = xs_next[i]
+        for a in range(ACTION_DIM):
+            mean = _tanh(a_out[a]) * u_max
+            mean_next_out[k, a] = mean
+            smoothed = min(max(mean + np.float32(smoothing[k, a]), -u_max), u_max)
+            z[STATE_DIM + a] = smoothed * inv_u_max
+        _mlp(target[k], CRITIC_IN, hidden, 1, z, h1, h2, j)
+        scaled_cost = cost[k] / hyper[k, COST_SCALE]
+        discount = np.float32(0.0) if terminated[k] else np.float32(hyper[k, GAMMA])
+        y = np.float32(scaled_cost) + discount * j[0]
+
+        # 2. Critic: value J(x, u); dL/dJ = clamp(J − y, ±κ) (κ = ∞ for ½e²); clip; Adam; Polyak.
+        for i in range(STATE_DIM):
+            z[i] = xs[i]
+        for a in range(ACTION_DIM):
+            z[STATE_DIM + a] = np.float32(u[k, a]) * inv_u_max
+        _mlp(critic[k], CRITIC_IN, hidden, 1, z, h1, h2, j)
+        value_out[k], target_out[k], td_out[k] = j[0], y, np.float64(y) - np.float64(j[0])
+        scaled_cost_out[k] = scaled_cost
+        kappa = hyper[k, KAPPA]
+        d_j[0] = np.float32(min(max(j[0] - y, -kappa), kappa))
+        _mlp_grad(critic[k], CRITIC_IN, hidden, 1, z, h1, h2, d_j, d2, d1, g_critic)
+        critic_steps[k] += 1
+        coef = _clip_coefficient(g_critic, hyper[k, GRAD_CLIP])
+        _adam(critic[k], critic_m[k], critic_v[k], g_critic, coef, critic_steps[k], hyper[k, CRITIC_LR])
+        _polyak(target[k], critic[k], hyper[k, TAU])
+
+        updated_out[k] = step >= hyper[k, ACTOR_FREEZE] and step % hyper[k, ACTOR_EVERY] == 0
+        if not updated_out[k]:
+            continue
+        # 3. Actor: gradient of J(x, π(x)) + ½ λ ‖w_a‖² through the updated critic; clip; Adam.
+        _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs, a1, a2, a_out)
+        for a in range(ACTION_DIM):
+            a_out[a] = _tanh(a_out[a])
+            z[STATE_DIM + a] = (a_out[a] * u_max) * inv_u_max
+        _mlp(critic[k], CRITIC_IN, hidden, 1, z, h1, h2, j)
+        # dJ/dz: back through the critic's layers to its input.
+        w3 = hidden * CRITIC_IN + hidden + hidden * hidden + hidden
+        for i in range(hidden):
+            d2[i] = critic[k, w3 + i]
+        _through_tanh(d2, h2, hidden)
+        _back_dense(critic[k], hidden * CRITIC_IN + hidden, hidden, hidden, d2, d1)
+        _through_tanh(d1, h1, hidden)
+        _back_dense(critic[k], 0, CRITIC_IN, hidden, d1, d_z)
+        # Through u/u_max (critic input) and u_max·tanh (actor output) to the actor's last layer.
+        for a in range(ACTION_DIM):
+            d = d_z[STATE_DIM + a] * inv_u_max * u_max
+            d_a[a] = d - d * a_out[a] * a_out[a]
+        _mlp_grad(actor[k], STATE_DIM, hidden, ACTION_DIM, xs, a1, a2, d_a, d2, d1, g_actor)
+        l2 = np.float32(hyper[k, ACTOR_L2])
+        if l2 != 0:
+            for i in range(n_actor):
+                g_actor[i] += actor[k, i] * l2
+        actor_steps[k] += 1
+        coef = _clip_coefficient(g_actor, hyper[k, GRAD_CLIP])
+        _adam(actor[k], actor_m[k], actor_v[k], g_actor, coef, actor_steps[k], hyper[k, ACTOR_LR])
+        # The next action's mean, with the updated actor.
+        _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs_next, a1, a2, a_out)
+        for a in range(ACTION_DIM):
+            mean_next_out[k, a] = _tanh(a_out[a]) * u_max
+
+
+# Each kernel is compiled twice from the one body above: with the paper's hidden size as a constant
+# (loops of known length unroll and vectorise: ~40 % faster) and for any hidden size.
+PAPER_HIDDEN = 64
+
+
+@njit(**_JIT)
+def _actor_means_paper(actor, max_torque, x, out):
+    _actor_means(PAPER_HIDDEN, actor, max_torque, x, out)
+
+
+@njit(**_JIT)
+def _actor_means_any(hidden, actor, max_torque, x, out):
+    _actor_means(hidden, actor, max_torque, x, out)
+
+
+def actor_means(hidden: int, actor, max_torque: float, x, out) -> None:
+    """π(x_k) for every agent (see :func:`_actor_means`), compiled for ``hidden``."""
+    if hidden == PAPER_HIDDEN:
+        _actor_means_paper(actor, max_torque, x, out)
+    else:
+        _actor_means_any(hidden, actor, max_torque, x, out)
+
+
+@njit(**_JIT)
+def _adhdp_update_paper(
+    actor,
+    critic,
+    target,
+    actor_m,
+    actor_v,
+    critic_m,
+    critic_v,
+    actor_steps,
+    critic_steps,
+    step,
+    x,
+    u,
+    x_next,
+    cost,
+    terminated,
+    smoothing,
+    hyper,
+    value_out,
+    target_out,
+    td_out,
+    scaled_cost_out,
+    updated_out,
+    mean_next_out,
+):
+    _adhdp_update(
+        PAPER_HIDDEN,
+        actor,
+        critic,
+        target,
+        actor_m,
+        actor_v,
+        critic_m,
+        critic_v,
+        actor_steps,
+        critic_steps,
+        step,
+        x,
+        u,
+        x_next,
+        cost,
+        terminated,
+        smoothing,
+        hyper,
+        value_out,
+        target_out,
+        td_out,
+        scaled_cost_out,
+        updated_out,
+        mean_next_out,
+    )
+
+
+@njit(**_JIT)
+def _adhdp_update_any(
+    hidden,
+    actor,
+    critic,
+    target,
+    actor_m,
+    actor_v,
+    critic_m,
+    critic_v,
+    actor_steps,
+    critic_steps,
+    step,
+    x,
+    u,
+    x_next,
+    cost,
+    terminated,
+    smoothing,
+    hyper,
+    value_out,
+    target_out,
+    td_out,
+    scaled_cost_out,
+    updated_out,
+    mean_next_out,
+):
+    _adhdp_update(
+        hidden,
+        actor,
+        critic,
+        target,
+        actor_m,
+        actor_v,
+        critic_m,
+        critic_v,
+        actor_steps,
+        critic_steps,
+        step,
+        x,
+        u,
+        x_next,
+        cost,
+        terminated,
+        smoothing,
+        hyper,
+        value_out,
+        target_out,
+        td_out,
+        scaled_cost_out,
+        updated_out,
+        mean_next_out,
+    )
+
+
+def adhdp_update(hidden: int, *arrays) -> None:
+    """:func:`_adhdp_update` (the same arguments) compiled for ``hidden``."""
+    if hidden == PAPER_HIDDEN:
+        _adhdp_update_paper(*arrays)
+    else:
+        _adhdp_update_any(hidden, *arrays)
+
+
+@njit(**_JIT)
+def tanh_into(x, out):
+    """out = tanh(x) elementwise (float32 arrays) with the kernels' own tanh, for checking it."""
+    for i in range(x.shape[0]):
+        out[i] = _tanh(x[i])
+
+
+def warm_up(hidden: int) -> None:
+    """Compile both kernels for ``hidden`` (or load them from numba's cache) by running them once on
+    a dummy agent, with the argument types the learner uses."""
+    n_actor = hidden * (STATE_DIM + 1) + hidden * (hidden + 1) + ACTION_DIM * (hidden + 1)
+    n_critic = hidden * (CRITIC_IN + 1) + hidden * (hidden + 1) + hidden + 1
+    actor, critic = np.zeros((1, n_actor), np.float32), np.zeros((1, n_critic), np.float32)
+    weights = [actor, critic, critic.copy(), actor.copy(), actor.copy(), critic.copy(), critic.copy()]
+    steps = [np.zeros(1, np.int64), np.zeros(1, np.int64)]
+    hyper = np.ones((1, N_HYPER))
+    x, u, c, done = np.zeros((1, STATE_DIM)), np.zeros((1, ACTION_DIM)), np.zeros(1), np.zeros(1, bool)
+    outs = [np.empty(1), np.empty(1), np.empty(1), np.empty(1), np.empty(1, bool)]
+    mean = np.empty((1, ACTION_DIM), np.float32)
+    adhdp_update(hidden, *weights, *steps, 0, x, u, x, c, done, u.copy(), hyper, *outs, mean)
+    actor_means(hidden, actor, 1.0, x.astype(np.float32), mean)
