@@ -74,16 +74,20 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         base = baseline(args.steps)
-        one = fast(args.steps, 1, True, tmp / "one")
+        one1 = fast(args.steps, 1, True, tmp / "one")
         many_rrd = fast(max(args.steps // 4, 300), args.k, True, tmp / "many_rrd")
         many = fast(max(args.steps // 4, 300), args.k, False, tmp / "many")
-        base2 = baseline(args.steps)  # again: the machine drifts
-    b = float(np.mean([base, base2]))
+        one2 = fast(args.steps, 1, True, tmp / "one2")  # again, and the baseline too: the machine drifts
+        base2 = baseline(args.steps)
+    b, one = float(np.mean([base, base2])), float(np.mean([one1, one2]))
     print(
         f"baseline (autograd + Adam, no telemetry): {b:,.0f} steps/s = {1e6 / b:,.0f} us/step "
         f"(runs: {base:,.0f}, {base2:,.0f})"
     )
-    print(f"fast, 1 agent, MCAP+rrd telemetry:  {one:,.0f} steps/s = {one / b:.1f}x baseline (target >= 10x)")
+    print(
+        f"fast, 1 agent, MCAP+rrd telemetry:  {one:,.0f} steps/s = {one / b:.1f}x baseline (target >= 10x) "
+        f"(runs: {one1:,.0f}, {one2:,.0f})"
+    )
     print(f"fast, {args.k} agents lockstep, MCAP+rrd: {many_rrd:,.0f} agent-steps/s = {many_rrd / b:.1f}x")
     print(
         f"fast, {args.k} agents lockstep, MCAP:     {many:,.0f} agent-steps/s = {many / b:.1f}x "

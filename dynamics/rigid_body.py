@@ -78,7 +78,7 @@ def attitude_error(q: np.ndarray) -> np.ndarray:
     Evaluated as ``2 atan2(|q_v|, |q0|)``, which is the same angle but well conditioned near 0.
     Identical for ``q`` and ``-q``.
     """
-    vector_norm = np.sqrt(np.einsum("...i,...i->...", q[..., 1:], q[..., 1:]))  # einsum: less call overhead
+    vector_norm = np.sqrt(np.vecdot(q[..., 1:], q[..., 1:]))  # vecdot: a fraction of np.sum's call overhead
     return 2.0 * np.arctan2(vector_norm, np.abs(q[..., 0]))
 
 

@@ -48,10 +48,10 @@ def attitude_cost(
 
     ``1 - q0² = sin²(θ/2)`` is the same for ``q`` and ``-q``.
     """
-    return (  # einsum for the squared norms: a fraction of np.sum's call overhead on small arrays
+    return (  # vecdot for the squared norms: a fraction of np.sum's call overhead on small arrays
         k_att * (1.0 - q[..., 0] ** 2)
-        + k_rate * np.einsum("...i,...i->...", omega, omega)
-        + k_torque * np.einsum("...i,...i->...", torque, torque)
+        + k_rate * np.vecdot(omega, omega)
+        + k_torque * np.vecdot(torque, torque)
     )
 
 
@@ -206,10 +206,10 @@ class SpacecraftBatch:
             )
         self.steps += 1
         error = attitude_error(self.q)
-        rate_sq = np.einsum("ij,ij->i", self.omega, self.omega)
+        rate_sq = np.vecdot(self.omega, self.omega)
         terminated = (error > task.attitude_limit) | (rate_sq > task.rate_limit * task.rate_limit)
         truncated = ~terminated & (self.steps >= task.max_steps)
-        penalty = np.where(terminated, task.terminal_penalty, 0.0)
+        penalty = terminated * task.terminal_penalty
         cost = attitude_cost(self.q, self.omega, torque, task.k_att, task.k_rate, task.k_torque) + penalty
         self.done = terminated | truncated
         info = {"cost": cost, "penalty": penalty, "attitude_error": error, "applied_torque": torque}
