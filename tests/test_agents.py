@@ -105,6 +105,13 @@ def test_compiled_tanh_is_within_8_ulp_of_the_exact_value():
     ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
     assert np.all(np.abs(got - exact) <= 8 * ulp)  # measured: 6.5 ulp at most (with FMA)
     assert np.all(np.abs(got) <= 1.0) and np.array_equal(np.sign(got), np.sign(x))
+    special = np.array([np.nan, np.inf, -np.inf], np.float32)
+    kernels.tanh_into(special, out := np.empty_like(special))
+    assert (
+        np.isnan(out[0])
+        and out[1] == pytest.approx(1.0, abs=3e-7)
+        and out[2] == pytest.approx(-1.0, abs=3e-7)
+    )
 
 
 def test_lockstep_agents_equal_agents_trained_alone():
