@@ -12,7 +12,7 @@ to a tight tolerance. The networks compute in float32 like the torch ones (state
 come in as float64 and are rounded where torch would round them). ``fastmath`` allows only
 reassociation and fused multiply-add, so that dot products vectorise; one compiled function gives
 the same bits on every run. numba caches the compiled code beside this file (the first run on a
-machine compiles for ~20 s; :func:`warm_up` does it up front).
+machine compiles for ~20 s; :func:`agents.stacked.compile_kernels` does it up front).
 
 Flat parameter vectors are in torch ``parameters_to_vector`` order (see :mod:`agents.networks`):
 ``W1 (H, n_in), b1 (H), W2 (H, H), b2 (H), W3 (n_out, H), b3 (n_out)``, row-major.
@@ -83,10 +83,16 @@ def _dense(p, w_off, b_off, n_in, n_out, x, out, activate):
 
 
 @njit(inline="always", **_JIT)
+def _offsets(n_in, hidden):
+    """Where layers 2 and 3 (their weights) start in a flat MLP vector."""
+    w2 = hidden * n_in + hidden
+    return w2, w2 + hidden * hidden + hidden
+
+
+@njit(inline="always", **_JIT)
 def _mlp(p, n_in, hidden, n_out, x, h1, h2, y):
     """The 3-layer tanh MLP: activations h1, h2 and the last layer's pre-activation y."""
-    w2 = hidden * n_in + hidden
-    w3 = w2 + hidden * hidden + hidden
+    w2, w3 = _offsets(n_in, hidden)
     _dense(p, 0, hidden * n_in, n_in, hidden, x, h1, True)
     _dense(p, w2, w2 + hidden * hidden, hidden, hidden, h1, h2, True)
     _dense(p, w3, w3 + n_out * hidden, hidden, n_out, h2, y, False)
@@ -125,18 +131,23 @@ def _outer_into(g, off, d_out, x, n_out, n_in):
 
 
 @njit(inline="always", **_JIT)
-def _mlp_grad(p, n_in, hidden, n_out, x, h1, h2, d_y, d2, d1, g):
-    """Parameter gradient ``g`` of the MLP given d_y at its last pre-activation (d2, d1: scratch).
-
-    Returns nothing; ``g`` is in the same flat order as ``p``."""
-    w2 = hidden * n_in + hidden
-    w3 = w2 + hidden * hidden + hidden
-    _outer_into(g, w3, d_y, h2, n_out, hidden)
+def _backward(p, n_in, hidden, n_out, h1, h2, d_y, d2, d1):
+    """Back from d_y at the last layer's pre-activation to d2 and d1 at the hidden layers'."""
+    w2, w3 = _offsets(n_in, hidden)
     _back_dense(p, w3, hidden, n_out, d_y, d2)
     _through_tanh(d2, h2, hidden)
-    _outer_into(g, w2, d2, h1, hidden, hidden)
     _back_dense(p, w2, hidden, hidden, d2, d1)
     _through_tanh(d1, h1, hidden)
+
+
+@njit(inline="always", **_JIT)
+def _mlp_grad(p, n_in, hidden, n_out, x, h1, h2, d_y, d2, d1, g):
+    """Parameter gradient ``g`` (in the flat order of ``p``) of the MLP given d_y at its last
+    pre-activation; d2, d1 are scratch and end as :func:`_backward` leaves them."""
+    _backward(p, n_in, hidden, n_out, h1, h2, d_y, d2, d1)
+    w2, w3 = _offsets(n_in, hidden)
+    _outer_into(g, w3, d_y, h2, n_out, hidden)
+    _outer_into(g, w2, d2, h1, hidden, hidden)
     _outer_into(g, 0, d1, x, hidden, n_in)
 
 
@@ -194,43 +205,23 @@ def _actor_means(hidden, actor, max_torque, x, out):
 
 
 @njit(inline="always", **_JIT)
-def _adhdp_update(
-    hidden,
-    actor,
-    critic,
-    target,
-    actor_m,
-    actor_v,
-    critic_m,
-    critic_v,
-    actor_steps,
-    critic_steps,
-    step,
-    x,
-    u,
-    x_next,
-    cost,
-    terminated,
-    smoothing,
-    hyper,
-    value_out,
-    target_out,
-    td_out,
-    scaled_cost_out,
-    updated_out,
-    mean_next_out,
-):
+def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
     """One online ADHDP update at global step ``step`` of each agent k on its transition
     (x_k, u_k) → x'_k with cost c_k.
 
-    In, per agent k: actor, critic, target (K, P) float32 flat weights and *_m, *_v their Adam
-    moments, all updated in place; *_steps (K,) int64 Adam step counts; x, x_next (K, 7), u (K, 3)
-    the applied torque, cost (K,) and smoothing (K, 3) the TPS noise with σ applied (0 without
-    TPS), all float64; terminated (K,) bool; hyper (K, N_HYPER) float64.
-    Out, per agent: value_out J(x, u) and target_out y (critic before the update), td_out y − J,
-    scaled_cost_out c / α_cost (float64); updated_out: did the actor step (bool); mean_next_out
+    ``learner`` = (actor, critic, target, actor_m, actor_v, critic_m, critic_v, actor_steps,
+    critic_steps), per agent k, updated in place: (K, P) float32 flat weights and their Adam moments,
+    (K,) int64 Adam step counts.
+    ``transition`` = (x, u, x_next, cost, terminated, smoothing): x, x_next (K, 7), u (K, 3) the
+    applied torque, cost (K,) and smoothing (K, 3) the TPS noise with σ applied (0 without TPS), all
+    float64; terminated (K,) bool. ``hyper`` (K, N_HYPER) float64.
+    ``outputs`` = (value, target, td, scaled_cost, updated, mean_next), written per agent: J(x, u)
+    and y (critic before the update), y − J and c / α_cost (float64); did the actor step (bool);
     π(x') (float32) with the actor after the update.
     """
+    actor, critic, target, actor_m, actor_v, critic_m, critic_v, actor_steps, critic_steps = learner
+    x, u, x_next, cost, terminated, smoothing = transition
+    value_out, target_out, td_out, scaled_cost_out, updated_out, mean_next_out = outputs
     n_actor, n_critic = actor.shape[1], critic.shape[1]
     a1 = np.empty(hidden, np.float32)
     a2 = np.empty(hidden, np.float32)
@@ -295,12 +286,8 @@ def _adhdp_update(
             z[STATE_DIM + a] = (a_out[a] * u_max) * inv_u_max
         _mlp(critic[k], CRITIC_IN, hidden, 1, z, h1, h2, j)
         # dJ/dz: back through the critic's layers to its input.
-        w3 = hidden * CRITIC_IN + hidden + hidden * hidden + hidden
-        for i in range(hidden):
-            d2[i] = critic[k, w3 + i]
-        _through_tanh(d2, h2, hidden)
-        _back_dense(critic[k], hidden * CRITIC_IN + hidden, hidden, hidden, d2, d1)
-        _through_tanh(d1, h1, hidden)
+        d_j[0] = 1.0
+        _backward(critic[k], CRITIC_IN, hidden, 1, h1, h2, d_j, d2, d1)
         _back_dense(critic[k], 0, CRITIC_IN, hidden, d1, d_z)
         # Through u/u_max (critic input) and u_max·tanh (actor output) to the actor's last layer.
         for a in range(ACTION_DIM):
@@ -344,120 +331,21 @@ def actor_means(hidden: int, actor, max_torque: float, x, out) -> None:
 
 
 @njit(**_JIT)
-def _adhdp_update_paper(
-    actor,
-    critic,
-    target,
-    actor_m,
-    actor_v,
-    critic_m,
-    critic_v,
-    actor_steps,
-    critic_steps,
-    step,
-    x,
-    u,
-    x_next,
-    cost,
-    terminated,
-    smoothing,
-    hyper,
-    value_out,
-    target_out,
-    td_out,
-    scaled_cost_out,
-    updated_out,
-    mean_next_out,
-):
-    _adhdp_update(
-        PAPER_HIDDEN,
-        actor,
-        critic,
-        target,
-        actor_m,
-        actor_v,
-        critic_m,
-        critic_v,
-        actor_steps,
-        critic_steps,
-        step,
-        x,
-        u,
-        x_next,
-        cost,
-        terminated,
-        smoothing,
-        hyper,
-        value_out,
-        target_out,
-        td_out,
-        scaled_cost_out,
-        updated_out,
-        mean_next_out,
-    )
+def _adhdp_update_paper(learner, step, transition, hyper, outputs):
+    _adhdp_update(PAPER_HIDDEN, learner, step, transition, hyper, outputs)
 
 
 @njit(**_JIT)
-def _adhdp_update_any(
-    hidden,
-    actor,
-    critic,
-    target,
-    actor_m,
-    actor_v,
-    critic_m,
-    critic_v,
-    actor_steps,
-    critic_steps,
-    step,
-    x,
-    u,
-    x_next,
-    cost,
-    terminated,
-    smoothing,
-    hyper,
-    value_out,
-    target_out,
-    td_out,
-    scaled_cost_out,
-    updated_out,
-    mean_next_out,
-):
-    _adhdp_update(
-        hidden,
-        actor,
-        critic,
-        target,
-        actor_m,
-        actor_v,
-        critic_m,
-        critic_v,
-        actor_steps,
-        critic_steps,
-        step,
-        x,
-        u,
-        x_next,
-        cost,
-        terminated,
-        smoothing,
-        hyper,
-        value_out,
-        target_out,
-        td_out,
-        scaled_cost_out,
-        updated_out,
-        mean_next_out,
-    )
+def _adhdp_update_any(hidden, learner, step, transition, hyper, outputs):
+    _adhdp_update(hidden, learner, step, transition, hyper, outputs)
 
 
-def adhdp_update(hidden: int, *arrays) -> None:
-    """:func:`_adhdp_update` (the same arguments) compiled for ``hidden``."""
+def adhdp_update(hidden: int, learner: tuple, step: int, transition: tuple, hyper, outputs: tuple) -> None:
+    """:func:`_adhdp_update` compiled for ``hidden``."""
     if hidden == PAPER_HIDDEN:
-        _adhdp_update_paper(*arrays)
+        _adhdp_update_paper(learner, step, transition, hyper, outputs)
     else:
-        _adhdp_update_any(hidden, *arrays)
+        _adhdp_update_any(hidden, learner, step, transition, hyper, outputs)
 
 
 @njit(**_JIT)
@@ -465,19 +353,3 @@ def tanh_into(x, out):
     """out = tanh(x) elementwise (float32 arrays) with the kernels' own tanh, for checking it."""
     for i in range(x.shape[0]):
         out[i] = _tanh(x[i])
-
-
-def warm_up(hidden: int) -> None:
-    """Compile both kernels for ``hidden`` (or load them from numba's cache) by running them once on
-    a dummy agent, with the argument types the learner uses."""
-    n_actor = hidden * (STATE_DIM + 1) + hidden * (hidden + 1) + ACTION_DIM * (hidden + 1)
-    n_critic = hidden * (CRITIC_IN + 1) + hidden * (hidden + 1) + hidden + 1
-    actor, critic = np.zeros((1, n_actor), np.float32), np.zeros((1, n_critic), np.float32)
-    weights = [actor, critic, critic.copy(), actor.copy(), actor.copy(), critic.copy(), critic.copy()]
-    steps = [np.zeros(1, np.int64), np.zeros(1, np.int64)]
-    hyper = np.ones((1, N_HYPER))
-    x, u, c, done = np.zeros((1, STATE_DIM)), np.zeros((1, ACTION_DIM)), np.zeros(1), np.zeros(1, bool)
-    outs = [np.empty(1), np.empty(1), np.empty(1), np.empty(1), np.empty(1, bool)]
-    mean = np.empty((1, ACTION_DIM), np.float32)
-    adhdp_update(hidden, *weights, *steps, 0, x, u, x, c, done, u.copy(), hyper, *outs, mean)
-    actor_means(hidden, actor, 1.0, x.astype(np.float32), mean)

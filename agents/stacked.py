@@ -146,7 +146,7 @@ class StackedADHDP:
         smoothing = self._no_smoothing
         if self._tps:
             smoothing = self.tps_sigma[:, None] * self.noise.next("tps")
-        out = {
+        out = {  # in the kernel's order of outputs
             "critic_value": np.empty(k),
             "td_target": np.empty(k),
             "td_error": np.empty(k),
@@ -155,29 +155,28 @@ class StackedADHDP:
         }
         kernels.adhdp_update(
             self.hidden,
-            self.actor,
-            self.critic,
-            self.target,
-            self.actor_m,
-            self.actor_v,
-            self.critic_m,
-            self.critic_v,
-            self.actor_steps,
-            self.critic_steps,
+            (
+                self.actor,
+                self.critic,
+                self.target,
+                self.actor_m,
+                self.actor_v,
+                self.critic_m,
+                self.critic_v,
+                self.actor_steps,
+                self.critic_steps,
+            ),
             int(step),
-            contiguous(states, f64).reshape(k, STATE_DIM),
-            contiguous(actions, f64).reshape(k, ACTION_DIM),
-            contiguous(next_states, f64).reshape(k, STATE_DIM),
-            contiguous(costs, f64).reshape(k),
-            contiguous(terminated, bool).reshape(k),
-            smoothing,
+            (
+                contiguous(states, f64).reshape(k, STATE_DIM),
+                contiguous(actions, f64).reshape(k, ACTION_DIM),
+                contiguous(next_states, f64).reshape(k, STATE_DIM),
+                contiguous(costs, f64).reshape(k),
+                contiguous(terminated, bool).reshape(k),
+                smoothing,
+            ),
             self.hyper,
-            out["critic_value"],
-            out["td_target"],
-            out["td_error"],
-            out["scaled_cost"],
-            out["actor_updated"],
-            self._mean,
+            (*out.values(), self._mean),
         )
         self._mean_at = next_states  # π(x') with the updated actor: the next action's mean
         return out
@@ -216,6 +215,16 @@ _PER_AGENT = (
     "_sigma_span",
     "_inv_decay",
 )
+
+
+def compile_kernels(config: ADHDPConfig) -> None:
+    """Compile the kernels a learner with ``config``'s network size runs (or load them from numba's
+    cache) by acting and updating once on a dummy transition: the same argument types as training."""
+    learner = StackedADHDP([config], [0])
+    state = np.zeros((1, STATE_DIM))
+    state[0, 0] = 1.0
+    actions, _ = learner.act(state, 0)
+    learner.update(state, actions, np.zeros(1), state, np.zeros(1, bool), 0)
 
 
 def select_agents(learner: StackedADHDP, rows: Sequence[int]) -> StackedADHDP:

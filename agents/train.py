@@ -26,10 +26,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents import kernels
 from agents.config import ADHDPConfig
 from agents.networks import layout, num_params
-from agents.stacked import StackedADHDP, select_agents
+from agents.stacked import StackedADHDP, compile_kernels, select_agents
 from dynamics import AttitudeTask, SpacecraftBatch
 from telemetry import FieldSpec, Recorder, RecorderGroup
 from telemetry.errors import RecordingExistsError
@@ -193,7 +192,7 @@ def train_agents(
         torch.set_num_threads(threads)
 
 
-def _prepare_kernels(hidden: int) -> None:
+def _prepare_kernels(config: ADHDPConfig) -> None:
     """Compile the learner's kernels now (numba caches them: only a machine's first run waits), and
     say so if it takes a while."""
     notice = threading.Timer(
@@ -204,14 +203,14 @@ def _prepare_kernels(hidden: int) -> None:
     )
     notice.start()
     try:
-        kernels.warm_up(hidden)
+        compile_kernels(config)
     finally:
         notice.cancel()
 
 
 def _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit, live_url):
     task = AttitudeTask(max_steps=steps, max_torque=agents[0].config.max_torque)
-    _prepare_kernels(agents[0].config.hidden)
+    _prepare_kernels(agents[0].config)
     labels = [a.label for a in agents]
     learner = StackedADHDP([a.config for a in agents], [a.seed for a in agents])
     summaries = [RunSummary(a.label, a.path) for a in agents]
