@@ -17,7 +17,9 @@ from dynamics.rigid_body import (
     rk4_step_single,
 )
 from dynamics.spacecraft import (
+    ACTION_DIM,
     PAPER_INERTIA,
+    STATE_DIM,
     AttitudeTask,
     SpacecraftAttitudeEnv,
     SpacecraftBatch,
@@ -31,8 +33,10 @@ if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="dynamics.spacecraft:SpacecraftAttitudeEnv")
 
 __all__ = [
+    "ACTION_DIM",
     "ENV_ID",
     "PAPER_INERTIA",
+    "STATE_DIM",
     "AttitudeTask",
     "SpacecraftAttitudeEnv",
     "SpacecraftBatch",

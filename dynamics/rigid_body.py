@@ -124,10 +124,10 @@ def _dynamics_of(inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def rigid_body_derivative(
-    q: np.ndarray, omega: np.ndarray, torque: np.ndarray, inertia: np.ndarray, inertia_inv: np.ndarray
+    q: np.ndarray, omega: np.ndarray, torque: np.ndarray, inertia: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Time derivatives ``(q_dot, omega_dot)`` for batches ``q (K,4)``, ``omega, torque (K,3)``
-    (the quadratic form the RK4 step uses; ``inertia_inv`` is accepted for compatibility)."""
+    (the quadratic form the RK4 step uses)."""
     form, torque_map = _dynamics_of(inertia)
     x_dot = _state_derivative(np.concatenate([q, omega], axis=1), torque @ torque_map, form)
     return x_dot[:, :4], x_dot[:, 4:]
@@ -139,11 +139,10 @@ def rk4_step(
     torque: np.ndarray,
     dt: float,
     inertia: np.ndarray,
-    inertia_inv: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Advance batches ``(q, omega)`` by ``dt`` with classical RK4, torque held constant (zero-order
-    hold). The quaternion is renormalised after the step. Inputs are not modified.
-    ``inertia_inv`` is accepted for compatibility; the inverse is computed (once) from ``inertia``.
+    hold). The quaternion is renormalised after the step. Inputs are not modified. The equations of
+    motion are built (and cached) once per inertia matrix, inverse included.
     """
     form, torque_map = _dynamics_of(inertia)
     x = np.concatenate([q, omega], axis=1)

@@ -16,13 +16,19 @@ import numpy as np
 from dynamics.rigid_body import attitude_error, axis_angle_quaternion, rk4_step, rk4_step_single
 
 __all__ = [
+    "ACTION_DIM",
     "PAPER_INERTIA",
+    "STATE_DIM",
     "AttitudeTask",
     "SpacecraftAttitudeEnv",
     "SpacecraftBatch",
     "attitude_cost",
     "default_start",
 ]
+
+#: Sizes of the observation ``[q0, q1, q2, q3, ω1, ω2, ω3]`` and of the torque action.
+STATE_DIM = 7
+ACTION_DIM = 3
 
 #: The inertia matrix of the combined spacecraft (kg·m², paper Section 3.2, "Common simulation setup").
 PAPER_INERTIA = np.array([[1.0, 0.02, 0.02], [0.02, 0.8, 0.03], [0.02, 0.03, 0.9]])
@@ -129,13 +135,20 @@ class SpacecraftBatch:
         self.num_envs = int(num_envs)
         self.task = task if task is not None else AttitudeTask()
         self._inertia = np.array(self.task.inertia)
-        self._inertia_inv = np.linalg.inv(self._inertia)
         self._inertia_rows = self._inertia.tolist()
-        self._inertia_inv_rows = self._inertia_inv.tolist()
+        self._inertia_inv_rows = np.linalg.inv(self._inertia).tolist()  # the float path's J⁻¹
         self.q = np.zeros((self.num_envs, 4))
         self.omega = np.zeros((self.num_envs, 3))
         self.steps = np.zeros(self.num_envs, dtype=np.int64)
         self.done = np.ones(self.num_envs, dtype=bool)
+
+    def select(self, rows) -> SpacecraftBatch:
+        """A batch of just the spacecraft ``rows`` (in that order), each in its current state."""
+        rows = np.asarray(rows, dtype=np.int64)
+        out = SpacecraftBatch(len(rows), self.task)
+        out.q, out.omega = self.q[rows].copy(), self.omega[rows].copy()
+        out.steps, out.done = self.steps[rows].copy(), self.done[rows].copy()
+        return out
 
     def observation(self) -> np.ndarray:
         """Current observations ``[q0, q1, q2, q3, ω1, ω2, ω3]``, shape (K, 7), a fresh copy."""
@@ -201,9 +214,7 @@ class SpacecraftBatch:
             arr = np.array(states)
             self.q, self.omega = arr[:, :4], arr[:, 4:]
         else:
-            self.q, self.omega = rk4_step(
-                self.q, self.omega, torque, task.dt, self._inertia, self._inertia_inv
-            )
+            self.q, self.omega = rk4_step(self.q, self.omega, torque, task.dt, self._inertia)
         self.steps += 1
         error = attitude_error(self.q)
         rate_sq = np.vecdot(self.omega, self.omega)
@@ -263,7 +274,7 @@ class SpacecraftAttitudeEnv(gym.Env):
         self.task = AttitudeTask(**task_kwargs)
         self._batch = SpacecraftBatch(1, self.task)
         limit = self.task.max_torque
-        self.action_space = gym.spaces.Box(-limit, limit, shape=(3,), dtype=np.float64)
+        self.action_space = gym.spaces.Box(-limit, limit, shape=(ACTION_DIM,), dtype=np.float64)
         high = np.array([1.0] * 4 + [np.inf] * 3)
         self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
 
@@ -283,10 +294,8 @@ class SpacecraftAttitudeEnv(gym.Env):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (3,):
-            raise ValueError(f"action must have shape (3,), got {action.shape}")
-        if not np.all(np.isfinite(action)):
-            raise ValueError(f"action must be finite, got {action.tolist()}")
+        if action.shape != (ACTION_DIM,):  # the batch checks the rest (finiteness, reset state)
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         obs, cost, terminated, truncated, info = self._batch.step(action[None, :])
         info = {
             "cost": float(cost[0]),

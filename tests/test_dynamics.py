@@ -40,7 +40,7 @@ def _integrate(q, omega, inertia, dt, steps, torque=None, single=False):
             s = rk4_step_single([*q, *omega], list(m), dt, inertia.tolist(), inertia_inv.tolist())
             q, omega = np.array(s[:4]), np.array(s[4:])
         else:
-            qb, wb = rk4_step(q[None], omega[None], m[None], dt, inertia, inertia_inv)
+            qb, wb = rk4_step(q[None], omega[None], m[None], dt, inertia)
             q, omega = qb[0], wb[0]
         qs.append(q)
         ws.append(omega)
@@ -360,7 +360,7 @@ def test_the_quadratic_form_derivative_equals_the_equations_of_motion(inertia):
     q = rng.normal(size=(9, 4))
     omega = rng.normal(scale=2.0, size=(9, 3))
     torque = rng.normal(size=(9, 3))
-    fast_q_dot, fast_omega_dot = rigid_body_derivative(q, omega, torque, inertia, np.linalg.inv(inertia))
+    fast_q_dot, fast_omega_dot = rigid_body_derivative(q, omega, torque, inertia)
     q_dot = 0.5 * quat_multiply(q, np.concatenate([np.zeros((9, 1)), omega], 1))
     omega_dot = np.linalg.solve(inertia, (torque - np.cross(omega, omega @ inertia.T)).T).T
     np.testing.assert_allclose(fast_q_dot, q_dot, rtol=0, atol=1e-13)
@@ -409,3 +409,17 @@ def test_batched_simulator_refuses_to_step_finished_rows():
         batch.step(np.zeros((2, 3)))
     batch.reset(mask=np.array([True, True]))
     batch.step(np.zeros((2, 3)))
+
+
+def test_a_selected_batch_continues_exactly_like_its_rows():
+    batch = SpacecraftBatch(4)
+    batch.reset(angular_velocity=np.array([[0.1, 0, 0], [0, 0.2, 0], [0, 0, 0.3], [0.1, 0.1, 0.1]]))
+    torque = np.full((4, 3), 0.05)
+    for _ in range(5):
+        batch.step(torque)
+    kept = batch.select([3, 1])
+    obs, *_ = kept.step(torque[[3, 1]])
+    full, *_ = batch.step(torque)
+    np.testing.assert_allclose(obs, full[[3, 1]], rtol=0, atol=1e-13)  # (two rows step on floats)
+    np.testing.assert_array_equal(kept.steps, [6, 6])
+    assert not np.shares_memory(kept.q, batch.q)

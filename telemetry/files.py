@@ -1,0 +1,35 @@
+"""The one rule for output files: never replace an existing file unless asked to."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import BinaryIO
+
+from telemetry.errors import RecordingExistsError
+
+
+def refuse_existing(path: str | Path, overwrite: bool) -> Path:
+    """Raise :class:`RecordingExistsError` if ``path`` exists and ``overwrite`` is false, or if it is
+    a directory (which is never replaced); returns ``path`` as a ``Path``."""
+    path = Path(path)
+    if path.is_dir():
+        raise RecordingExistsError(path, "is a directory")
+    if path.exists() and not overwrite:
+        raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)")
+    return path
+
+
+def open_new(path: str | Path, overwrite: bool) -> BinaryIO:
+    """Open ``path`` for writing under :func:`refuse_existing`'s rule, creating its folder. Without
+    ``overwrite`` the file is created exclusively, so one that appears after the check is not
+    replaced either."""
+    path = refuse_existing(path, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        return open(path, "wb" if overwrite else "xb")
+    except (FileExistsError, IsADirectoryError):  # created since the check: the same rule, again
+        refuse_existing(path, overwrite)
+        raise
+
+
+__all__ = ["open_new", "refuse_existing"]
