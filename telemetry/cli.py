@@ -9,7 +9,8 @@ import warnings
 
 import numpy as np
 
-from telemetry.reader import RecordingWarning, open_recording, recover_recording
+from telemetry.recording import RecordingWarning, open_recording
+from telemetry.recovery import recover_recording
 
 
 def add_inspect(sub: argparse._SubParsersAction):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 
@@ -44,3 +45,18 @@ class RecordingExistsError(RecordingError):
 
 class RecorderError(RecordingError):
     """Writing failed in a writer thread; raised in the training thread."""
+
+
+class StreamNotFoundError(RecordingError):
+    """A lookup of a stream, topic or attachment that the recording does not hold.
+
+    Attributes:
+        kind: what was looked up (e.g. ``"step stream"``, ``"topic"``, ``"attachment"``).
+        name: the name asked for.
+        available: the names of that kind that the recording does hold, sorted.
+    """
+
+    def __init__(self, path: str | Path, kind: str, name: str, available: Iterable[str]) -> None:
+        self.kind, self.name, self.available = kind, name, sorted(available)
+        held = ", ".join(repr(n) for n in self.available) or "none"
+        super().__init__(path, f"no {kind} {name!r} (it has: {held})")

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -32,4 +36,21 @@ def open_new(path: str | Path, overwrite: bool) -> BinaryIO:
         raise
 
 
-__all__ = ["open_new", "refuse_existing"]
+@contextlib.contextmanager
+def replaced_whole(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to: renamed to ``path`` when the block ends, removed
+    if it raises, so ``path`` is only ever replaced by a complete file. (The rule for an existing
+    ``path`` is the caller's: see :func:`refuse_existing`.)"""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+__all__ = ["open_new", "refuse_existing", "replaced_whole"]

@@ -37,7 +37,8 @@ from mcap.records import (
     SummaryOffset,
 )
 
-MAGIC = b"\x89MCAP0\r\n"
+from telemetry.format import MAGIC
+
 _MESSAGE_HEAD = [
     ("opcode", "u1"),
     ("length", "<u8"),
@@ -47,10 +48,17 @@ _MESSAGE_HEAD = [
     ("publish_time", "<u8"),
 ]
 _MESSAGE_HEAD_SIZE = 31  # bytes of the fields above
+_RECORD_HEAD_SIZE = 9  # opcode and length, in front of every record's body
+# Message index record up to its entries: opcode, length, channel, byte length of the entries
 _MESSAGE_INDEX = struct.Struct("<BQHI")
 # Chunk record up to its compression string: opcode, length, start, end, uncompressed size, CRC,
-# len(compression)
+# len(compression); the compression string and the records' byte length (uint64) follow
 _CHUNK_HEAD = struct.Struct("<BQQQQII")
+_RECORDS_LENGTH = struct.Struct("<Q")
+# Footer record up to its CRC, which covers the summary and these bytes: opcode, length, summary
+# start, summary offset start; then the CRC (uint32)
+_FOOTER_HEAD = struct.Struct("<BQQQ")
+_FOOTER_LENGTH = _FOOTER_HEAD.size - _RECORD_HEAD_SIZE + 4
 
 
 def message_dtype(payload: np.dtype) -> np.dtype:
@@ -115,20 +123,10 @@ class ChunkedMcapWriter:
     def add_attachment(
         self, create_time: int, log_time: int, name: str, media_type: str, data: bytes
     ) -> None:
-        record = Attachment(
-            create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data
-        )
-        offset, length = self._write_record(record)
+        described = dict(create_time=create_time, log_time=log_time, name=name, media_type=media_type)
+        offset, length = self._write_record(Attachment(**described, data=data))
         self._attachment_indexes.append(
-            AttachmentIndex(
-                offset=offset,
-                length=length,
-                create_time=create_time,
-                log_time=log_time,
-                data_size=len(data),
-                name=name,
-                media_type=media_type,
-            )
+            AttachmentIndex(offset=offset, length=length, data_size=len(data), **described)
         )
 
     def add_chunk(
@@ -163,7 +161,7 @@ class ChunkedMcapWriter:
         if n == 0:
             return
         records["opcode"] = Opcode.MESSAGE
-        records["length"] = _MESSAGE_HEAD_SIZE - 9 + records.dtype["data"].itemsize
+        records["length"] = _MESSAGE_HEAD_SIZE - _RECORD_HEAD_SIZE + records.dtype["data"].itemsize
         records["channel"] = channel_id
         log_times = records["log_time"]
         records["publish_time"] = log_times
@@ -174,7 +172,7 @@ class ChunkedMcapWriter:
         # The Chunk record (MCAP spec): start, end, uncompressed size and CRC, compression, records.
         head = _CHUNK_HEAD.pack(
             Opcode.CHUNK,
-            8 + 8 + 8 + 4 + 4 + len(compression) + 8 + len(body),
+            _CHUNK_HEAD.size - _RECORD_HEAD_SIZE + len(compression) + _RECORDS_LENGTH.size + len(body),
             start,
             end,
             len(data),
@@ -182,7 +180,7 @@ class ChunkedMcapWriter:
             len(compression),
         )
         chunk_offset = self._offset
-        self._write(head + compression + struct.pack("<Q", len(body)))
+        self._write(head + compression + _RECORDS_LENGTH.pack(len(body)))
         self._write(body)
         chunk_length = self._offset - chunk_offset
         # Message index: (log time, offset of the record inside the chunk) per message.
@@ -192,7 +190,12 @@ class ChunkedMcapWriter:
         index_body = index.tobytes()
         index_offset = self._offset
         self._write(
-            _MESSAGE_INDEX.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(index_body), channel_id, len(index_body))
+            _MESSAGE_INDEX.pack(
+                Opcode.MESSAGE_INDEX,
+                _MESSAGE_INDEX.size - _RECORD_HEAD_SIZE + len(index_body),
+                channel_id,
+                len(index_body),
+            )
             + index_body
         )
         self._chunk_indexes.append(
@@ -256,8 +259,8 @@ class ChunkedMcapWriter:
         for offset in offsets:
             offset.write(builder)
         summary = builder.end()
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc)
+        footer_head = _FOOTER_HEAD.pack(Opcode.FOOTER, _FOOTER_LENGTH, summary_start, summary_offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(summary))
         self._write(summary)
         self._write_record(
             Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc)

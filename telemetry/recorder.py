@@ -1,338 +1,42 @@
 """The recorder: named step streams, named vectors and events, written to MCAP and Rerun.
 
 The training thread only copies values into preallocated numpy blocks. Full blocks (or whatever
-accumulated in the last second) go to one writer thread per file through a bounded queue; when a
-queue is full the producer waits, so nothing is ever dropped. A writer's failure is raised in the
-producer as :class:`RecorderError` at the next call. Every batch ends with a flush, so a SIGKILL
-loses at most about ``flush_interval`` seconds. Closing (also on Ctrl-C, via the context manager)
-finishes both files with their index and footer.
+accumulated in the last second) go to one writer thread per file (a sink, see
+:mod:`telemetry.sinks` and :mod:`telemetry.rerun_sink`) through a bounded queue; when a queue is
+full the producer waits, so nothing is ever dropped. A writer's failure is raised in the producer
+as :class:`RecorderError` at the next call. Every batch ends with a flush, so a SIGKILL loses at
+most about ``flush_interval`` seconds. Closing (also on Ctrl-C, via the context manager) finishes
+both files with their index and footer.
 
 telemetry knows nothing of RL algorithms: it records fields and vectors by name.
 """
 
 from __future__ import annotations
 
-import functools
-import json
-import platform
 import queue
-import subprocess
-import threading
 import time
 import uuid
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from telemetry.errors import RecorderError, RecordingExistsError
-from telemetry.mcap_writer import ChunkedMcapWriter, message_dtype
-from telemetry.wire import (
-    EVENT_MESSAGE,
-    EVENT_SCHEMA,
-    TIMELINE_FIELDS,
-    VECTOR_MESSAGE,
-    VECTOR_SCHEMA,
-    FieldSpec,
-    StepCodec,
-    encode_event,
-    fill_vector_records,
-    vector_record_dtype,
-)
+from telemetry.errors import RecorderError
+from telemetry.files import refuse_existing
+from telemetry.format import APPLICATION_ID, STEP_CHUNK_ROWS, VECTOR_CHUNK_BYTES
+from telemetry.provenance import run_metadata
+from telemetry.rerun_sink import RerunSink
+from telemetry.sinks import Batch, McapSink, RunSpec, Sink, StepBlock, VectorBlock
+from telemetry.wire import FieldSpec, StepCodec
 
-FORMAT_VERSION = 1
-PROFILE = "rl-landscape"
-APPLICATION_ID = "rl-landscape"
 #: Default stride of vector records. A paper run (100 episodes × 5000 steps) then keeps 1,000 strided
 #: records + 100 episode-end records of ~15k float32 (actor, critic, target critic) ≈ 65 MB.
 DEFAULT_WEIGHTS_EVERY = 500
-_PACKAGES = ("rl-landscape", "numpy", "torch", "rerun-sdk", "mcap", "protobuf", "gymnasium", "scikit-learn")
-
-
-def step_topic(stream: str) -> str:
-    return f"/{stream}"
-
-
-def vector_topic(name: str) -> str:
-    return f"/vectors/{name}"
-
-
-EVENTS_TOPIC = "/events"
-
-
-@functools.lru_cache(maxsize=1)
-def package_versions() -> dict[str, str]:
-    """Installed versions of the packages a recording depends on (without importing them)."""
-    versions = {"python": platform.python_version()}
-    for name in _PACKAGES:
-        try:
-            versions[name] = importlib_metadata.version(name)
-        except importlib_metadata.PackageNotFoundError:
-            continue
-    return versions
-
-
-@functools.lru_cache(maxsize=1)
-def git_commit() -> str | None:
-    """The commit of the source tree this package runs from, if it is a git checkout."""
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None if out.returncode == 0 else None
-
-
-def _open_exclusive(path: Path, overwrite: bool):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        return open(path, "wb" if overwrite else "xb")
-    except FileExistsError:
-        raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)") from None
-    except IsADirectoryError:
-        raise RecordingExistsError(path, "is a directory") from None
-
-
-@dataclass
-class _StepBlock:
-    """Columns of up to ``rows`` records of one step stream (timelines included)."""
-
-    codec: StepCodec
-    rows: int
-    columns: dict[str, np.ndarray] = field(default_factory=dict)
-    log_time: np.ndarray = field(init=False)
-    count: int = 0
-
-    def __post_init__(self) -> None:
-        self.columns = {
-            "step": np.empty(self.rows, np.uint64),
-            "episode": np.empty(self.rows, np.uint32),
-            "sim_time": np.empty(self.rows, np.float64),
-            "wall_time": np.empty(self.rows, np.float64),
-        }
-        for spec in self.codec.fields:
-            shape = (self.rows, *spec.shape)
-            self.columns[spec.name] = np.empty(shape, np.bool_ if spec.dtype == "bool" else spec.dtype)
-        self.log_time = np.empty(self.rows, np.int64)
-
-
-class _VectorBlock:
-    """Up to ``capacity`` vectors of one stream, copied straight into the MCAP message records of
-    one chunk (the values' only copy on the training thread); the writer fills in the headers."""
-
-    def __init__(self, name: str, dim: int, capacity: int) -> None:
-        self.name, self.capacity, self.count = name, capacity, 0
-        self.records = np.empty(capacity, message_dtype(vector_record_dtype(dim)))
-        self.values = self.records["data"]["values"]  # (capacity, dim) view into the records
-        self.steps = np.empty(capacity, np.uint64)
-        self.episodes = np.empty(capacity, np.uint32)
-        self.sim_times = np.empty(capacity, np.float64)
-        self.log_ns = np.empty(capacity, np.int64)
-
-
-@dataclass
-class _Batch:
-    """What one hand-off carries to the writers. Arrays are never touched again by the producer."""
-
-    steps: dict[str, _StepBlock]
-    vectors: list[_VectorBlock]
-    events: list[tuple[int, int, float, int, str, str]]
-
-
-class _Sink:
-    """A writer thread fed by a bounded queue."""
-
-    name = "sink"
-
-    def __init__(self, path: Path, queue_size: int) -> None:
-        self.path = path
-        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._run, name=f"telemetry-{self.name}", daemon=True)
-
-    def _run(self) -> None:
-        try:
-            while True:
-                item = self.queue.get()
-                if item is None:
-                    break
-                self.write(item)
-        except BaseException as exc:  # surfaced in the producer
-            self.error = exc
-            while True:  # keep draining so the producer never deadlocks on a dead writer
-                if self.queue.get() is None:
-                    break
-        finally:
-            try:
-                self.finish()
-            except BaseException as exc:
-                self.error = self.error or exc
-
-    def write(self, batch: _Batch) -> None:
-        raise NotImplementedError
-
-    def finish(self) -> None:
-        raise NotImplementedError
-
-
-class _McapSink(_Sink):
-    name = "mcap"
-
-    def __init__(self, path: Path, queue_size: int, recorder: Recorder, overwrite: bool) -> None:
-        super().__init__(path, queue_size)
-        self.file = _open_exclusive(path, overwrite)
-        self.writer = ChunkedMcapWriter(
-            self.file, profile=PROFILE, library=f"rl-landscape {package_versions().get('rl-landscape', '')}"
-        )
-        self.channels: dict[str, int] = {}
-        for stream, codec in recorder.step_codecs.items():
-            sid = self.writer.register_schema(codec.message_name, "protobuf", codec.schema)
-            self.channels[stream] = self.writer.register_channel(
-                step_topic(stream), "protobuf", sid, {"kind": "steps", "stream": stream}
-            )
-        vector_sid = self.writer.register_schema(VECTOR_MESSAGE, "protobuf", VECTOR_SCHEMA)
-        for name, dim in recorder.vector_dims.items():
-            self.channels["vector:" + name] = self.writer.register_channel(
-                vector_topic(name), "protobuf", vector_sid, {"kind": "vector", "name": name, "dim": str(dim)}
-            )
-        event_sid = self.writer.register_schema(EVENT_MESSAGE, "protobuf", EVENT_SCHEMA)
-        self.channels["events"] = self.writer.register_channel(
-            EVENTS_TOPIC, "protobuf", event_sid, {"kind": "events"}
-        )
-        self.writer.add_metadata("rl_landscape.run", recorder.run_metadata())
-        for name, layout in recorder.vector_layouts.items():
-            self.writer.add_metadata(
-                f"rl_landscape.layout.{name}", {"name": name, "layout": json.dumps(layout)}
-            )
-        now = time.time_ns()
-        config = json.dumps(recorder.config, indent=2, sort_keys=True, default=str).encode()
-        self.writer.add_attachment(now, now, "config.json", "application/json", config)
-        self.writer.flush()  # header, schemas and metadata reach the disk first: a killed run keeps them
-
-    def write(self, batch: _Batch) -> None:
-        # One chunk per stream and batch: a chunk never mixes small streams with bulky vectors, so
-        # readers of scalars skip the vector chunks entirely instead of decompressing them.
-        for stream, block in batch.steps.items():
-            n = block.count
-            if n:
-                records = block.codec.encode(block.columns, n)
-                sequences = block.columns["step"][:n] & 0xFFFFFFFF
-                self.writer.add_chunk(self.channels[stream], block.log_time[:n], sequences, records)
-        for step, episode, sim_time, log_ns, kind, message in batch.events:
-            data = encode_event(step, episode, sim_time, log_ns / 1e9, kind, message)
-            payload = np.frombuffer(data, dtype=f"V{len(data)}")
-            self.writer.add_chunk(
-                self.channels["events"], np.array([log_ns]), np.array([step & 0xFFFFFFFF]), payload
-            )
-        for block in batch.vectors:
-            n = block.count
-            records = block.records[:n]
-            steps = block.steps[:n]
-            fill_vector_records(
-                records["data"], steps, block.episodes[:n], block.sim_times[:n], block.log_ns[:n] / 1e9
-            )
-            records["log_time"] = block.log_ns[:n]
-            records["sequence"] = steps & 0xFFFFFFFF
-            # Trained float32 weights barely compress (~7 % with zstd) and zstd would halve the
-            # write rate: vector chunks are stored uncompressed (each chunk names its compression).
-            self.writer.add_message_records(self.channels["vector:" + block.name], records, compress=False)
-        self.writer.flush()
-
-    def finish(self) -> None:
-        try:
-            self.writer.finish()
-        finally:
-            self.file.close()
-
-
-class _RrdSink(_Sink):
-    name = "rrd"
-
-    def __init__(self, path: Path, queue_size: int, recorder: Recorder, overwrite: bool) -> None:
-        super().__init__(path, queue_size)
-        import rerun as rr
-
-        self.rr = rr
-        _open_exclusive(path, overwrite).close()  # claim the path with the same no-overwrite rule
-        self.rec = rr.RecordingStream(recorder.application_id, recording_id=recorder.run_id)
-        if recorder.live_url:  # also stream to a running viewer (`rerun` or rr.spawn) while writing the file
-            self.rec.set_sinks(
-                rr.FileSink(str(path)), rr.GrpcSink(recorder.live_url), default_blueprint=recorder.blueprint()
-            )
-        else:
-            self.rec.save(str(path), default_blueprint=recorder.blueprint())
-        self.rec.log(
-            "run/metadata",
-            rr.TextDocument(recorder.metadata_markdown(), media_type=rr.MediaType.MARKDOWN),
-            static=True,
-        )
-        for stream, codec in recorder.step_codecs.items():
-            for spec in codec.fields:
-                if spec.shape:
-                    names = [f"{spec.name}[{i}]" for i in range(spec.width)]
-                    self.rec.log(f"{stream}/{spec.name}", rr.SeriesLines(names=names), static=True)
-
-    def _time_columns(self, steps, episodes, sim_times, log_ns):
-        rr = self.rr
-        return [
-            rr.TimeColumn("step", sequence=np.asarray(steps, dtype=np.int64)),
-            rr.TimeColumn("episode", sequence=np.asarray(episodes, dtype=np.int64)),
-            rr.TimeColumn("sim_time", duration=np.asarray(sim_times, dtype=np.float64)),
-            rr.TimeColumn("wall_time", timestamp=np.asarray(log_ns, dtype=np.int64).astype("datetime64[ns]")),
-        ]
-
-    def write(self, batch: _Batch) -> None:
-        rr, rec = self.rr, self.rec
-        for stream, block in batch.steps.items():
-            n = block.count
-            if n == 0:
-                continue
-            c = block.columns
-            times = self._time_columns(c["step"][:n], c["episode"][:n], c["sim_time"][:n], block.log_time[:n])
-            for spec in block.codec.fields:
-                values = np.asarray(c[spec.name][:n], dtype=np.float64)  # a fresh copy: Rerun aliases buffers
-                scalars = rr.Scalars.columns(scalars=values.ravel())
-                if spec.shape:
-                    scalars = scalars.partition(np.full(n, spec.width))
-                rec.send_columns(f"{stream}/{spec.name}", indexes=times, columns=scalars)
-        if batch.vectors:
-            import pyarrow as pa
-        for block in batch.vectors:
-            n = block.count
-            # A fresh, aligned copy: Rerun aliases buffers, and arrow aborts the process on a float32
-            # buffer at the records' unaligned offsets (ascontiguousarray would not copy a single row).
-            matrix = np.array(block.values[:n], dtype=np.float32, copy=True)
-            offsets = np.arange(0, matrix.size + 1, matrix.shape[1], dtype=np.int32)
-            values = pa.ListArray.from_arrays(pa.array(offsets), pa.array(matrix.ravel()))
-            times = self._time_columns(
-                block.steps[:n], block.episodes[:n], block.sim_times[:n], block.log_ns[:n]
-            )
-            rec.send_columns(
-                f"vectors/{block.name}", indexes=times, columns=rr.AnyValues.columns(values=values)
-            )
-            norms = np.linalg.norm(matrix.astype(np.float64), axis=1)
-            rec.send_columns(
-                f"vectors/{block.name}/norm", indexes=times, columns=rr.Scalars.columns(scalars=norms)
-            )
-        for step, episode, sim_time, log_ns, kind, message in batch.events:
-            rec.set_time("step", sequence=step)
-            rec.set_time("episode", sequence=episode)
-            rec.set_time("sim_time", duration=sim_time)
-            rec.set_time("wall_time", timestamp=np.datetime64(log_ns, "ns"))
-            rec.log("events", rr.TextLog(f"{kind}: {message}", level=rr.TextLogLevel.WARN))
-        rec.flush()
-
-    def finish(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
+#: Vectors are handed to the writers at the latest once this many bytes of them have accumulated.
+HANDOFF_VECTOR_BYTES = 16 * 2**20
+#: Vectors in a stream's first block; each full block doubles the next, up to one vector chunk.
+FIRST_VECTOR_BLOCK = 16
 
 
 class Recorder:
@@ -350,19 +54,33 @@ class Recorder:
                     rec.record_vector("actor", step, episode, sim_time, weights)
 
     Args:
-        path: the MCAP file to create. Existing files are refused unless ``overwrite``.
-        rrd_path: the Rerun recording to create beside it, or None for MCAP only.
+        path: the MCAP file to create (its folder too). An existing file is refused with
+            :class:`RecordingExistsError` unless ``overwrite``.
+        rrd_path: the Rerun recording to create beside it, or None for MCAP only. Same rule.
         run_id: the run's id (default: a new UUID); also the Rerun recording id.
         config: every hyperparameter of the run (JSON-serialisable); stored as metadata and as the
             ``config.json`` attachment.
         seed: the run's seed, stored in the metadata.
-        weights_every: stride of vector records (see :meth:`wants_vector`).
-        extra_metadata: more ``str -> str`` entries for the run metadata record.
-        block_rows: records per step-stream block handed to the writers.
-        queue_blocks: bound of each writer's queue, in blocks.
-        flush_interval: seconds after which a partial block is handed off anyway.
+        weights_every: stride of vector records (see :meth:`wants_vector`); a positive integer,
+            stored in the metadata.
+        application_id: the Rerun application id of the ``.rrd`` (default ``rl-landscape``); also
+            stored in the run metadata.
+        extra_metadata: more ``str -> str`` entries for the run metadata record (they may replace
+            the standard ones).
+        overwrite: replace existing files at ``path`` / ``rrd_path`` instead of refusing them
+            (the ``--force`` of the command line).
+        block_rows: records per step-stream block handed to the writers, hence at most per
+            step-stream chunk.
+        queue_blocks: bound of each writer's queue, in hand-offs; when it is full the training
+            thread waits (see :attr:`producer_wait_s`).
+        flush_interval: seconds after which a partial block is handed off anyway: at most about
+            this much is lost if the process is killed.
         live_url: a Rerun gRPC URL (e.g. ``rerun+http://127.0.0.1:9876/proxy``) to stream the .rrd
             data to a live viewer as well.
+
+    Attributes:
+        producer_wait_s: seconds the training thread spent waiting on full writer queues.
+        records_written: step records handed to the writers so far.
     """
 
     def __init__(
@@ -377,7 +95,7 @@ class Recorder:
         application_id: str = APPLICATION_ID,
         extra_metadata: Mapping[str, str] | None = None,
         overwrite: bool = False,
-        block_rows: int = 8192,
+        block_rows: int = STEP_CHUNK_ROWS,
         queue_blocks: int = 8,
         flush_interval: float = 1.0,
         live_url: str | None = None,
@@ -400,10 +118,10 @@ class Recorder:
         self.step_codecs: dict[str, StepCodec] = {}
         self.vector_dims: dict[str, int] = {}
         self.vector_layouts: dict[str, dict] = {}
-        self._sinks: list[_Sink] = []
-        self._blocks: dict[str, _StepBlock] = {}
-        self._vector_blocks: dict[str, _VectorBlock] = {}  # the block each stream is filling
-        self._full_vector_blocks: list[_VectorBlock] = []
+        self._sinks: list[Sink] = []
+        self._blocks: dict[str, StepBlock] = {}
+        self._vector_blocks: dict[str, VectorBlock] = {}  # the block each stream is filling
+        self._full_vector_blocks: list[VectorBlock] = []
         self._vector_capacity: dict[str, int] = {}  # grows while a stream fills its blocks
         self._vector_bytes = 0
         self._events: list = []
@@ -433,57 +151,30 @@ class Recorder:
         if self._started:
             raise RuntimeError("streams must be declared before start()")
 
-    # --- metadata ------------------------------------------------------------------------------
-
-    def run_metadata(self) -> dict[str, str]:
-        streams = {
-            name: [{"name": f.name, "shape": list(f.shape), "dtype": f.dtype} for f in codec.fields]
-            for name, codec in self.step_codecs.items()
-        }
-        return {
-            "format_version": str(FORMAT_VERSION),
-            "run_id": self.run_id,
-            "seed": "" if self.seed is None else str(self.seed),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "git_commit": git_commit() or "",
-            "versions": json.dumps(dict(package_versions()), sort_keys=True),
-            "config": json.dumps(self.config, sort_keys=True, default=str),
-            "weights_every": str(self.weights_every),
-            "application_id": self.application_id,
-            "step_streams": json.dumps(streams),
-            "vector_streams": json.dumps(self.vector_dims),
-            **self.extra_metadata,
-        }
-
-    def metadata_markdown(self) -> str:
-        lines = [f"# Run `{self.run_id}`", "", f"seed: {self.seed}", "", "## Config", "", "```json"]
-        lines += [json.dumps(self.config, indent=2, sort_keys=True, default=str), "```"]
-        return "\n".join(lines)
-
-    def blueprint(self):
-        """The default Rerun layout: one time-series plot per field of each step stream."""
-        import rerun.blueprint as rrb
-
-        views = []
-        for stream, codec in self.step_codecs.items():
-            for spec in codec.fields:
-                views.append(
-                    rrb.TimeSeriesView(origin=f"{stream}/{spec.name}", name=f"{stream}: {spec.name}")
-                )
-        for name in self.vector_dims:
-            views.append(rrb.TimeSeriesView(origin=f"vectors/{name}/norm", name=f"‖{name}‖"))
-        return rrb.Blueprint(
-            rrb.Tabs(
-                rrb.Grid(*views, name="Training"),
-                rrb.Vertical(
-                    rrb.TextDocumentView(origin="run/metadata"), rrb.TextLogView(origin="events"), name="Run"
-                ),
-            ),
-            rrb.TimePanel(timeline="step"),
-            collapse_panels=False,
-        )
-
     # --- lifecycle -----------------------------------------------------------------------------
+
+    def _run_spec(self) -> RunSpec:
+        fields = {name: codec.fields for name, codec in self.step_codecs.items()}
+        metadata = run_metadata(
+            run_id=self.run_id,
+            seed=self.seed,
+            config=self.config,
+            weights_every=self.weights_every,
+            application_id=self.application_id,
+            step_streams=fields,
+            vector_dims=self.vector_dims,
+            extra=self.extra_metadata,
+        )
+        return RunSpec(
+            run_id=self.run_id,
+            seed=self.seed,
+            config=self.config,
+            application_id=self.application_id,
+            step_codecs=dict(self.step_codecs),
+            vector_dims=dict(self.vector_dims),
+            vector_layouts=dict(self.vector_layouts),
+            metadata=metadata,
+        )
 
     def start(self) -> Recorder:
         """Create the files, write the metadata and start the writer threads."""
@@ -491,19 +182,21 @@ class Recorder:
             return self
         if not self.step_codecs and not self.vector_dims:
             raise ValueError("declare at least one stream before start()")
-        for path in (self.path, self.rrd_path):
-            if path is not None and path.exists() and not self.overwrite:
-                raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)")
-        self._sinks.append(_McapSink(self.path, self.queue_blocks, self, self.overwrite))
+        for path in (self.path, self.rrd_path):  # neither file is created if either is refused
+            if path is not None:
+                refuse_existing(path, self.overwrite)
+        run = self._run_spec()
+        options = dict(overwrite=self.overwrite, queue_size=self.queue_blocks)
+        self._sinks.append(McapSink(self.path, run, **options))
         if self.rrd_path is not None:
             try:
-                self._sinks.append(_RrdSink(self.rrd_path, self.queue_blocks, self, self.overwrite))
+                self._sinks.append(RerunSink(self.rrd_path, run, live_url=self.live_url, **options))
             except BaseException:
                 self._sinks[0].finish()
                 raise
         for sink in self._sinks:
             sink.thread.start()
-        self._blocks = {name: _StepBlock(codec, self.block_rows) for name, codec in self.step_codecs.items()}
+        self._blocks = {name: StepBlock(codec, self.block_rows) for name, codec in self.step_codecs.items()}
         self._started = True
         self._t0_wall_ns = time.time_ns()
         self._t0_mono_ns = time.monotonic_ns()
@@ -587,7 +280,7 @@ class Recorder:
         return self._now_ns()
 
     #: Vector chunks are cut at about this many bytes, so reading one never inflates a huge buffer.
-    vector_chunk_bytes = 4 * 2**20
+    vector_chunk_bytes = VECTOR_CHUNK_BYTES
 
     def record_vector(self, name: str, step: int, episode: int, sim_time: float, values: Any) -> None:
         """Record one vector (copied now, so the caller may keep mutating its buffer)."""
@@ -597,8 +290,8 @@ class Recorder:
             raise ValueError(f"vector {name!r} has {dim} values, got {source.size}")
         block = self._vector_blocks.get(name)
         if block is None:
-            capacity = self._vector_capacity.get(name, 16)
-            block = self._vector_blocks[name] = _VectorBlock(name, dim, capacity)
+            capacity = self._vector_capacity.get(name, FIRST_VECTOR_BLOCK)
+            block = self._vector_blocks[name] = VectorBlock(name, dim, capacity)
         i = block.count
         block.values[i] = source.reshape(-1)
         block.steps[i], block.episodes[i], block.sim_times[i] = step, episode, sim_time
@@ -610,7 +303,7 @@ class Recorder:
                 2 * block.capacity, max(1, self.vector_chunk_bytes // (4 * dim))
             )
         self._vector_bytes += 4 * dim
-        if self._vector_bytes >= 16 * 2**20:
+        if self._vector_bytes >= HANDOFF_VECTOR_BYTES:
             self._handoff()
 
     def event(self, kind: str, message: str, step: int, episode: int, sim_time: float) -> None:
@@ -624,14 +317,14 @@ class Recorder:
             if sink.error is not None:
                 raise RecorderError(sink.path, f"writing failed: {type(sink.error).__name__}: {sink.error}")
 
-    def _take_batch(self) -> _Batch:
+    def _take_batch(self) -> Batch:
         """Everything recorded since the last hand-off; the producer starts on fresh blocks."""
         for block in self._blocks.values():  # the wall_time timeline, from the log times in one go
             np.divide(block.log_time[: block.count], 1e9, out=block.columns["wall_time"][: block.count])
         vectors = self._full_vector_blocks + [b for b in self._vector_blocks.values() if b.count]
-        batch = _Batch(self._blocks, vectors, self._events)
+        batch = Batch(self._blocks, vectors, self._events)
         self.records_written += sum(b.count for b in self._blocks.values())
-        self._blocks = {name: _StepBlock(codec, self.block_rows) for name, codec in self.step_codecs.items()}
+        self._blocks = {name: StepBlock(codec, self.block_rows) for name, codec in self.step_codecs.items()}
         self._vector_blocks, self._full_vector_blocks = {}, []
         self._vector_bytes, self._events = 0, []
         return batch
@@ -643,7 +336,7 @@ class Recorder:
         for sink in self._sinks:
             self._put(sink, batch)
 
-    def _put(self, sink: _Sink, item: Any) -> None:
+    def _put(self, sink: Sink, item: Any) -> None:
         try:
             sink.queue.put_nowait(item)
             return
@@ -678,85 +371,4 @@ class Recorder:
         self.check()
 
 
-class RecorderGroup:
-    """Step records of several recorders taken in lockstep, buffered together.
-
-    A lockstep producer (K agents, one row each per step) writes one row of K values per field
-    with :meth:`record`; every ``rows`` steps (or ``flush_interval`` / 4 seconds) the group hands
-    each recorder its column slice in one :meth:`Recorder.record_steps` call. The per-step cost is
-    then one array assignment per field, whatever K is.
-    """
-
-    def __init__(self, recorders: list[Recorder], stream: str, rows: int = 512) -> None:
-        self.recorders = list(recorders)
-        self.stream = stream
-        self.rows = rows
-        codec = self.recorders[0].step_codecs[stream]
-        self.fields = codec.fields
-        k = len(self.recorders)
-        self._columns = {
-            f.name: np.empty((rows, k, *f.shape), np.bool_ if f.dtype == "bool" else f.dtype)
-            for f in self.fields
-        }
-        self._steps = np.empty(rows, np.uint64)
-        self._episodes = np.empty((rows, k), np.uint32)
-        self._sim_times = np.empty((rows, k), np.float64)
-        self._log_times = np.empty(rows, np.int64)
-        self._count = 0
-        self._interval = self.recorders[0].flush_interval / 4
-        self._last = time.monotonic()
-
-    def record(self, step: int, episodes: np.ndarray, sim_times: np.ndarray, **values: np.ndarray) -> None:
-        """One lockstep row: ``values[name]`` has shape (K, *field shape)."""
-        i = self._count
-        self._steps[i] = step
-        self._episodes[i] = episodes
-        self._sim_times[i] = sim_times
-        self._log_times[i] = self.recorders[0].now_ns()
-        columns = self._columns
-        for name, value in values.items():
-            columns[name][i] = value
-        self._count = i + 1
-        if self._count == self.rows or time.monotonic() - self._last >= self._interval:
-            self.flush()
-
-    def flush(self) -> None:
-        """Hand every recorder its rows so far."""
-        n = self._count
-        if n:
-            steps, logs = self._steps[:n], self._log_times[:n]
-            for k, rec in enumerate(self.recorders):
-                rec.record_steps(
-                    self.stream,
-                    steps,
-                    self._episodes[:n, k],
-                    self._sim_times[:n, k],
-                    logs,
-                    {name: col[:n, k] for name, col in self._columns.items()},
-                )
-        self._count = 0
-        self._last = time.monotonic()
-
-    def remove(self, indices: list[int]) -> None:
-        """Flush, then drop the recorders at ``indices`` (e.g. agents that finished)."""
-        self.flush()
-        keep = [i for i in range(len(self.recorders)) if i not in set(indices)]
-        self.recorders = [self.recorders[i] for i in keep]
-        self._columns = {name: np.ascontiguousarray(col[:, keep]) for name, col in self._columns.items()}
-        self._episodes = np.ascontiguousarray(self._episodes[:, keep])
-        self._sim_times = np.ascontiguousarray(self._sim_times[:, keep])
-
-
-__all__ = [
-    "APPLICATION_ID",
-    "DEFAULT_WEIGHTS_EVERY",
-    "EVENTS_TOPIC",
-    "FORMAT_VERSION",
-    "PROFILE",
-    "TIMELINE_FIELDS",
-    "FieldSpec",
-    "Recorder",
-    "RecorderGroup",
-    "step_topic",
-    "vector_topic",
-]
+__all__ = ["DEFAULT_WEIGHTS_EVERY", "FIRST_VECTOR_BLOCK", "HANDOFF_VECTOR_BYTES", "Recorder"]

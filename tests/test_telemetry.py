@@ -27,12 +27,14 @@ from telemetry import (
     RecordingExistsError,
     RecordingNotFoundError,
     RecordingWarning,
+    StreamNotFoundError,
     TruncatedRecordingError,
     UnsupportedVersionError,
     open_recording,
     recover_recording,
 )
-from telemetry.reader import _walk
+from telemetry.format import VECTOR_CHUNK_BYTES, sequence
+from telemetry.scan import walk
 
 RERUN = [sys.executable, "-m", "rerun"]
 SPECIAL = np.array([np.nan, -0.0, 0.0, 5e-324, -2.2e-308, np.inf, -np.inf, 1.5])
@@ -165,8 +167,8 @@ def test_step_streams_and_vectors_never_share_a_chunk(tmp_path):
     path = tmp_path / "every.mcap"
     _write_run(path, steps=3000, weights_every=1, rrd=False, block_rows=256)
     with open(path, "rb") as f:
-        layout = _walk(f, path.stat().st_size)
-    topics = {cid: topic for cid, (topic, *_rest) in layout.channels.items()}
+        layout = walk(f, path)
+    topics = {cid: channel.topic for cid, channel in layout.channels.items()}
     kinds = [{topics[c].startswith("/vectors/") for c in chunk.channels} for chunk in layout.chunks]
     assert len(layout.chunks) > 10
     assert all(len(k) == 1 for k in kinds)  # so reading scalars never decompresses weights
@@ -184,6 +186,29 @@ def test_vectorised_vector_records_equal_the_one_message_encoder():
     for i in range(5):
         expected = encode_vector(int(steps[i]), int(episodes[i]), sim[i], wall[i], matrix[i])
         assert records[i].tobytes() == expected
+
+
+def test_sequence_is_the_step_modulo_2_to_the_32(tmp_path):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "late.mcap"
+    steps = [2**32 - 1, 2**32, 2**32 + 5, 2**40 + 7]
+    with Recorder(path, weights_every=1) as rec:
+        rec.add_step_stream("train", [FieldSpec("x")])
+        rec.add_vector_stream("w", 3)
+        rec.start()
+        for s in steps:
+            rec.record_step("train", s, 0, 0.0, x=1.0)
+            rec.record_vector("w", s, 0, 0.0, np.zeros(3, np.float32))
+        rec.event("diverged", "late", steps[-1], 0, 0.0)
+    sequences: dict[str, list[int]] = {}
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f, validate_crcs=True).iter_messages():
+            sequences.setdefault(channel.topic, []).append(message.sequence)
+    expected = [s % 2**32 for s in steps]
+    assert sequences == {"/train": expected, "/vectors/w": expected, "/events": expected[-1:]}
+    assert [sequence(s) for s in steps] == expected
+    assert sequence(np.array(steps, np.uint64)).tolist() == expected
 
 
 # --- Third-party readers -------------------------------------------------------------------------
@@ -409,7 +434,7 @@ def test_ctrl_c_finishes_both_files_cleanly(tmp_path):
 def _flip_byte_in_first_chunk(src: Path, dst: Path):
     data = bytearray(src.read_bytes())
     with open(src, "rb") as f:
-        chunk = _walk(f, len(data)).chunks[0]
+        chunk = walk(f, src).chunks[0]
     data[chunk.offset + 9 + chunk.length - 20] ^= 0x01
     dst.write_bytes(bytes(data))
 
@@ -492,6 +517,116 @@ def test_truncated_recording_salvages_in_python_and_exits_2_in_inspect(tmp_path)
     assert out.returncode == 2 and "no footer" in out.stderr and "Traceback" not in out.stderr
 
 
+MISSING = {  # lookup -> (what it names, a name it must list as existing)
+    "scalars": (lambda rec: rec.scalars("nope"), "step stream", "train"),
+    "vectors": (lambda rec: rec.vectors("nope"), "vector stream", "actor"),
+    "iter_vectors": (lambda rec: next(rec.iter_vectors("nope")), "vector stream", "actor"),
+    "vector_timelines": (lambda rec: rec.vector_timelines("nope"), "vector stream", "actor"),
+    "attachment": (lambda rec: rec.attachment("nope"), "attachment", "config.json"),
+    "topic": (lambda rec: rec._channel_id("nope"), "topic", "/vectors/actor"),
+}
+
+
+@pytest.mark.parametrize("lookup", sorted(MISSING))
+def test_missing_streams_raise_stream_not_found_naming_what_exists(lookup, run):
+    get, kind, existing = MISSING[lookup]
+    with open_recording(run[0]) as rec, pytest.raises(StreamNotFoundError) as info:
+        get(rec)
+    error = info.value
+    assert isinstance(error, RecordingError) and not isinstance(error, KeyError)
+    assert (error.kind, error.name, error.path) == (kind, "nope", run[0])
+    assert existing in error.available
+    assert str(error).startswith(f"{run[0]}: no {kind} 'nope'") and repr(existing) in str(error)
+
+
+def test_bad_chunks_is_on_every_recording(run, tmp_path):
+    with open_recording(run[0]) as rec:
+        assert not rec.salvaged and rec.bad_chunks == 0 and rec.lost_bytes == 0
+    whole = tmp_path / "whole.mcap"
+    _write_run(whole, steps=3000, rrd=False, block_rows=256)
+    with open(whole, "rb") as f:
+        chunks = walk(f, whole).chunks
+    data = bytearray(whole.read_bytes())
+    data[chunks[1].offset + 9 + chunks[1].length - 20] ^= 0x01
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bytes(data[: len(data) * 2 // 3]))
+    with pytest.warns(RecordingWarning, match="skipped 1 that fail their CRC"), open_recording(cut) as rec:
+        assert rec.salvaged and rec.bad_chunks == 1 and rec.lost_bytes > 0
+        with pytest.raises(StreamNotFoundError, match="'actor'"):
+            rec.vectors("nope")
+    report = recover_recording(cut, tmp_path / "fixed.mcap")
+    assert report.chunks_dropped == 1 and report.bytes_lost > 0
+    with open_recording(tmp_path / "fixed.mcap") as rec:
+        assert not rec.salvaged and rec.bad_chunks == 0
+
+
+def test_recover_streams_a_large_recording_in_the_documented_format(tmp_path):
+    """Tens of MB of vectors, cut short: recovery holds about one chunk at a time, writes vector
+    chunks uncompressed and step and event chunks with zstd, and mcap's reader checks every CRC."""
+    import shutil
+    import tracemalloc
+
+    from mcap.reader import make_reader
+
+    from telemetry.wire import decode_vector_head
+
+    dim, count = 10_000, 1200  # 48 MB of float32 vectors: about a dozen 4 MB vector chunks
+    whole, broken, fixed = tmp_path / "whole.mcap", tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
+    row = np.arange(dim, dtype=np.float32)
+    with Recorder(whole, weights_every=1, block_rows=256) as rec:
+        rec.add_step_stream("train", [FieldSpec("x"), FieldSpec("state", (7,))])
+        rec.add_vector_stream("actor", dim)
+        rec.start()
+        for s in range(count):
+            rec.record_step("train", s, s // 100, 0.0, x=float(s), state=np.full(7, s))
+            rec.record_vector("actor", s, s // 100, 0.0, row + s)
+            if s == 10:
+                rec.event("diverged", "early", s, 0, 0.0)
+    shutil.copy(whole, broken)
+    os.truncate(broken, broken.stat().st_size * 9 // 10)  # cut inside a chunk: no summary, no footer
+    size = broken.stat().st_size
+    assert size > 10 * VECTOR_CHUNK_BYTES
+
+    tracemalloc.start()
+    try:
+        report = recover_recording(broken, fixed)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    print(f"recovering {size / 1e6:.1f} MB: peak traced memory {peak / 1e6:.1f} MB")
+    # One chunk read and one writable copy of its records (~4 MB each); buffering the file would take
+    # ten times more.
+    assert peak < 3 * VECTOR_CHUNK_BYTES < size / 3
+    assert report.chunks_dropped == 0 and report.bytes_lost > 0 and report.chunks_kept > 10
+
+    with open(fixed, "rb") as f:
+        summary = make_reader(f).get_summary()
+    topics = {cid: channel.topic for cid, channel in summary.channels.items()}
+    compression: dict[str, set[str]] = {}
+    for index in summary.chunk_indexes:
+        (cid,) = index.message_index_offsets  # one channel per chunk
+        compression.setdefault(topics[cid], set()).add(index.compression)
+    assert compression == {"/train": {"zstd"}, "/vectors/actor": {""}, "/events": {"zstd"}}
+    assert len(summary.chunk_indexes) == report.chunks_kept  # one output chunk per input chunk
+
+    counts: dict[str, int] = {}
+    with open(fixed, "rb") as f:
+        for _, channel, message in make_reader(f, validate_crcs=True).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/vectors/actor":
+                assert message.sequence == sequence(decode_vector_head(message.data)[0])
+    assert sum(counts.values()) == report.messages == summary.statistics.message_count
+    with pytest.warns(RecordingWarning), open_recording(broken) as salvaged, open_recording(fixed) as rec:
+        assert counts == {t: n for t, n in salvaged.message_counts().items() if n}
+        np.testing.assert_array_equal(rec.scalars("train")["x"], salvaged.scalars("train")["x"])
+        batches = zip(rec.iter_vectors("actor"), salvaged.iter_vectors("actor"), strict=True)
+        for (steps, matrix), (steps0, matrix0) in batches:
+            np.testing.assert_array_equal(steps, steps0)
+            np.testing.assert_array_equal(matrix, matrix0)
+        assert rec.events() == salvaged.events() and json.loads(rec.attachment("config.json")) == {}
+        assert rec.metadata == salvaged.metadata and not rec.salvaged
+
+
 def test_nothing_is_overwritten_without_being_asked(run, tmp_path):
     path = tmp_path / "exists.mcap"
     path.write_bytes(b"precious")
@@ -527,15 +662,15 @@ def test_nothing_is_overwritten_without_being_asked(run, tmp_path):
 
 
 def test_a_slow_writer_makes_the_producer_wait_and_loses_nothing(tmp_path, monkeypatch):
-    from telemetry import recorder as recorder_module
+    from telemetry import sinks
 
-    original = recorder_module._McapSink.write
+    original = sinks.McapSink.write
 
     def slow_write(self, batch):
         time.sleep(0.05)
         original(self, batch)
 
-    monkeypatch.setattr(recorder_module._McapSink, "write", slow_write)
+    monkeypatch.setattr(sinks.McapSink, "write", slow_write)
     path = tmp_path / "slow.mcap"
     rec = Recorder(path, block_rows=16, queue_blocks=1)
     rec.add_step_stream("train", [FieldSpec("x")])
@@ -549,12 +684,12 @@ def test_a_slow_writer_makes_the_producer_wait_and_loses_nothing(tmp_path, monke
 
 
 def test_a_writer_failure_surfaces_in_the_producer(tmp_path, monkeypatch):
-    from telemetry import recorder as recorder_module
+    from telemetry import sinks
 
     def broken_write(self, batch):
         raise OSError("No space left on device")
 
-    monkeypatch.setattr(recorder_module._McapSink, "write", broken_write)
+    monkeypatch.setattr(sinks.McapSink, "write", broken_write)
     rec = Recorder(tmp_path / "full.mcap", block_rows=8)
     rec.add_step_stream("train", [FieldSpec("x")])
     rec.start()

@@ -1,0 +1,334 @@
+"""Reading recordings back: metadata, step streams, vectors and events.
+
+A recording is read from its top-level records (see :mod:`telemetry.scan`), not from its summary,
+so a file whose writer was killed - no summary, no footer - reads the same way: every complete
+chunk whose CRC checks is used, and one warning says what was lost. Chunks are decompressed only
+when a stream inside them is read, and step streams are stored in chunks apart from vectors, so
+reading scalars never pays for weights.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from telemetry.errors import (
+    CorruptRecordingError,
+    ForeignRecordingError,
+    StreamNotFoundError,
+    TruncatedRecordingError,
+    UnsupportedVersionError,
+)
+from telemetry.format import (
+    EVENTS_TOPIC,
+    FORMAT_VERSION,
+    PROFILE,
+    RUN_METADATA,
+    layout_metadata,
+    step_topic,
+    vector_topic,
+)
+from telemetry.scan import ChunkRef, check_file, iter_messages, message_runs, read_chunk, visit_chunks, walk
+from telemetry.wire import FieldSpec, StepCodec, decode_event, decode_vector_head, vector_payload_offset
+
+#: A file with another profile and no run metadata is called foreign (not ours) once this many bytes
+#: of it are readable: a shorter one is an rl-landscape file cut inside its header.
+FOREIGN_AFTER_BYTES = 4096
+_EVENT_KEYS = ("step", "episode", "sim_time", "wall_time", "kind", "message")  # decode_event's order
+#: A batch size no stream reaches: :meth:`Recording.vectors` takes the whole stream as one batch.
+_ONE_BATCH = 2**62
+
+
+class RecordingWarning(UserWarning):
+    """A recording was readable only in part (e.g. its writer was killed)."""
+
+
+class Recording:
+    """A recording opened for reading; see :func:`open_recording`.
+
+    Lookups of a stream, topic or attachment the recording does not hold raise
+    :class:`StreamNotFoundError`, which names the ones it does hold.
+
+    Attributes:
+        path: the MCAP file.
+        run_id, seed, config, format_version: from the run metadata.
+        metadata: the run metadata record, JSON fields decoded.
+        layouts: per vector stream, the layout recorded with it (names, shapes, order...).
+        step_streams: per step stream, its fields (:class:`FieldSpec`).
+        vector_streams: per vector stream, its dimension.
+        salvaged: True if the file had no footer and only its complete chunks were read.
+        bad_chunks: chunks left out because they fail their CRC (salvaged files only; 0 otherwise,
+            where a damaged chunk raises :class:`CorruptRecordingError` when it is read).
+        lost_bytes: trailing bytes that could not be read (0 for a complete file).
+    """
+
+    def __init__(self, path: str | Path, *, salvage: bool = True) -> None:
+        self.path = Path(path)
+        check_file(self.path)
+        self._file = open(self.path, "rb")  # noqa: SIM115 (closed by close())
+        try:
+            self._open(salvage)
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _open(self, salvage: bool) -> None:
+        size = self.path.stat().st_size
+        layout = self._layout = walk(self._file, self.path)
+        run = layout.metadata.get(RUN_METADATA)
+        if run is None:
+            if layout.profile != PROFILE and (layout.complete or layout.end_of_data > FOREIGN_AFTER_BYTES):
+                raise ForeignRecordingError(
+                    self.path,
+                    f"is an MCAP file but not an rl-landscape recording (profile {layout.profile!r})",
+                )
+            raise CorruptRecordingError(self.path, "truncated before its run metadata: nothing to read")
+        try:
+            version = int(run.get("format_version", "0"))
+        except ValueError:
+            version = -1
+        if version > FORMAT_VERSION:
+            raise UnsupportedVersionError(
+                self.path,
+                f"format version {version} is newer than this package reads ({FORMAT_VERSION}); upgrade",
+            )
+        if version < 1:
+            raise CorruptRecordingError(self.path, f"bad format version {run.get('format_version')!r}")
+        self.salvaged = not layout.complete
+        self.lost_bytes = size - layout.end_of_data
+        self.bad_chunks = 0
+        if self.salvaged:
+            if not salvage:
+                raise TruncatedRecordingError(
+                    self.path, "has no footer (its writer did not finish); pass salvage=True"
+                )
+            self._salvage_chunks()
+        try:
+            self.metadata: dict[str, Any] = dict(run)
+            for key in ("config", "versions", "step_streams", "vector_streams"):
+                self.metadata[key] = json.loads(run[key])
+        except (KeyError, json.JSONDecodeError) as exc:
+            raise CorruptRecordingError(self.path, f"run metadata is malformed ({exc})") from None
+        self.run_id: str = run["run_id"]
+        self.seed = int(run["seed"]) if run.get("seed") else None
+        self.config: dict[str, Any] = self.metadata["config"]
+        self.format_version = version
+        self.step_streams = {
+            name: [FieldSpec(f["name"], tuple(f["shape"]), f["dtype"]) for f in specs]
+            for name, specs in self.metadata["step_streams"].items()
+        }
+        self.vector_streams: dict[str, int] = {k: int(v) for k, v in self.metadata["vector_streams"].items()}
+        self.layouts = {}
+        for name in self.vector_streams:
+            entry = layout.metadata.get(layout_metadata(name))
+            self.layouts[name] = json.loads(entry["layout"]) if entry else {"dim": self.vector_streams[name]}
+        self._codecs = {name: StepCodec(name, specs) for name, specs in self.step_streams.items()}
+        self._topic_ids = {channel.topic: cid for cid, channel in layout.channels.items()}
+        self._cache: dict[str, Any] = {}
+
+    def _salvage_chunks(self) -> None:
+        """Keep only complete, CRC-valid chunks of a file without footer; warn once."""
+        good: list[ChunkRef] = []
+
+        def keep(chunk: ChunkRef, data: bytes) -> None:
+            # Without a summary, schemas and channels may be found only inside the chunks.
+            seen = {run.channel_id for run in message_runs(data, self._layout)}
+            if chunk.channels is None:
+                chunk.channels = seen
+            good.append(chunk)
+
+        self.bad_chunks = visit_chunks(self._file, self._layout.chunks, self.path, keep)
+        self._layout.chunks = good
+        bad = self.bad_chunks
+        warnings.warn(
+            f"{self.path}: no footer (the writer did not finish); salvaged {len(good)} complete chunks"
+            + (f", skipped {bad} that fail their CRC" if bad else "")
+            + f", {self.lost_bytes} trailing bytes unreadable",
+            RecordingWarning,
+            stacklevel=3,
+        )
+
+    # --- context manager ---------------------------------------------------------------------
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    # --- low level ----------------------------------------------------------------------------
+
+    def _channel_id(self, topic: str) -> int:
+        try:
+            return self._topic_ids[topic]
+        except KeyError:
+            raise StreamNotFoundError(self.path, "topic", topic, self._topic_ids) from None
+
+    def _iter_payloads(self, topic: str):
+        if topic not in self._topic_ids and self.salvaged:
+            return  # declared in the metadata, but no complete chunk of it survived
+        cid = self._channel_id(topic)
+        for chunk in self._layout.chunks:
+            if chunk.channels is not None and cid not in chunk.channels:
+                continue
+            data = read_chunk(self._file, chunk, self.path)
+            for _, log_time, payload in iter_messages(data, {cid}):
+                yield log_time, payload
+
+    @property
+    def topics(self) -> dict[str, dict[str, Any]]:
+        """Topic -> schema name, encoding and channel metadata."""
+        out = {}
+        for channel in self._layout.channels.values():
+            schema = self._layout.schemas.get(channel.schema_id)
+            out[channel.topic] = {
+                "schema": schema.name if schema is not None else "",
+                "encoding": channel.message_encoding,
+                "metadata": channel.metadata,
+            }
+        return out
+
+    def message_counts(self) -> dict[str, int]:
+        """Messages per topic (reads every chunk's records, not the payloads' contents)."""
+        counts = dict.fromkeys(self._topic_ids, 0)
+        names = {cid: topic for topic, cid in self._topic_ids.items()}
+        every = set(names)
+        for chunk in self._layout.chunks:
+            for cid, _, _ in iter_messages(read_chunk(self._file, chunk, self.path), every):
+                counts[names[cid]] += 1
+        return counts
+
+    def verify(self) -> int:
+        """Decompress and CRC-check every chunk; returns how many there are."""
+        for chunk in self._layout.chunks:
+            read_chunk(self._file, chunk, self.path)
+        return len(self._layout.chunks)
+
+    def attachment(self, name: str) -> bytes:
+        """The data of the attachment called ``name`` (e.g. ``config.json``)."""
+        for attachment in self._layout.attachments:
+            if attachment.name == name:
+                return attachment.data
+        held = [a.name for a in self._layout.attachments]
+        raise StreamNotFoundError(self.path, "attachment", name, held)
+
+    # --- step streams ---------------------------------------------------------------------------
+
+    def scalars(self, stream: str) -> dict[str, np.ndarray]:
+        """All records of a step stream as arrays: ``step``, ``episode``, ``sim_time``, ``wall_time``
+        and every field (shape (N,) or (N, n)). Bit-exact."""
+        key = "steps:" + stream
+        if key not in self._cache:
+            if stream not in self._codecs:
+                raise StreamNotFoundError(self.path, "step stream", stream, self._codecs)
+            codec = self._codecs[stream]
+            parts = [bytes(payload) for _, payload in self._iter_payloads(step_topic(stream))]
+            try:
+                records = codec.decode(b"".join(parts), len(parts))
+            except ValueError as exc:
+                raise CorruptRecordingError(self.path, str(exc)) from None
+            out = {name: np.array(records[name]).astype(np.int64) for name in ("step", "episode")}
+            out.update({name: np.array(records[name]) for name in ("sim_time", "wall_time")})
+            for spec in codec.fields:
+                values = np.array(records[spec.name])
+                out[spec.name] = values.astype(bool) if spec.dtype == "bool" else values
+            self._cache[key] = out
+        return {k: v.copy() for k, v in self._cache[key].items()}
+
+    def events(self) -> list[dict[str, Any]]:
+        """Recorded events (e.g. ``diverged``), in order: dicts of ``step``, ``episode``,
+        ``sim_time``, ``wall_time``, ``kind`` and ``message``."""
+        payloads = self._iter_payloads(EVENTS_TOPIC)
+        return [dict(zip(_EVENT_KEYS, decode_event(bytes(payload)), strict=True)) for _, payload in payloads]
+
+    # --- vectors ------------------------------------------------------------------------------
+
+    def _vector_dim(self, name: str) -> int:
+        try:
+            return self.vector_streams[name]
+        except KeyError:
+            raise StreamNotFoundError(self.path, "vector stream", name, self.vector_streams) from None
+
+    def iter_vectors(
+        self,
+        name: str,
+        *,
+        batch_size: int = 256,
+        steps: tuple[int, int] | None = None,
+        episodes: tuple[int, int] | None = None,
+        stride: int = 1,
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Yield ``(steps, matrix)`` batches of a vector stream, at most ``batch_size`` rows each,
+        without holding the whole stream in memory. ``steps``/``episodes`` are inclusive ranges;
+        ``stride`` keeps every k-th of the records that pass them."""
+        dim = self._vector_dim(name)
+        if stride < 1 or batch_size < 1:
+            raise ValueError("stride and batch_size must be positive")
+        offset = vector_payload_offset(dim)
+        expected = offset + 4 * dim
+        kept, rows, row_steps = 0, [], []
+        for _, payload in self._iter_payloads(vector_topic(name)):
+            if len(payload) != expected:
+                raise CorruptRecordingError(self.path, f"vector {name!r}: record of {len(payload)} bytes")
+            step, episode, _, _ = decode_vector_head(payload)
+            if steps is not None and not steps[0] <= step <= steps[1]:
+                continue
+            if episodes is not None and not episodes[0] <= episode <= episodes[1]:
+                continue
+            kept += 1
+            if (kept - 1) % stride:
+                continue
+            rows.append(np.frombuffer(payload, dtype=np.float32, count=dim, offset=offset))
+            row_steps.append(step)
+            if len(rows) == batch_size:
+                yield np.array(row_steps, dtype=np.int64), np.stack(rows)  # stack copies out of the chunk
+                rows, row_steps = [], []
+        if rows:
+            yield np.array(row_steps, dtype=np.int64), np.stack(rows)
+
+    def vectors(
+        self,
+        name: str,
+        *,
+        steps: tuple[int, int] | None = None,
+        episodes: tuple[int, int] | None = None,
+        stride: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A vector stream as ``(steps, matrix)``: int64 steps (N,), float32 matrix (N, D), bit-exact."""
+        only = self.iter_vectors(name, batch_size=_ONE_BATCH, steps=steps, episodes=episodes, stride=stride)
+        for batch in only:
+            return batch  # a single batch: one copy out of the chunks
+        return np.zeros(0, np.int64), np.zeros((0, self.vector_streams[name]), np.float32)
+
+    def vector_timelines(self, name: str) -> dict[str, np.ndarray]:
+        """``step``, ``episode``, ``sim_time``, ``wall_time`` of every record of a vector stream."""
+        self._vector_dim(name)
+        heads = [decode_vector_head(payload) for _, payload in self._iter_payloads(vector_topic(name))]
+        cols = np.array(heads, dtype=np.float64).reshape(-1, 4)
+        return {
+            "step": cols[:, 0].astype(np.int64),
+            "episode": cols[:, 1].astype(np.int64),
+            "sim_time": cols[:, 2],
+            "wall_time": cols[:, 3],
+        }
+
+
+def open_recording(path: str | Path, *, salvage: bool = True) -> Recording:
+    """Open an rl-landscape MCAP recording.
+
+    Raises a :class:`RecordingError` subclass naming the file and the problem for anything that is not
+    a readable recording. A file without footer (writer killed) is read from its complete chunks with
+    one :class:`RecordingWarning`, unless ``salvage=False``.
+    """
+    return Recording(path, salvage=salvage)
+
+
+__all__ = ["FOREIGN_AFTER_BYTES", "Recording", "RecordingWarning", "open_recording"]
