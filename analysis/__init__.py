@@ -1,50 +1,81 @@
 """Offline analyzers over recordings: PCA planes, loss grids, the paper's four indices (Table 1).
 
-Reads recordings through ``telemetry.open_recording``; never needs a live trainer.
+Reads recordings through ``telemetry.open_recording``; never needs a live trainer. Modules:
+``recorded`` (what is read from a training recording), ``networks`` (MLPs rebuilt from recorded
+layouts), ``planes`` (PCA and random planes), ``losses`` (batched losses over weight rows),
+``grids`` (loss landscapes on a plane), ``indices`` (sharpness, curvature, basin),
+``trajectories`` (TD and weight trajectories), ``run`` (one run end to end: ``analyse``,
+``analyse_file``, the report; not imported here, as it loads Rerun), ``rerun_log`` (Rerun views).
 """
 
-from analysis.core import (
-    ActorTDTrajectory,
-    AnalysisError,
+from analysis.errors import AnalysisError
+from analysis.grids import (
+    GRID_MEMORY_BUDGET,
+    GridOptions,
     Landscape,
-    MLPSpec,
-    Plane,
-    StateTD,
     actor_landscape,
-    actor_loss,
-    actor_td_trajectory,
+    check_resolution,
     critic_landscape,
-    critic_match_loss,
     evaluate_plane,
+    evaluate_rows,
     grid_axes,
-    landscape_indices,
+    grid_chunk,
+)
+from analysis.indices import landscape_indices, sharpness
+from analysis.losses import (
+    WeightLoss,
+    actor_loss,
+    actor_training_loss,
+    critic_match_loss,
+    critic_training_loss,
+)
+from analysis.networks import MLPSpec, Workspace, torch_device
+from analysis.planes import Plane, pca_plane, random_plane, streaming_pca_plane, trajectory_plane
+from analysis.recorded import Checkpoints, RecordedTask, checkpoints, training_loss
+from analysis.trajectories import (
+    ActorTDTrajectory,
+    StateTD,
+    actor_td_trajectory,
     last_episode_traces,
-    pca_plane,
-    random_plane,
     state_td,
-    streaming_pca_plane,
     td_by_episode,
 )
 
 __all__ = [
+    "GRID_MEMORY_BUDGET",
     "ActorTDTrajectory",
     "AnalysisError",
+    "Checkpoints",
+    "GridOptions",
     "Landscape",
     "MLPSpec",
     "Plane",
+    "RecordedTask",
     "StateTD",
+    "WeightLoss",
+    "Workspace",
     "actor_landscape",
     "actor_loss",
     "actor_td_trajectory",
+    "actor_training_loss",
+    "check_resolution",
+    "checkpoints",
     "critic_landscape",
     "critic_match_loss",
+    "critic_training_loss",
     "evaluate_plane",
+    "evaluate_rows",
     "grid_axes",
+    "grid_chunk",
     "landscape_indices",
     "last_episode_traces",
     "pca_plane",
     "random_plane",
+    "sharpness",
     "state_td",
     "streaming_pca_plane",
     "td_by_episode",
+    "torch_device",
+    "training_loss",
+    "trajectory_plane",
 ]

@@ -5,6 +5,25 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from analysis.errors import AnalysisError
+from analysis.grids import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, check_resolution
+from analysis.networks import DEVICES
+from landscape_args import positive_int
+
+
+def resolution_arg(text: str) -> int:
+    """argparse type of ``--resolution``: grid points per axis, by the one rule of
+    :func:`analysis.grids.check_resolution` (odd, >= 3), as a one-line usage error otherwise."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an odd integer, got {text!r}") from None
+    try:
+        check_resolution(value)
+    except AnalysisError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return value
+
 
 def add_analyze(sub: argparse._SubParsersAction):
     p = sub.add_parser(
@@ -15,10 +34,31 @@ def add_analyze(sub: argparse._SubParsersAction):
     )
     p.add_argument("run", type=Path, help="a recording written by `landscape train`")
     p.add_argument("-o", "--output", type=Path, default=None, help="output .rrd (default RUN.analysis.rrd)")
-    p.add_argument("--resolution", type=int, default=51, help="grid points per axis, odd (default 51)")
-    p.add_argument("--samples", type=int, default=2048, help="critic reference samples (default 2048)")
-    p.add_argument("--probes", type=int, default=512, help="actor probe states (default 512)")
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="where grids are evaluated")
+    p.add_argument(
+        "--resolution",
+        type=resolution_arg,
+        default=DEFAULT_RESOLUTION,
+        help=f"grid points per axis, odd (default {DEFAULT_RESOLUTION})",
+    )
+    p.add_argument(
+        "--samples",
+        type=positive_int,
+        default=DEFAULT_SAMPLES,
+        help=f"critic reference samples (default {DEFAULT_SAMPLES})",
+    )
+    p.add_argument(
+        "--probes",
+        type=positive_int,
+        default=DEFAULT_PROBES,
+        help=f"actor probe states (default {DEFAULT_PROBES})",
+    )
+    p.add_argument("--device", default="cpu", choices=DEVICES, help="where grids are evaluated")
+    p.add_argument(
+        "--trained-loss",
+        action="store_true",
+        help="also show the loss each network trains on (the critic's Huber or ½e², the actor's with its "
+        "L2 term) beside the paper's, on the same planes",
+    )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     return run_analyze
 
@@ -26,30 +66,20 @@ def add_analyze(sub: argparse._SubParsersAction):
 def run_analyze(args: argparse.Namespace) -> int:
     import time
 
-    from analysis.run import analyse_file
+    from analysis.run import AnalysisOptions, analyse_file, summary_lines
 
-    for name in ("samples", "probes"):
-        if getattr(args, name) < 1:
-            from analysis.core import AnalysisError
-
-            raise AnalysisError(f"--{name} must be positive, got {getattr(args, name)}")
-    t0 = time.perf_counter()
-    result, out = analyse_file(
-        args.run,
-        args.output,
+    options = AnalysisOptions(
         resolution=args.resolution,
         samples=args.samples,
         probes=args.probes,
         device=args.device,
-        force=args.force,
+        trained_loss=args.trained_loss,
     )
+    t0 = time.perf_counter()
+    result, out = analyse_file(args.run, args.output, options, force=args.force)
     print(f"analysed {args.run} in {time.perf_counter() - t0:.1f} s")
-    for title, idx in (("critic match loss", result.critic_indices), ("actor loss", result.actor_indices)):
-        print(
-            f"  {title:<18} min {idx['min']:.4g}  max {idx['max']:.4g}  sharpness {idx['sharpness']:.3g}  "
-            f"anisotropy {idx['anisotropy']:.3g}"
-        )
-    print(f"  actor PC1 explains {result.actor_td.explained_variance:.1%}")
+    for line in summary_lines(result):
+        print(line)
     print(f"wrote {out}, {out.with_suffix('.npz')}, {out.with_suffix('.md')}")
     print(f"open with: rerun {args.run.with_suffix('.rrd')} {out}")
     return 0

@@ -2,30 +2,72 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 
-from analysis import rerun_log
-from analysis.core import (
-    ActorTDTrajectory,
-    AnalysisError,
+from analysis import rerun_log, trajectories
+from analysis.errors import AnalysisError
+from analysis.grids import (
+    DEFAULT_PROBES,
+    DEFAULT_RESOLUTION,
+    DEFAULT_SAMPLES,
+    UNIT_SPAN,
+    GridOptions,
     Landscape,
-    StateTD,
     actor_landscape,
-    actor_td_trajectory,
+    check_resolution,
     critic_landscape,
-    landscape_indices,
-    last_episode_traces,
-    state_td,
-    td_by_episode,
 )
+from analysis.indices import BASIN_LEVEL, landscape_indices
+from analysis.networks import check_device
+from analysis.recorded import RecordedTask, training_loss
+from analysis.trajectories import ActorTDTrajectory, StateTD
 from telemetry import Recording, open_recording
-from telemetry.errors import RecordingExistsError
+from telemetry.files import refuse_existing, replaced_whole
+from telemetry.format import APPLICATION_ID
+
+#: Entity root of a single run's analysis in its .rrd.
+ANALYSIS_ROOT = "analysis"
+#: The report compares true and projected losses at this many final checkpoints.
+REPORTED_CHECKPOINTS = 3
+#: Numbers at least this large (in magnitude) are written in scientific notation.
+_SCIENTIFIC_FROM = 1e4
+#: A run without a variant name is labelled by this many characters of its run id.
+_SHORT_RUN_ID = 8
+
+
+@dataclass(frozen=True)
+class AnalysisOptions:
+    """What ``landscape analyze`` (and :func:`analyse`) computes.
+
+    Attributes:
+        resolution: grid points per axis of every landscape, odd (:func:`check_resolution`).
+        samples: recorded (state, action, TD target) samples of the critic landscapes.
+        probes: recorded probe states of the actor landscapes.
+        device: "cpu" or "cuda", where the grids are evaluated.
+        trained_loss: also show, on the same planes, the loss each network trains on (the critic's
+            Huber or ½e², the actor's critic value plus its L2 term) beside the paper's.
+    """
+
+    resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
+    samples: int = DEFAULT_SAMPLES
+    probes: int = DEFAULT_PROBES
+    device: str = "cpu"
+    trained_loss: bool = False
+
+    def __post_init__(self) -> None:
+        check_resolution(self.resolution)
+        check_device(self.device)
+        for name in ("samples", "probes"):
+            if getattr(self, name) < 1:
+                raise AnalysisError(f"{name} must be positive, got {getattr(self, name)}")
+
+    @property
+    def grid(self) -> GridOptions:
+        return GridOptions(resolution=self.resolution, device=self.device)
 
 
 @dataclass
@@ -36,6 +78,8 @@ class RunAnalysis:
     run_id: str
     application_id: str
     label: str
+    options: AnalysisOptions
+    task: RecordedTask
     critic: Landscape
     actor: Landscape
     critic_indices: dict
@@ -44,91 +88,224 @@ class RunAnalysis:
     state_td: StateTD
     td_by_episode: dict
     traces: dict
-    height_rules: dict
+    # with options.trained_loss: the training-loss surfaces, on the planes of critic and actor
+    critic_trained: Landscape | None = None
+    actor_trained: Landscape | None = None
+    critic_trained_indices: dict | None = None
+    actor_trained_indices: dict | None = None
+
+    def surfaces(self) -> list[tuple[str, Landscape, dict]]:
+        """(key, landscape, indices) of every surface computed, the paper's first; the keys are those
+        of :data:`analysis.rerun_log.SURFACES` and prefix the surface's arrays in the .npz."""
+        out = [("critic", self.critic, self.critic_indices), ("actor", self.actor, self.actor_indices)]
+        if self.critic_trained is not None:
+            out.append(("critic_trained", self.critic_trained, self.critic_trained_indices))
+        if self.actor_trained is not None:
+            out.append(("actor_trained", self.actor_trained, self.actor_trained_indices))
+        return out
 
 
-def analyse(
-    recording: Recording, *, resolution: int = 51, samples: int = 2048, probes: int = 512, device: str = "cpu"
-) -> RunAnalysis:
+def analyse(recording: Recording, options: AnalysisOptions | None = None) -> RunAnalysis:
     """Compute everything for one recording (no files written)."""
-    critic = critic_landscape(recording, resolution=resolution, samples=samples, device=device)
-    actor = actor_landscape(recording, resolution=resolution, probes=probes, device=device)
-    label = recording.metadata.get("variant", "") or recording.run_id[:8]
+    options = options or AnalysisOptions()
+    grid = options.grid
+    if options.trained_loss:  # refuse before the long work if the recording does not state them
+        for network in ("critic", "actor"):
+            training_loss(recording, network)
+    critic = critic_landscape(recording, grid, samples=options.samples)
+    actor = actor_landscape(recording, grid, probes=options.probes)
+    trained = {}
+    if options.trained_loss:
+        critic_trained = critic_landscape(
+            recording, grid, samples=options.samples, loss="trained", plane=critic.plane
+        )
+        actor_trained = actor_landscape(
+            recording, grid, probes=options.probes, loss="trained", plane=actor.plane
+        )
+        trained = dict(
+            critic_trained=critic_trained,
+            actor_trained=actor_trained,
+            critic_trained_indices=landscape_indices(critic_trained),
+            actor_trained_indices=landscape_indices(actor_trained),
+        )
+    label = recording.metadata.get("variant", "") or recording.run_id[:_SHORT_RUN_ID]
     if recording.seed is not None:
         label = f"{label}-seed{recording.seed}"
     return RunAnalysis(
-        recording.path,
-        recording.run_id,
-        recording.metadata.get("application_id", "rl-landscape"),  # the training run's, so both merge
-        label,
-        critic,
-        actor,
-        landscape_indices(critic),
-        landscape_indices(actor),
-        actor_td_trajectory(recording),
-        state_td(recording),
-        td_by_episode(recording),
-        last_episode_traces(recording),
-        {},
+        recording_path=recording.path,
+        run_id=recording.run_id,
+        # the training run's, so that both .rrd files merge in the viewer
+        application_id=recording.metadata.get("application_id", APPLICATION_ID),
+        label=label,
+        options=options,
+        task=RecordedTask.from_recording(recording),
+        critic=critic,
+        actor=actor,
+        critic_indices=landscape_indices(critic),
+        actor_indices=landscape_indices(actor),
+        actor_td=trajectories.actor_td_trajectory(recording),
+        state_td=trajectories.state_td(recording),
+        td_by_episode=trajectories.td_by_episode(recording),
+        traces=trajectories.last_episode_traces(recording),
+        **trained,
     )
 
 
-def _fmt(x: float) -> str:
-    return "nan" if not np.isfinite(x) else (f"{x:.3g}" if abs(x) < 1e4 else f"{x:.3e}")
+# --- words for numbers (never "nan" or "inf") ----------------------------------------------------------
+
+
+def fmt(x: float | None) -> str:
+    """A number for the report, or "not finite"."""
+    if x is None or not np.isfinite(x):
+        return "not finite"
+    return f"{x:.3g}" if abs(x) < _SCIENTIFIC_FROM else f"{x:.3e}"
+
+
+def _percent(x: float | None, missing: str) -> str:
+    return f"{x:.1%}" if x is not None and np.isfinite(x) else missing
+
+
+def anisotropy_text(indices: dict) -> str:
+    """The anisotropy index, or which direction is flat (then there is no ratio)."""
+    flat = indices["flat_direction"]
+    if flat == "both":
+        return "flat along both directions"
+    if flat is not None:
+        return f"flat along direction {flat}"
+    return fmt(indices["anisotropy"])
+
+
+def _plane_kind_text(land: Landscape) -> str:
+    """Which kind of plane, and for a random one, why."""
+    if land.plane.kind == "pca":
+        return "PCA plane"
+    return "random plane" if land.info["moved"] else f"random plane: the {land.info['network']} never moved"
+
+
+def plane_text(land: Landscape) -> str:
+    """Which plane a surface lies on, and why."""
+    n, steps = len(land.checkpoint_steps), land.checkpoint_steps
+    if land.plane.kind == "pca":
+        return f"trajectory PCA of {n} checkpoints (steps {steps[0]}–{steps[-1]}), origin = final checkpoint"
+    if not land.info["moved"]:
+        return (
+            f"{_plane_kind_text(land)} ({n} identical checkpoints), so PCA has no plane; "
+            "filter-normalised random directions through its weights"
+        )
+    return f"{_plane_kind_text(land)}: filter-normalised random directions, origin = final checkpoint"
+
+
+def explained_variance_text(land: Landscape) -> str:
+    if land.plane.kind == "pca":
+        ratio = land.plane.explained_variance_ratio
+        return f"PC1 {ratio[0]:.1%}, PC2 {ratio[1]:.1%}"
+    return f"none ({_plane_kind_text(land)})"
+
+
+def actor_pc1_text(traj: ActorTDTrajectory) -> str:
+    """What the actor weights' PC1 explains, or that there is none."""
+    if traj.frozen:
+        return "none: the actor never moved (every checkpoint is the same)"
+    return f"explains {_percent(traj.explained_variance, 'not finite')} of the actor-weight variance"
+
+
+def _title(key: str) -> str:
+    return rerun_log.SURFACES[key][1]
+
+
+def summary_lines(a: RunAnalysis) -> list[str]:
+    """A few lines for the terminal: each surface's range and indices, and the actor's PC1."""
+    lines = []
+    for key, land, idx in a.surfaces():
+        name = _title(key).removesuffix(" landscape").lower()
+        lines.append(
+            f"  {name:<20} min {fmt(idx['min'])}  max {fmt(idx['max'])}  sharpness {fmt(idx['sharpness'])}  "
+            f"anisotropy {anisotropy_text(idx)}  ({_plane_kind_text(land)})"
+        )
+    lines.append(f"  actor PC1: {actor_pc1_text(a.actor_td)}")
+    return lines
+
+
+def _task_line(task: RecordedTask) -> str:
+    dt = f"{task.dt:g} s" if task.dt is not None else "not recorded"
+    limit = f"±{task.max_torque:g} N·m per axis" if task.max_torque is not None else "not recorded"
+    return f"- time step {dt}; torque limit {limit}"
+
+
+def _saturation_rule(task: RecordedTask) -> str:
+    if task.max_torque is None or task.saturation_threshold is None:
+        return ""
+    return f" (|M| ≥ {task.saturation_threshold:.0%} of the {task.max_torque:g} N·m limit)"
+
+
+def _span_text(land: Landscape) -> str:
+    if len(land.plane.coords) and np.any(land.plane.coords):
+        return "weight units; trajectory span"
+    return f"the checkpoints do not extend along the plane: {UNIT_SPAN:g} direction length"
+
+
+def _surface_lines(key: str, land: Landscape, idx: dict) -> list[str]:
+    p = land.plane
+    critic = land.info["network"] == "critic"
+    residuals = (
+        f"median {np.median(p.residuals):.3f}, max {np.max(p.residuals):.3f}"
+        if p.kind == "pca"
+        else "none (a random plane is not fitted to the checkpoints)"
+    )
+    shown = REPORTED_CHECKPOINTS
+    return [
+        f"## {_title(key)}",
+        "",
+        f"- loss shown: {land.loss}",
+        f"- plane: {plane_text(land)}",
+        f"- explained variance: {explained_variance_text(land)}",
+        f"- grid {len(land.alphas)}×{len(land.betas)}, "
+        f"α ∈ ±{land.alphas[-1]:.4g}, β ∈ ±{land.betas[-1]:.4g} "
+        f"({_span_text(land)} × {1 + land.info['margin']:.2f})",
+        f"- {land.info['samples']} {'samples' if critic else 'probe states'} "
+        f"spread over steps {land.sample_steps[0]}–{land.sample_steps[-1]}",
+        f"- loss range on the grid: {fmt(idx['min'])} … {fmt(idx['max'])}; "
+        f"at the origin {fmt(idx['loss_at_origin'])}"
+        f"; non-finite: {idx['nonfinite_fraction']:.1%}",
+        f"- off-plane residual ‖d − Pd‖/‖d‖: {residuals}",
+        f"- true loss vs loss at the projection (last {shown} checkpoints): "
+        + ", ".join(
+            f"{fmt(t)} vs {fmt(q)}"
+            for t, q in zip(land.checkpoint_values[-shown:], land.checkpoint_plane_values[-shown:])
+        ),
+        f"- sharpness {fmt(idx['sharpness'])}; curvature α {fmt(idx['curvature_alpha'])}, "
+        f"β {fmt(idx['curvature_beta'])}; anisotropy {anisotropy_text(idx)}; "
+        f"basin (≤ min + {BASIN_LEVEL:.0%} of range) {idx['basin_fraction']:.1%} of the grid",
+        f"- surface height shown as: {rerun_log.height_transform(land.values)[1]}",
+        "",
+    ]
 
 
 def report_markdown(a: RunAnalysis) -> str:
-    """The run's report: explained variances, spans, grid ranges, residuals, min/max and indices."""
+    """The run's report: the task, then per surface the loss it shows, its plane, explained
+    variance, span, grid range, residuals and indices, then the trajectories."""
     lines = [
         f"# Loss-landscape report: {a.label}",
         "",
         f"Recording `{a.recording_path}`, run id `{a.run_id}`.",
         "",
+        _task_line(a.task),
+        "",
     ]
-    for title, land, idx in (
-        ("Critic match loss", a.critic, a.critic_indices),
-        ("Actor loss (final critic frozen)", a.actor, a.actor_indices),
-    ):
-        p = land.plane
-        lines += [
-            f"## {title}",
-            "",
-            f"- plane: {land.info['directions']}, origin = final checkpoint; "
-            f"{len(land.checkpoint_steps)} checkpoints "
-            f"(steps {land.checkpoint_steps[0]}–{land.checkpoint_steps[-1]})",
-            f"- explained variance: PC1 {p.explained_variance_ratio[0]:.1%}, "
-            f"PC2 {p.explained_variance_ratio[1]:.1%}",
-            f"- grid {len(land.alphas)}×{len(land.betas)}, "
-            f"α ∈ ±{land.alphas[-1]:.4g}, β ∈ ±{land.betas[-1]:.4g} "
-            f"(weight units; trajectory span × {1 + land.info['margin']:.2f})",
-            f"- {land.info['samples']} {'samples' if land.name.startswith('critic') else 'probe states'} "
-            f"spread over steps {land.sample_steps[0]}–{land.sample_steps[-1]}",
-            f"- loss range on the grid: {_fmt(idx['min'])} … {_fmt(idx['max'])}; "
-            f"at the origin {_fmt(idx['loss_at_origin'])}"
-            f"; non-finite: {idx['nonfinite_fraction']:.1%}",
-            f"- off-plane residual ‖d − Pd‖/‖d‖: median {np.median(p.residuals):.3f}, "
-            f"max {np.max(p.residuals):.3f}",
-            "- true loss vs loss at the projection (last 3 checkpoints): "
-            + ", ".join(
-                f"{_fmt(t)} vs {_fmt(q)}"
-                for t, q in zip(land.checkpoint_values[-3:], land.checkpoint_plane_values[-3:])
-            ),
-            f"- sharpness {_fmt(idx['sharpness'])}; curvature α {_fmt(idx['curvature_alpha'])}, "
-            f"β {_fmt(idx['curvature_beta'])}; anisotropy {_fmt(idx['anisotropy'])}; "
-            f"basin (≤ min + 10% of range) {idx['basin_fraction']:.1%} of the grid",
-            f"- surface height shown as: {a.height_rules.get(land.name, 'linear')}",
-            "",
-        ]
+    for key, land, idx in a.surfaces():
+        lines += _surface_lines(key, land, idx)
     td = a.td_by_episode
+    last_time = a.traces["sim_time"][-1] if len(a.traces["sim_time"]) else 0.0
     lines += [
         "## TD and trajectories",
         "",
-        f"- actor-weight PC1 explains {a.actor_td.explained_variance:.1%} of the weight variance",
-        f"- state PC1 explains {a.state_td.explained_variance:.1%} of the state variance",
-        f"- TD by episode: first {_fmt(td['mean_td'][0])} ± {_fmt(td['std_td'][0])}, "
-        f"last {_fmt(td['mean_td'][-1])} ± {_fmt(td['std_td'][-1])} over {len(td['episode'])} episodes",
-        f"- last episode: final attitude error {np.rad2deg(td['final_attitude_error'][-1]):.2f}°, "
-        f"torque saturation {td['saturation_fraction'][-1]:.1%}, "
+        f"- actor-weight PC1: {actor_pc1_text(a.actor_td)}",
+        f"- state PC1 explains {_percent(a.state_td.explained_variance, 'not finite')} of the state variance",
+        f"- TD by episode: first {fmt(td['mean_td'][0])} ± {fmt(td['std_td'][0])}, "
+        f"last {fmt(td['mean_td'][-1])} ± {fmt(td['std_td'][-1])} over {len(td['episode'])} episodes",
+        f"- last episode (episode {a.traces['episode']}, {last_time:.2f} s simulated): final attitude error "
+        f"{fmt(np.rad2deg(td['final_attitude_error'][-1]))}°, torque saturation "
+        f"{_percent(td['saturation_fraction'][-1], 'not recorded')}{_saturation_rule(a.task)}, "
         f"{'terminated' if td['terminated'][-1] else 'not terminated'}",
         "",
     ]
@@ -136,11 +313,16 @@ def report_markdown(a: RunAnalysis) -> str:
 
 
 def save_arrays(a: RunAnalysis, path: Path) -> None:
-    """The results as ``.npz`` for scripts (keys are prefixed critic_/actor_/...)."""
+    """The results as ``.npz`` for scripts: per surface (prefix ``critic``, ``actor``, and with the
+    trained loss ``critic_trained``, ``actor_trained``) its grid, plane (``_plane_kind`` "pca" or
+    "random"), checkpoints and ``_loss`` (what it shows); then ``actor_td_``, ``state_td_``,
+    ``td_by_episode_`` and ``last_episode_`` arrays."""
     arrays = {}
-    for prefix, land in (("critic", a.critic), ("actor", a.actor)):
+    for prefix, land, _ in a.surfaces():
         arrays.update(
             {
+                f"{prefix}_loss": np.asarray(land.loss),
+                f"{prefix}_plane_kind": np.asarray(land.plane.kind),
                 f"{prefix}_alphas": land.alphas,
                 f"{prefix}_betas": land.betas,
                 f"{prefix}_values": land.values,
@@ -163,66 +345,32 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
     np.savez_compressed(path, **arrays)
 
 
-def log_run(rec: rr.RecordingStream, root: str, a: RunAnalysis) -> None:
-    """Every view of one analysed run under entity ``root``."""
-    a.height_rules["critic_match_loss"] = rerun_log.log_landscape(rec, f"{root}/critic_landscape", a.critic)[
-        "height_rule"
-    ]
-    a.height_rules["actor_loss"] = rerun_log.log_landscape(rec, f"{root}/actor_landscape", a.actor)[
-        "height_rule"
-    ]
-    rerun_log.log_actor_td(rec, f"{root}/time_td_actor_pc1", a.actor_td)
-    rerun_log.log_state_td(rec, f"{root}/state_td", a.state_td)
-    rerun_log.log_td_by_episode(rec, f"{root}/td_by_episode", a.td_by_episode)
-    rerun_log.log_traces(rec, f"{root}/last_episode", a.traces)
-
-
-def _claim(path: Path, force: bool) -> None:
-    if path.exists() and not force:
-        raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)")
-    if path.is_dir():
-        raise RecordingExistsError(path, "is a directory")
-
-
 def analyse_file(
     mcap: str | Path,
     out: str | Path | None = None,
+    options: AnalysisOptions | None = None,
     *,
-    resolution: int = 51,
-    samples: int = 2048,
-    probes: int = 512,
-    device: str = "cpu",
     force: bool = False,
 ) -> tuple[RunAnalysis, Path]:
     """``landscape analyze``: write OUT.rrd (same application and recording id as the training run),
-    OUT.npz and OUT.md; returns the analysis and the .rrd path."""
+    OUT.npz and OUT.md (default OUT: RUN.analysis.rrd); returns the analysis and the .rrd path.
+    Refuses (before any work) to replace an existing output unless ``force``."""
+    options = options or AnalysisOptions()
     mcap = Path(mcap)
     out = Path(out) if out is not None else mcap.with_suffix(".analysis.rrd")
-    targets = [out, out.with_suffix(".npz"), out.with_suffix(".md")]
-    for path in targets:
-        _claim(path, force)
-    if resolution < 3 or resolution % 2 == 0:
-        raise AnalysisError(
-            f"--resolution must be odd and >= 3 so the origin is a grid point, got {resolution}"
-        )
+    for path in (out, out.with_suffix(".npz"), out.with_suffix(".md")):
+        refuse_existing(path, force)
     with open_recording(mcap) as recording:
-        result = analyse(recording, resolution=resolution, samples=samples, probes=probes, device=device)
-    out.parent.mkdir(parents=True, exist_ok=True)
+        result = analyse(recording, options)
     rec = rr.RecordingStream(result.application_id, recording_id=result.run_id)
-    # Write beside the target and rename at the end: an interrupted analysis leaves no half file.
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".partial", dir=out.parent)
-    os.close(fd)
-    try:
-        rec.save(tmp, default_blueprint=rerun_log.blueprint("analysis", result.label))
-        log_run(rec, "analysis", result)
+    with replaced_whole(out) as tmp:  # an interrupted analysis leaves no half file
+        blueprint = rerun_log.blueprint(ANALYSIS_ROOT, result.label, trained_loss=options.trained_loss)
+        rec.save(str(tmp), default_blueprint=blueprint)
+        rerun_log.log_run(rec, ANALYSIS_ROOT, result)
         markdown = report_markdown(result)
-        rerun_log.log_report(rec, "analysis/report", markdown)
+        rerun_log.log_report(rec, f"{ANALYSIS_ROOT}/{rerun_log.REPORT}", markdown)
         rec.flush()
         rec.disconnect()
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     save_arrays(result, out.with_suffix(".npz"))
     out.with_suffix(".md").write_text(markdown)
     return result, out

@@ -24,12 +24,16 @@ import numpy as np
 import torch
 
 from agents.networks import layout, num_params
-from analysis import critic_landscape
-from analysis.core import MLPSpec, critic_match_loss, evaluate_plane, grid_chunk
+from analysis import GridOptions, MLPSpec, critic_landscape, critic_match_loss, evaluate_plane, grid_chunk
+from analysis.recorded import spread
 from analysis.run import analyse_file
 from telemetry import FieldSpec, Recorder, open_recording
 
 HIDDEN, INPUTS, SAMPLES, RES = 64, 10, 2048, 51
+DT, MAX_TORQUE = 0.01, 0.5  # the paper's time step (s) and torque limit (N·m)
+EPISODE_STEPS = 5000  # steps per synthetic episode
+BLOCK = 5000  # steps recorded per call
+RUN_STEPS, RUN_CHECKPOINTS = 500_000, 1_100  # a paper-shaped run
 
 
 def best(fn, repeat=5) -> float:
@@ -55,7 +59,8 @@ def machine_rates(chunk: int) -> tuple[float, float]:
 
 def synthetic_run(path: Path, steps: int, checkpoints: int) -> None:
     rng = np.random.default_rng(0)
-    rec = Recorder(path, config={"task": {"dt": 0.01}}, weights_every=max(1, steps // checkpoints))
+    config = {"task": {"dt": DT, "max_torque": MAX_TORQUE}}
+    rec = Recorder(path, config=config, weights_every=max(1, steps // checkpoints))
     rec.add_step_stream(
         "train",
         [
@@ -79,30 +84,29 @@ def synthetic_run(path: Path, steps: int, checkpoints: int) -> None:
         ],
     )
     for name in ("actor", "critic"):
-        rec.add_vector_stream(name, num_params(name, HIDDEN), layout(name, HIDDEN, 0.5))
+        rec.add_vector_stream(name, num_params(name, HIDDEN), layout(name, HIDDEN, MAX_TORQUE))
     rec.start()
     walk = {
         n: rng.normal(scale=0.1, size=num_params(n, HIDDEN)).astype(np.float32) for n in ("actor", "critic")
     }
-    block = 5000
-    for start in range(0, steps, block):
-        n = min(block, steps - start)
+    for start in range(0, steps, BLOCK):
+        n = min(BLOCK, steps - start)
         s = np.arange(start, start + n)
-        ep = s // 5000
+        ep = s // EPISODE_STEPS
         vals = {
             "state": rng.normal(size=(n, 7)),
-            "action": rng.uniform(-0.5, 0.5, (n, 3)),
+            "action": rng.uniform(-MAX_TORQUE, MAX_TORQUE, (n, 3)),
             "td_target": rng.normal(size=n),
             "td_error": rng.normal(size=n),
             "attitude_error": rng.random(n),
             "terminal": np.zeros(n, bool),
         }
-        rec.record_steps("train", s, ep, (s % 5000) * 0.01, np.full(n, rec.now_ns()), vals)
+        rec.record_steps("train", s, ep, (s % EPISODE_STEPS) * DT, np.full(n, rec.now_ns()), vals)
         rec.record_step(
             "episodes",
             int(s[-1]),
             int(ep[-1]),
-            50.0,
+            EPISODE_STEPS * DT,
             mean_td=0.1,
             std_td=0.2,
             mean_abs_td=0.3,
@@ -122,13 +126,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         run = tmp / "paper-shaped.mcap"
-        synthetic_run(run, 500_000, 1_100)
+        synthetic_run(run, RUN_STEPS, RUN_CHECKPOINTS)
         with open_recording(run) as rec:
-            critic_landscape(rec, resolution=5, samples=64)  # warm-up
-            land = critic_landscape(rec, resolution=RES, samples=SAMPLES)
+            critic_landscape(rec, GridOptions(resolution=5), samples=64)  # warm-up
+            land = critic_landscape(rec, GridOptions(resolution=RES), samples=SAMPLES)
             # time the grid alone (the same call the analyzer makes), without PCA and checkpoint losses
             train = rec.scalars("train")
-            idx = np.linspace(0, len(train["step"]) - 1, SAMPLES).astype(int)
+            idx = spread(len(train["step"]), SAMPLES)
             inputs = torch.as_tensor(
                 np.concatenate([train["state"][idx], train["action"][idx]], 1), dtype=torch.float32
             )
@@ -136,14 +140,7 @@ def main() -> None:
             loss = critic_match_loss(MLPSpec.from_layout(rec.layouts["critic"]), inputs, targets)
 
             def grid():
-                evaluate_plane(
-                    land.plane,
-                    land.alphas,
-                    land.betas,
-                    loss,
-                    device=torch.device("cpu"),
-                    point_bytes=loss.point_bytes,
-                )
+                evaluate_plane(land.plane, land.alphas, land.betas, loss, device=torch.device("cpu"))
 
             # the same chunk of grid points per batched call as the analyzer (its default memory budget)
             chunk = grid_chunk(loss.point_bytes)
@@ -171,7 +168,8 @@ def main() -> None:
         t0 = time.perf_counter()
         analyse_file(run, tmp / "out.rrd")
         print(
-            f"landscape analyze of a paper-shaped run (500k steps, 1,100 checkpoints): "
+            f"landscape analyze of a paper-shaped run ({RUN_STEPS:,} steps, "
+            f"{RUN_CHECKPOINTS:,} checkpoints): "
             f"{time.perf_counter() - t0:.1f} s (target < 60 s)"
         )
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -16,8 +17,12 @@ from agents.config import VARIANTS
 from agents.networks import Actor, Critic
 from agents.train import output_paths, train_agents
 from analysis import (
+    GRID_MEMORY_BUDGET,
     AnalysisError,
+    GridOptions,
+    Landscape,
     MLPSpec,
+    Plane,
     actor_landscape,
     actor_td_trajectory,
     critic_landscape,
@@ -25,10 +30,12 @@ from analysis import (
     landscape_indices,
     pca_plane,
     random_plane,
+    sharpness,
     state_td,
     streaming_pca_plane,
 )
-from analysis.core import GRID_MEMORY_BUDGET
+from analysis.rerun_log import run_rows, run_views
+from analysis.run import AnalysisOptions, analyse
 from telemetry import FieldSpec, Recorder, open_recording
 
 RERUN = [sys.executable, "-m", "rerun"]
@@ -55,23 +62,31 @@ def _actor_module(vector):
     return actor
 
 
+def _at_samples(train, land, *fields):
+    """The recorded ``fields`` at the steps that supplied ``land``'s samples, as float32 tensors."""
+    row = {int(s): i for i, s in enumerate(train["step"])}
+    idx = [row[int(s)] for s in land.sample_steps]
+    return [torch.tensor(train[f][idx], dtype=torch.float32) for f in fields]
+
+
+def _grid_weights(land, i, j):
+    """The weights at grid point (i, j), built independently of the analyzer."""
+    p = land.plane
+    return p.origin + land.alphas[i] * p.directions[0] + land.betas[j] * p.directions[1]
+
+
 # one chunk for the whole grid, and chunks of 4 grid points (the last one partial) that reuse buffers
 @pytest.mark.parametrize("memory_budget", [GRID_MEMORY_BUDGET, 4 * (4 * 300 * 129)])
 def test_critic_grid_equals_a_plain_per_point_evaluation_on_a_non_square_grid(run, memory_budget):
     with open_recording(run) as rec:
-        land = critic_landscape(rec, resolution=(7, 5), samples=300, memory_budget=memory_budget)
+        land = critic_landscape(rec, GridOptions(resolution=(7, 5), memory_budget=memory_budget), samples=300)
         train = rec.scalars("train")
     assert land.values.shape == (7, 5) and land.alphas.shape == (7,) and land.betas.shape == (5,)
-    row = {int(s): i for i, s in enumerate(train["step"])}
-    idx = [row[int(s)] for s in land.sample_steps]
-    x = torch.tensor(train["state"][idx], dtype=torch.float32)
-    u = torch.tensor(train["action"][idx], dtype=torch.float32)
-    y = torch.tensor(train["td_target"][idx], dtype=torch.float32)
+    x, u, y = _at_samples(train, land, "state", "action", "td_target")
     p = land.plane
     for i, j in [(0, 0), (6, 4), (3, 2), (1, 3), (5, 0)]:
-        weights = p.origin + land.alphas[i] * p.directions[0] + land.betas[j] * p.directions[1]
         with torch.no_grad():
-            expected = float(((_critic_module(weights)(x, u) - y) ** 2).mean())
+            expected = float(((_critic_module(_grid_weights(land, i, j))(x, u) - y) ** 2).mean())
         assert land.values[i, j] == pytest.approx(expected, rel=1e-4), (i, j)
     assert land.alphas[3] == 0.0 and land.betas[2] == 0.0
     # the final checkpoint sits at the origin, and its true loss is the grid's centre value
@@ -82,17 +97,14 @@ def test_critic_grid_equals_a_plain_per_point_evaluation_on_a_non_square_grid(ru
 @pytest.mark.parametrize("memory_budget", [GRID_MEMORY_BUDGET, 3 * (4 * 64 * (131 + 139))])
 def test_actor_grid_equals_a_plain_per_point_evaluation(run, memory_budget):
     with open_recording(run) as rec:
-        land = actor_landscape(rec, resolution=(5, 3), probes=64, memory_budget=memory_budget)
+        land = actor_landscape(rec, GridOptions(resolution=(5, 3), memory_budget=memory_budget), probes=64)
         train = rec.scalars("train")
         final_critic = rec.vectors("critic")[1][-1]
-    row = {int(s): i for i, s in enumerate(train["step"])}
-    x = torch.tensor(train["state"][[row[int(s)] for s in land.sample_steps]], dtype=torch.float32)
+    (x,) = _at_samples(train, land, "state")
     critic = _critic_module(final_critic)
-    p = land.plane
     for i, j in [(0, 0), (4, 2), (2, 1), (1, 2)]:
-        weights = p.origin + land.alphas[i] * p.directions[0] + land.betas[j] * p.directions[1]
         with torch.no_grad():
-            expected = float(critic(x, _actor_module(weights)(x)).mean())
+            expected = float(critic(x, _actor_module(_grid_weights(land, i, j))(x)).mean())
         assert land.values[i, j] == pytest.approx(expected, rel=1e-4, abs=1e-6), (i, j)
 
 
@@ -130,7 +142,7 @@ def test_a_linear_critic_reproduces_the_analytic_quadratic_surface(tmp_path):
     checkpoints = checkpoints.astype(np.float32)
     z, y = _linear_recording(tmp_path / "lin.mcap", w_star[:10], checkpoints)
     with open_recording(tmp_path / "lin.mcap") as rec:
-        land = critic_landscape(rec, resolution=(9, 7), samples=200)
+        land = critic_landscape(rec, GridOptions(resolution=(9, 7)), samples=200)
     p = land.plane
     zb = np.concatenate([z, np.ones((len(z), 1))], axis=1)  # features and the bias input
     r0 = zb @ p.origin - y  # residual at the origin
@@ -187,7 +199,7 @@ def test_non_finite_values_are_masked_not_mistaken(tmp_path):
     checkpoints[0, 0] = 3e38  # a blown-up early checkpoint: far corners overflow to inf
     _linear_recording(tmp_path / "inf.mcap", w_star, checkpoints)
     with open_recording(tmp_path / "inf.mcap") as rec:
-        land = critic_landscape(rec, resolution=5, samples=50)
+        land = critic_landscape(rec, GridOptions(resolution=5), samples=50)
     assert not land.finite.all() and land.finite.any()
     assert np.all(np.isnan(land.values[~land.finite]))
     assert np.all(land.values[land.finite] >= 0)
@@ -197,8 +209,10 @@ def test_non_finite_values_are_masked_not_mistaken(tmp_path):
 def test_grids_must_be_odd_and_recordings_must_have_checkpoints(tmp_path, run):
     with pytest.raises(AnalysisError, match="odd"):
         grid_axes(np.zeros((3, 2)), 50, 0.25)
-    with open_recording(run) as rec, pytest.raises(AnalysisError, match="odd"):
-        critic_landscape(rec, resolution=(5, 4))
+    with pytest.raises(AnalysisError, match="odd"):
+        GridOptions(resolution=(5, 4))
+    with pytest.raises(AnalysisError, match="odd"):
+        AnalysisOptions(resolution=4)
     path = tmp_path / "novec.mcap"
     rec = Recorder(path)
     rec.add_step_stream("train", [FieldSpec("state", (7,)), FieldSpec("td_error")])
@@ -266,3 +280,227 @@ def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path)
         text=True,
     )
     assert again.returncode == 2 and "refusing to overwrite" in again.stderr
+
+
+# --- options on the command line ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "text"),
+    [
+        ("--resolution", "50", "odd"),
+        ("--resolution", "1", "odd"),
+        ("--resolution", "abc", "expected an odd integer"),
+        ("--samples", "0", "positive integer"),
+        ("--probes", "-3", "positive integer"),
+        ("--samples", "many", "positive integer"),
+    ],
+)
+def test_bad_analyze_flags_are_usage_errors_that_write_nothing(run, tmp_path, flag, value, text):
+    out = tmp_path / "bad.rrd"
+    done = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "analyze", str(run), "-o", str(out), flag, value],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr
+    errors = [line for line in done.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and errors[0] == done.stderr.strip().splitlines()[-1]
+    assert (
+        errors[0].startswith("landscape analyze: error: argument") and flag in errors[0] and text in errors[0]
+    )
+    assert not list(tmp_path.iterdir())
+
+
+def test_resolution_rule_is_shared_by_the_cli_type():
+    import argparse
+
+    from analysis.cli import resolution_arg
+
+    assert resolution_arg("5") == 5
+    for bad in ("4", "2", "-3", "x"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            resolution_arg(bad)
+
+
+# --- sharpness and anisotropy -------------------------------------------------------------------------
+
+
+def _surface(alphas, betas, values) -> Landscape:
+    """A Landscape holding an analytic surface (plane and checkpoints are placeholders)."""
+    plane = Plane(np.zeros(2), np.eye(2), np.ones(2), np.zeros((1, 2)), np.zeros(1))
+    values = np.asarray(values, dtype=np.float64)
+    one = np.zeros(1)
+    return Landscape("test", "", alphas, betas, values, np.isfinite(values), plane, one, one, one, one)
+
+
+def _axes(resolution, span_a=1.0, span_b=0.6):
+    a, b = np.linspace(-span_a, span_a, resolution), np.linspace(-span_b, span_b, resolution)
+    a[resolution // 2] = b[resolution // 2] = 0.0
+    return a, b
+
+
+def test_sharpness_does_not_depend_on_the_resolution():
+    def f(a, b):
+        return 1 + 0.8 * np.sin(2 * a + 0.3) * np.cos(1.5 * b) + 0.5 * a**2 + 0.3 * a * b + 0.2 * np.exp(b)
+
+    # the analytic ε-sharpness on the box |α| ≤ 0.1·1, |β| ≤ 0.1·0.6, by brute force
+    aa, bb = np.meshgrid(np.linspace(-0.1, 0.1, 2001), np.linspace(-0.06, 0.06, 2001), indexing="ij")
+    exact = (f(aa, bb).max() - f(0, 0)) / (1 + abs(f(0, 0)))
+    assert exact > 0.05
+    found = {}
+    for res in (5, 11, 21, 51):
+        a, b = _axes(res)
+        found[res] = landscape_indices(_surface(a, b, f(a[:, None], b[None, :])))["sharpness"]
+    # tolerance: relative 2e-3 from resolution 11 on (a cubic spline's error at spacing 0.2), and
+    # the coarsest grid (spacing 0.5, 5 times the box) still within 5 %
+    for res in (11, 21, 51):
+        assert found[res] == pytest.approx(exact, rel=2e-3), res
+        assert found[res] == pytest.approx(found[51], rel=2e-3), res
+    assert found[5] == pytest.approx(exact, rel=5e-2)
+    # a flat surface has sharpness 0, and a non-finite neighbourhood has none
+    a, b = _axes(11)
+    assert sharpness(a, b, np.full((11, 11), 3.0)) == pytest.approx(0.0, abs=1e-12)
+    holed = f(a[:, None], b[None, :])
+    holed[5, 6] = np.nan
+    assert np.isnan(sharpness(a, b, holed))
+
+
+def test_anisotropy_of_a_surface_flat_in_one_direction_is_stated_not_infinite():
+    from analysis.run import anisotropy_text
+
+    a, b = _axes(11)
+    flat_beta = landscape_indices(_surface(a, b, np.repeat((2 + a**2)[:, None], 11, axis=1)))
+    assert flat_beta["anisotropy"] is None and flat_beta["flat_direction"] == 2
+    assert anisotropy_text(flat_beta) == "flat along direction 2"
+    flat_alpha = landscape_indices(_surface(a, b, np.repeat((2 + 3 * b**2)[None, :], 11, axis=0)))
+    assert flat_alpha["flat_direction"] == 1 and flat_alpha["anisotropy"] is None
+    both = landscape_indices(_surface(a, b, np.full((11, 11), 0.25)))
+    assert both["flat_direction"] == "both" and both["anisotropy"] is None
+    curved = landscape_indices(_surface(a, b, 1 + a[:, None] ** 2 + 4 * b[None, :] ** 2))
+    assert curved["flat_direction"] is None and curved["anisotropy"] == pytest.approx(4.0, rel=1e-6)
+
+
+# --- the loss each network trains on ------------------------------------------------------------------
+
+
+def test_trained_losses_equal_a_plain_torch_evaluation(run):
+    import torch.nn.functional as F
+
+    with open_recording(run) as rec:
+        grid = GridOptions(resolution=(5, 3))
+        match = critic_landscape(rec, grid, samples=200)
+        huber = critic_landscape(rec, grid, samples=200, loss="trained", plane=match.plane)
+        actor = actor_landscape(rec, grid, probes=64)
+        actor_trained = actor_landscape(rec, grid, probes=64, loss="trained", plane=actor.plane)
+        train = rec.scalars("train")
+        final_critic = rec.vectors("critic")[1][-1]
+        kappa = rec.layouts["critic"]["training_loss"]["kappa"]
+        l2 = rec.layouts["actor"]["training_loss"]["l2"]
+    assert rec.layouts["critic"]["training_loss"]["kind"] == "huber" and l2 > 0
+    assert "Huber" in huber.loss and "match" in match.loss and f"{l2:g}" in actor_trained.loss
+    assert huber.plane is match.plane and np.array_equal(huber.alphas, match.alphas)
+    x, u, y = _at_samples(train, huber, "state", "action", "td_target")
+    for i, j in [(0, 0), (4, 2), (2, 1), (3, 0)]:
+        with torch.no_grad():
+            expected = float(F.huber_loss(_critic_module(_grid_weights(huber, i, j))(x, u), y, delta=kappa))
+        assert huber.values[i, j] == pytest.approx(expected, rel=1e-4), (i, j)
+    (probes,) = _at_samples(train, actor, "state")
+    critic = _critic_module(final_critic)
+    for i, j in [(0, 0), (4, 2), (2, 1)]:
+        weights = _grid_weights(actor, i, j)
+        with torch.no_grad():
+            plain = float(critic(probes, _actor_module(weights)(probes)).mean())
+        penalty = 0.5 * l2 * float(np.sum(weights.astype(np.float32).astype(np.float64) ** 2))
+        assert actor.values[i, j] == pytest.approx(plain, rel=1e-4, abs=1e-6), (i, j)
+        assert actor_trained.values[i, j] == pytest.approx(plain + penalty, rel=1e-4, abs=1e-6), (i, j)
+
+
+def test_trained_loss_needs_a_recording_that_states_it(tmp_path):
+    path = tmp_path / "old.mcap"
+    _linear_recording(path, np.ones(10), np.random.default_rng(0).normal(size=(4, 11)).astype(np.float32))
+    with open_recording(path) as rec:
+        critic_landscape(rec, GridOptions(resolution=5), samples=20)  # the paper's loss needs no statement
+        with pytest.raises(AnalysisError, match="training loss") as err:
+            critic_landscape(rec, GridOptions(resolution=5), samples=20, loss="trained")
+        assert str(path) in str(err.value)
+        with pytest.raises(AnalysisError, match="training loss"):
+            analyse(rec, AnalysisOptions(resolution=5, trained_loss=True))
+    out = tmp_path / "old.analysis.rrd"
+    done = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "--trained-loss", "-o", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert str(path) in done.stderr.strip().splitlines()[-1] and "training loss" in done.stderr
+    assert not out.exists() and not out.with_suffix(".npz").exists()
+
+
+# --- a run whose actor never moves -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def frozen_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("frozen")
+    config = VARIANTS["target"].replace(actor_freeze_steps=10**6)
+    agents = output_paths(out, [config], [0])
+    train_agents(agents, episodes=2, steps=150, weights_every=25, rrd=False, progress=False)
+    return agents[0].path
+
+
+_NOT_A_NUMBER = re.compile(r"\b(?:nan|[-+]?inf(?:inity)?)\b", re.IGNORECASE)
+
+
+def test_a_frozen_actor_is_stated_in_words_never_as_nan(frozen_run, tmp_path, capsys):
+    out = tmp_path / "frozen.rrd"
+    argv = ["analyze", str(frozen_run), "-o", str(out), "--resolution", "11", "--samples", "128"]
+    assert landscape_cli.main([*argv, "--probes", "64", "--trained-loss"]) == 0
+    stdout = capsys.readouterr().out
+    report = out.with_suffix(".md").read_text()
+    for text in (stdout, report):
+        assert not _NOT_A_NUMBER.search(text), _NOT_A_NUMBER.search(text)
+        assert "random plane: the actor never moved" in text
+        assert "the actor never moved (every checkpoint is the same)" in text
+    assert "explained variance: none (random plane: the actor never moved)" in report
+    arrays = np.load(out.with_suffix(".npz"))
+    assert str(arrays["critic_plane_kind"]) == "pca" and str(arrays["actor_plane_kind"]) == "random"
+    assert str(arrays["critic_trained_plane_kind"]) == "pca"
+    assert str(arrays["actor_trained_plane_kind"]) == "random"
+    assert bool(arrays["actor_td_frozen"])
+    # the report says which loss each surface shows; the target variant trains its critic on ½e²
+    for title, loss in (
+        ("Critic match loss landscape", "the paper's critic match loss"),
+        ("Actor loss landscape", "the paper's actor loss"),
+        ("Critic training loss landscape", "mean ½(J(x, u) − y)²"),
+        ("Actor training loss landscape", "+ ½·0.1·‖w‖²"),
+    ):
+        section = report.split(f"## {title}\n", 1)[1].split("\n## ", 1)[0]
+        assert "- loss shown: " in section and loss in section, title
+    np.testing.assert_allclose(arrays["critic_trained_values"], 0.5 * arrays["critic_values"], rtol=1e-5)
+    assert "time step 0.01 s; torque limit ±0.5 N·m" in report
+    import rerun as rr
+
+    entities = {str(c.entity_path) for c in rr.chunk.RrdReader(str(out)).store().stream()}
+    for name in ("critic_trained_landscape", "actor_trained_landscape"):
+        assert f"/analysis/{name}/surface" in entities
+
+
+def test_run_views_are_the_papers_figures():
+    rows = run_rows("v/seed0", trained_loss=True)
+    titles = [[view.name for view in row.contents] for row in rows]
+    assert titles == [
+        ["Quaternions", "Angular velocity", "Control torque"],
+        [
+            "Critic match loss landscape",
+            "Actor loss landscape",
+            "Critic training loss landscape",
+            "Actor training loss landscape",
+        ],
+        ["TD by episode", "Actor weight with time and TD", "State with TD"],
+    ]
+    assert all(view.origin.startswith("v/seed0/") for row in rows for view in row.contents)
+    assert len(run_rows("r").surfaces.contents) == 2
+    tabs = [t.name for t in run_views("r", "basic-seed0")]
+    assert tabs == [f"basic-seed0: {row}" for row in ("Loss surfaces", "TD", "Last episode")]

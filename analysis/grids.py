@@ -1,0 +1,299 @@
+"""Loss grids on a plane (paper Section 2.2): L(α, β) = L(w_r + α δ + β η) for the critic and actor.
+
+Numerics (after Li et al. 2018 and the pitfalls of its reference implementations):
+* Odd sizes centred on the origin (:func:`check_resolution`), spans from the projected trajectory
+  times (1 + margin), ``values[i, j]`` at ``(alphas[i], betas[j])`` (``indexing='ij'``), every point
+  built fresh as origin + α δ + β η, non-finite values kept as NaN with a ``finite`` mask (nothing is
+  "not computed").
+* Evaluation is batched over grid points and samples in torch, chunked to a memory budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from analysis.errors import AnalysisError
+from analysis.losses import (
+    WeightLoss,
+    actor_loss,
+    actor_training_loss,
+    critic_match_loss,
+    critic_training_loss,
+)
+from analysis.networks import check_device, torch_device
+from analysis.planes import Plane, PlaneKind, check_plane_kind, trajectory_plane
+from analysis.recorded import Checkpoints, checkpoints, spread, train_steps, training_loss
+from telemetry import Recording
+
+# Activation bytes per chunk of grid points. With reused buffers (``Workspace``) larger chunks only cut
+# per-call overhead until the chunk stops fitting the caches; 32 MB measured best on 2-core machines.
+GRID_MEMORY_BUDGET = 32 * 2**20
+#: Grid points per axis by default.
+DEFAULT_RESOLUTION = 51
+#: The grid spans the projected trajectory times (1 + margin) by default.
+DEFAULT_MARGIN = 0.25
+#: Recorded (state, action, TD target) samples of the critic landscapes by default.
+DEFAULT_SAMPLES = 2048
+#: Recorded probe states of the actor landscapes by default.
+DEFAULT_PROBES = 512
+#: Half-span of an axis along which the trajectory does not extend (e.g. a frozen network): in units
+#: of a filter-normalised direction, a step of 1 moves every filter by its own norm (Li et al.).
+UNIT_SPAN = 1.0
+#: The smallest grid: the origin and one point either side.
+MIN_RESOLUTION = 3
+
+#: Which loss a landscape shows: the paper's (Section 2.2) or the one the network trains on.
+LossChoice = Literal["paper", "trained"]
+LOSS_CHOICES: tuple[str, ...] = ("paper", "trained")
+
+
+def check_resolution(resolution: int | tuple[int, int]) -> tuple[int, int]:
+    """The one rule for grid sizes: odd and >= 3 per axis, so the origin is a grid point. Returns
+    the (alpha, beta) sizes; raises :class:`AnalysisError` otherwise."""
+    sizes = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
+    if len(sizes) != 2:
+        raise AnalysisError(f"a grid has two axes, got resolution {resolution!r}")
+    for r in sizes:
+        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < MIN_RESOLUTION or r % 2 == 0:
+            raise AnalysisError(
+                f"grid size must be odd and >= {MIN_RESOLUTION} so the origin is a grid point, got {r}"
+            )
+    return int(sizes[0]), int(sizes[1])
+
+
+@dataclass(frozen=True)
+class GridOptions:
+    """How a landscape grid is laid out and evaluated.
+
+    Attributes:
+        resolution: grid points per axis, odd (one size for both axes, or (alpha, beta) sizes).
+        margin: the grid spans the projected trajectory times (1 + margin) along each axis.
+        directions: "pca" (trajectory PCA; random if the network never moved) or "random"
+            (filter-normalised random directions).
+        seed: seed of the random directions.
+        device: "cpu" or "cuda", where the grid is evaluated.
+        memory_budget: activation bytes per chunk of grid points evaluated in one batched call.
+    """
+
+    resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
+    margin: float = DEFAULT_MARGIN
+    directions: PlaneKind = "pca"
+    seed: int = 0
+    device: str = "cpu"
+    memory_budget: int = GRID_MEMORY_BUDGET
+
+    def __post_init__(self) -> None:
+        check_resolution(self.resolution)
+        check_plane_kind(self.directions)
+        check_device(self.device)
+        if not self.margin >= 0:
+            raise AnalysisError(f"margin must be >= 0, got {self.margin}")
+        if self.memory_budget < 1:
+            raise AnalysisError(f"memory_budget must be positive, got {self.memory_budget}")
+
+
+@dataclass
+class Landscape:
+    """A loss surface on a plane: ``values[i, j]`` is the loss at ``(alphas[i], betas[j])``."""
+
+    name: str  # e.g. "critic_match_loss"
+    loss: str  # which loss the surface shows, in words
+    alphas: np.ndarray
+    betas: np.ndarray
+    values: np.ndarray  # (A, B) float64; NaN where the loss is not finite
+    finite: np.ndarray  # (A, B) bool
+    plane: Plane
+    checkpoint_steps: np.ndarray
+    checkpoint_values: np.ndarray  # the true loss at each recorded checkpoint
+    checkpoint_plane_values: np.ndarray  # the loss at each checkpoint's projection onto the plane
+    sample_steps: np.ndarray  # recorded steps that supplied the samples / probe states
+    info: dict = field(default_factory=dict)  # network, moved, samples, margin, device, run_id
+
+
+def grid_axes(
+    coords: np.ndarray, resolution: int | tuple[int, int], margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Odd-sized axes centred on 0 spanning the projected trajectory times (1 + margin)."""
+    axes = []
+    for k, r in enumerate(check_resolution(resolution)):
+        span = float(np.max(np.abs(coords[:, k]))) if len(coords) else 0.0
+        span = (span if span > 0 else UNIT_SPAN) * (1.0 + margin)
+        axes.append(np.linspace(-span, span, r))
+        axes[-1][r // 2] = 0.0  # exactly
+    return axes[0], axes[1]
+
+
+def grid_chunk(point_bytes: int, memory_budget: int = GRID_MEMORY_BUDGET) -> int:
+    """Rows of weights per batched call so that their activations fit ``memory_budget``."""
+    return max(1, memory_budget // max(point_bytes, 1))
+
+
+def evaluate_rows(rows, n: int, loss: WeightLoss, *, memory_budget: int = GRID_MEMORY_BUDGET) -> np.ndarray:
+    """``loss`` on ``rows(start, stop)`` (a (G, D) float32 weight tensor) for all ``n`` rows, in
+    chunks of :func:`grid_chunk` rows."""
+    chunk = grid_chunk(loss.point_bytes, memory_budget)
+    out = np.empty(n)
+    with torch.no_grad():
+        for start in range(0, n, chunk):
+            stop = min(n, start + chunk)
+            out[start:stop] = loss(rows(start, stop)).double().cpu().numpy()
+    return out
+
+
+def evaluate_plane(
+    plane: Plane,
+    alphas: np.ndarray,
+    betas: np.ndarray,
+    loss: WeightLoss,
+    *,
+    device: torch.device,
+    memory_budget: int = GRID_MEMORY_BUDGET,
+) -> np.ndarray:
+    """``loss`` on every (α, β) of the grid, in chunks whose activations fit ``memory_budget``."""
+    aa, bb = np.meshgrid(alphas, betas, indexing="ij")
+    coords = torch.as_tensor(np.stack([aa.ravel(), bb.ravel()], axis=1), dtype=torch.float64, device=device)
+    origin = torch.as_tensor(plane.origin, dtype=torch.float64, device=device)
+    dirs = torch.as_tensor(plane.directions, dtype=torch.float64, device=device)
+
+    def grid_points(start: int, stop: int) -> torch.Tensor:  # origin + α δ + β η, fresh, in float64
+        return torch.addmm(origin, coords[start:stop], dirs).float()
+
+    return evaluate_rows(grid_points, len(coords), loss, memory_budget=memory_budget).reshape(aa.shape)
+
+
+#: Each landscape's name, by (network, loss choice).
+LANDSCAPE_NAMES = {
+    ("critic", "paper"): "critic_match_loss",
+    ("critic", "trained"): "critic_training_loss",
+    ("actor", "paper"): "actor_loss",
+    ("actor", "trained"): "actor_training_loss",
+}
+
+
+@dataclass
+class _Recorded:
+    """What one landscape reads from a recording: the network's checkpoints, the recorded rows that
+    supply its samples, and (for ``loss="trained"``) the training loss its layout states."""
+
+    recording: Recording
+    ckpt: Checkpoints
+    train: dict[str, np.ndarray]
+    rows: np.ndarray
+    device: torch.device
+    loss: LossChoice
+    stated_loss: dict | None
+
+    @classmethod
+    def read(cls, recording: Recording, network: str, n: int, grid: GridOptions, loss: str) -> _Recorded:
+        if loss not in LOSS_CHOICES:
+            raise AnalysisError(f"loss must be 'paper' or 'trained', got {loss!r}")
+        device = torch_device(grid.device)
+        ckpt = checkpoints(recording, network)
+        stated = training_loss(recording, network) if loss == "trained" else None
+        train = train_steps(recording)
+        return cls(recording, ckpt, train, spread(len(train["step"]), n), device, loss, stated)
+
+    def tensor(self, *fields: str) -> torch.Tensor:
+        """The recorded ``fields`` at the sample rows, side by side, float32 on the grid's device."""
+        columns = [self.train[f][self.rows].reshape(len(self.rows), -1) for f in fields]
+        return torch.as_tensor(np.concatenate(columns, axis=1), dtype=torch.float32, device=self.device)
+
+
+def critic_landscape(
+    recording: Recording,
+    grid: GridOptions | None = None,
+    *,
+    samples: int = DEFAULT_SAMPLES,
+    loss: LossChoice = "paper",
+    plane: Plane | None = None,
+) -> Landscape:
+    """The critic's loss on the plane of its recorded weights, over ``samples`` recorded (state,
+    action, TD target) triples spread evenly over the whole run.
+
+    ``loss="paper"``: the critic match loss L(α, β) = mean_t (J(x_t, u_t; w_r + αδ + βη) − y_t)²;
+    ``"trained"``: the critic's training loss as its layout records it (Huber or ½e²). ``plane``:
+    evaluate on this plane (e.g. another critic landscape's) instead of the trajectory's."""
+    grid = grid or GridOptions()
+    data = _Recorded.read(recording, "critic", samples, grid, loss)
+    spec, inputs, targets = data.ckpt.spec, data.tensor("state", "action"), data.tensor("td_target")[:, 0]
+    if data.stated_loss is None:
+        weight_loss = critic_match_loss(spec, inputs, targets)
+    else:
+        weight_loss = critic_training_loss(spec, inputs, targets, data.stated_loss)
+    return _landscape(data, weight_loss, grid=grid, plane=plane)
+
+
+def actor_landscape(
+    recording: Recording,
+    grid: GridOptions | None = None,
+    *,
+    probes: int = DEFAULT_PROBES,
+    loss: LossChoice = "paper",
+    plane: Plane | None = None,
+) -> Landscape:
+    """The actor's loss on the plane of its recorded weights, with the final recorded critic frozen,
+    over ``probes`` recorded states D spread evenly over the run.
+
+    ``loss="paper"``: L(w_a) = mean_{x in D} Ĵ(x, π_{w_a}(x)); ``"trained"``: the actor's training
+    loss as its layout records it (that plus ½ λ ‖w_a‖²). ``plane``: as in :func:`critic_landscape`."""
+    grid = grid or GridOptions()
+    data = _Recorded.read(recording, "actor", probes, grid, loss)
+    critic = checkpoints(recording, "critic")
+    frozen = torch.as_tensor(critic.weights[-1:], device=data.device)
+    value = (data.ckpt.spec, data.tensor("state"), critic.spec, frozen)
+    if data.stated_loss is None:
+        weight_loss = actor_loss(*value)
+    else:
+        weight_loss = actor_training_loss(*value, data.stated_loss)
+    return _landscape(data, weight_loss, grid=grid, plane=plane)
+
+
+def _landscape(data: _Recorded, loss: WeightLoss, *, grid: GridOptions, plane: Plane | None) -> Landscape:
+    """Evaluate ``loss`` on the grid of ``plane`` (default: the trajectory plane of the checkpoints),
+    at the checkpoints and at their projections."""
+    dev, ckpt = data.device, data.ckpt
+    if plane is None:
+        plane = trajectory_plane(ckpt, directions=grid.directions, seed=grid.seed)
+    alphas, betas = grid_axes(plane.coords, grid.resolution, grid.margin)
+    values = evaluate_plane(plane, alphas, betas, loss, device=dev, memory_budget=grid.memory_budget)
+    matrix = ckpt.weights
+    true = evaluate_rows(
+        lambda a, b: torch.as_tensor(matrix[a:b], device=dev),
+        len(matrix),
+        loss,
+        memory_budget=grid.memory_budget,
+    )
+    projected = plane.points(plane.coords[:, 0], plane.coords[:, 1])
+    on_plane = evaluate_rows(
+        lambda a, b: torch.as_tensor(projected[a:b], dtype=torch.float32, device=dev),
+        len(projected),
+        loss,
+        memory_budget=grid.memory_budget,
+    )
+    finite = np.isfinite(values)
+    sample_steps = data.train["step"][data.rows]
+    return Landscape(
+        name=LANDSCAPE_NAMES[ckpt.network, data.loss],
+        loss=loss.description,
+        alphas=alphas,
+        betas=betas,
+        values=np.where(finite, values, np.nan),
+        finite=finite,
+        plane=plane,
+        checkpoint_steps=ckpt.steps,
+        checkpoint_values=true,
+        checkpoint_plane_values=on_plane,
+        sample_steps=sample_steps,
+        info={
+            "network": ckpt.network,
+            "moved": ckpt.moved,
+            "samples": len(sample_steps),
+            "margin": grid.margin,
+            "device": str(dev),
+            "run_id": data.recording.run_id,
+        },
+    )

@@ -1,0 +1,133 @@
+"""Losses over rows of weights, batched: what a landscape grid evaluates at each of its points.
+
+The paper's two surfaces (Section 2.2) and, beside them, the losses the networks actually train on
+(as the recording states them, see :func:`analysis.recorded.training_loss`):
+
+* critic match loss (paper): mean_t (J(x_t, u_t; w) − y_t)²;
+* critic training loss: mean_t ℓ(J(x_t, u_t; w) − y_t) with ℓ the Huber loss of threshold κ
+  (``F.huber_loss(J, y, delta=κ)``: ½e² for |e| ≤ κ, κ(|e| − ½κ) otherwise) or ½e²;
+* actor loss (paper): mean_x Ĵ(x, π_w(x)) under the final critic, frozen;
+* actor training loss: the same plus ½ λ ‖w‖² over all actor weights and biases.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from analysis.errors import AnalysisError
+from analysis.networks import MLPSpec, Workspace
+
+#: Bytes of one float32 activation.
+_FLOAT32_BYTES = 4
+
+
+@dataclass
+class WeightLoss:
+    """A loss over rows of a (G, D) float32 weight tensor, returning (G,), the activation bytes one
+    row costs to evaluate (what chunking to a memory budget needs to know), and what it is, in words."""
+
+    fn: Callable[[torch.Tensor], torch.Tensor]
+    point_bytes: int
+    description: str = ""
+
+    def __call__(self, weights: torch.Tensor) -> torch.Tensor:
+        return self.fn(weights)
+
+
+def _critic_residual_loss(
+    spec: MLPSpec,
+    inputs: torch.Tensor,
+    targets: torch.Tensor,
+    per_sample: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    description: str,
+) -> WeightLoss:
+    """mean_t per_sample(J(x_t, u_t; w), y_t) for each row w, on ``inputs`` (S, 10), ``targets`` (S,)."""
+    workspace = Workspace()
+
+    def loss(weights: torch.Tensor) -> torch.Tensor:
+        values = spec.forward(weights, inputs, workspace)[..., 0]  # (G, S)
+        return per_sample(values, targets.expand_as(values)).mean(dim=1)
+
+    return WeightLoss(loss, _FLOAT32_BYTES * len(inputs) * sum(spec.sizes[1:]), description)
+
+
+def critic_match_loss(spec: MLPSpec, inputs: torch.Tensor, targets: torch.Tensor) -> WeightLoss:
+    """L(w) = mean_t (J(x_t, u_t; w) − y_t)² for each row w of a (G, D) critic-weight tensor, on the
+    (state, action) ``inputs`` (S, 10) and recorded TD ``targets`` (S,)."""
+    return _critic_residual_loss(
+        spec,
+        inputs,
+        targets,
+        lambda values, y: (values - y).square_(),
+        "the paper's critic match loss, mean (J(x, u) − y)² over the recorded samples",
+    )
+
+
+def critic_training_loss(
+    spec: MLPSpec, inputs: torch.Tensor, targets: torch.Tensor, training_loss: dict
+) -> WeightLoss:
+    """The critic's own training loss (``training_loss`` as recorded: ``{"kind": "huber", "kappa": κ}``
+    or ``{"kind": "half_squared"}``), averaged over the same samples as :func:`critic_match_loss`."""
+    kind = training_loss.get("kind")
+    if kind == "huber":
+        kappa = float(training_loss["kappa"])
+        return _critic_residual_loss(
+            spec,
+            inputs,
+            targets,
+            lambda values, y: F.huber_loss(values, y, delta=kappa, reduction="none"),
+            f"the critic's training loss, mean Huber(J(x, u) − y; κ = {kappa:g}) over the recorded samples",
+        )
+    if kind == "half_squared":
+        return _critic_residual_loss(
+            spec,
+            inputs,
+            targets,
+            lambda values, y: (values - y).square_().mul_(0.5),
+            "the critic's training loss, mean ½(J(x, u) − y)² over the recorded samples",
+        )
+    raise AnalysisError(f"unknown critic training loss {training_loss!r} (huber or half_squared)")
+
+
+def actor_loss(spec: MLPSpec, states: torch.Tensor, critic_spec: MLPSpec, critic: torch.Tensor) -> WeightLoss:
+    """L(w) = mean_x Ĵ(x, π_w(x)) for each row w of a (G, D) actor-weight tensor, on probe ``states``
+    (S, 7), under one frozen ``critic`` weight row (1, D_c)."""
+    workspace = Workspace()
+
+    def loss(weights: torch.Tensor) -> torch.Tensor:
+        actions = spec.forward(weights, states, workspace)  # (G, S, 3)
+        z = torch.cat([states.expand(len(weights), *states.shape), actions], dim=-1)
+        g, s = z.shape[:2]
+        values = critic_spec.forward(critic, z.reshape(1, g * s, -1), workspace)
+        return values[0, :, 0].view(g, s).mean(dim=1)
+
+    return WeightLoss(
+        loss,
+        _FLOAT32_BYTES * len(states) * (sum(spec.sizes[1:]) + sum(critic_spec.sizes)),
+        "the paper's actor loss, mean Ĵ(x, π(x)) over the probe states, final critic frozen",
+    )
+
+
+def actor_training_loss(
+    spec: MLPSpec, states: torch.Tensor, critic_spec: MLPSpec, critic: torch.Tensor, training_loss: dict
+) -> WeightLoss:
+    """The actor's own training loss (``training_loss`` as recorded: ``{"kind": "critic_value",
+    "l2": λ}``): :func:`actor_loss` + ½ λ ‖w‖² over all actor weights and biases."""
+    if training_loss.get("kind") != "critic_value":
+        raise AnalysisError(f"unknown actor training loss {training_loss!r} (critic_value)")
+    l2 = float(training_loss.get("l2", 0.0))
+    value = actor_loss(spec, states, critic_spec, critic)
+
+    def loss(weights: torch.Tensor) -> torch.Tensor:
+        return value(weights) + 0.5 * l2 * weights.square().sum(dim=1)
+
+    return WeightLoss(
+        loss,
+        value.point_bytes,
+        f"the actor's training loss, mean Ĵ(x, π(x)) + ½·{l2:g}·‖w‖² over the probe states, "
+        "final critic frozen",
+    )

@@ -1,0 +1,131 @@
+"""Networks rebuilt from recorded layouts, evaluated for many weight vectors at once.
+
+Analysis rebuilds the trainer's MLPs from the layout JSON recorded beside each vector stream (no
+import of ``agents``), so that it is an independent check of what was trained.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from analysis.errors import AnalysisError
+
+#: The devices grids can be evaluated on.
+DEVICES = ("cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class MLPSpec:
+    """A tanh MLP as the recorded layout describes it (torch ``nn.Linear`` weight convention).
+
+    The layout's ``mlp`` entry holds ``sizes`` (input, hidden..., output), ``activation`` (hidden
+    layers only; tanh), ``output_activation`` (``identity`` or ``tanh``), ``output_scale`` (multiplies
+    the output after its activation) and ``input_scale`` (multiplies each input feature first).
+    Flat vectors hold, per layer, the weight (out, in) row-major, then the bias.
+    """
+
+    sizes: list[int]
+    output_activation: str
+    output_scale: float
+    input_scale: np.ndarray  # multiplies the input features
+
+    @classmethod
+    def from_layout(cls, layout: dict) -> MLPSpec:
+        try:
+            mlp = layout["mlp"]
+            sizes = [int(s) for s in mlp["sizes"]]
+            if mlp.get("activation", "tanh") != "tanh":
+                raise AnalysisError(f"unsupported activation {mlp['activation']!r}")
+            spec = cls(
+                sizes=sizes,
+                output_activation=mlp.get("output_activation", "identity"),
+                output_scale=float(mlp.get("output_scale", 1.0)),
+                input_scale=np.asarray(mlp.get("input_scale", [1.0] * sizes[0]), dtype=np.float32),
+            )
+        except (KeyError, TypeError) as exc:
+            raise AnalysisError(f"vector layout does not describe an MLP ({exc})") from None
+        if spec.num_params != int(layout.get("dim", spec.num_params)):
+            raise AnalysisError("vector layout sizes do not add up to the vector's dimension")
+        return spec
+
+    @property
+    def num_params(self) -> int:
+        return sum(o * i + o for i, o in zip(self.sizes[:-1], self.sizes[1:]))
+
+    def layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight (G, out, in), bias (G, 1, out)) views of stacked flat vectors (G, P)."""
+        out, offset, g = [], 0, flat.shape[0]
+        for i, o in zip(self.sizes[:-1], self.sizes[1:]):
+            w = flat[:, offset : offset + o * i].view(g, o, i)
+            offset += o * i
+            out.append((w, flat[:, offset : offset + o].view(g, 1, o)))
+            offset += o
+        return out
+
+    def forward(
+        self, flat: torch.Tensor, inputs: torch.Tensor, workspace: Workspace | None = None
+    ) -> torch.Tensor:
+        """Outputs (G, S, out) of G networks (rows of ``flat``) on S inputs (S, in) or (G, S, in).
+
+        With a ``workspace`` the hidden activations land in its reused buffers, so the result is
+        only valid until the next call with the same workspace."""
+        ws = workspace if workspace is not None else Workspace()
+        g = flat.shape[0]
+        h = inputs * torch.as_tensor(self.input_scale, dtype=inputs.dtype, device=inputs.device)
+        layers = self.layers(flat)
+        for n, (w, b) in enumerate(layers):
+            key, width = (id(self), n), w.shape[1]
+            if h.dim() == 2:  # shared inputs: one broadcast matmul over [h, 1] that adds the bias too
+                h = torch.cat([h, h.new_ones(len(h), 1)], dim=1)
+                h = torch.matmul(
+                    h,
+                    torch.cat([w, b.transpose(1, 2)], dim=2).transpose(1, 2),
+                    out=ws.take(key, (g, len(h), width), h),
+                )
+            elif width == 1:  # a batched GEMV runs ~2.5x faster as w (1, in) @ hᵀ (in, S)
+                s = h.shape[1]
+                h = torch.baddbmm(b, w, h.expand(g, s, -1).transpose(1, 2), out=ws.take(key, (g, 1, s), h))
+                h = h.transpose(1, 2)
+            else:
+                s = h.shape[1]
+                h = torch.baddbmm(
+                    b, h.expand(g, s, -1), w.transpose(1, 2), out=ws.take(key, (g, s, width), h)
+                )
+            if n < len(layers) - 1:
+                h.tanh_()
+        if self.output_activation == "tanh":
+            h.tanh_()
+        return h * self.output_scale if self.output_scale != 1.0 else h
+
+
+class Workspace:
+    """Activation buffers reused from one chunk of grid points to the next: fresh multi-megabyte
+    tensors per chunk cost page faults that take about as long as the matmuls themselves."""
+
+    def __init__(self) -> None:
+        self._buffers: dict = {}
+
+    def take(self, key, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        n = math.prod(shape)
+        buf = self._buffers.get(key)
+        if buf is None or buf.numel() < n or buf.dtype != like.dtype or buf.device != like.device:
+            buf = self._buffers[key] = torch.empty(n, dtype=like.dtype, device=like.device)
+        return buf[:n].view(shape)
+
+
+def check_device(name: str) -> str:
+    """``name`` if it is one of :data:`DEVICES`, else an :class:`AnalysisError`."""
+    if name not in DEVICES:
+        raise AnalysisError(f"unknown device {name!r} ({' or '.join(DEVICES)})")
+    return name
+
+
+def torch_device(name: str) -> torch.device:
+    """The torch device ``name`` ("cpu" or "cuda"), refused if it is not available here."""
+    if check_device(name) == "cuda" and not torch.cuda.is_available():
+        raise AnalysisError("--device cuda: no CUDA device is available")
+    return torch.device(name)

@@ -1,0 +1,125 @@
+"""What the analyzers read from a training recording: the contract with ``agents/train.py``.
+
+Everything is read through :class:`telemetry.Recording`; this module is the one place that names
+the trainer's streams, fields, layout keys and config entries.
+
+* Step stream ``train`` (one record per step t): ``state`` x_t (7: q0..q3, ω1..ω3), ``action`` the
+  applied, clipped torque u_t (3, N·m), ``td_target`` y_t and ``td_error`` y_t − J(x_t, u_t) (in the
+  scaled-cost units the critic trains in), ``attitude_error`` (rad), ``terminal``, and the
+  ``step``/``episode``/``sim_time`` timelines.
+* Step stream ``episodes`` (one record per episode end): ``mean_td``, ``std_td``, ``mean_abs_td``,
+  ``terminated``, ``saturation_fraction``, ``final_attitude_error``.
+* Vector streams ``actor``, ``critic`` (and ``target_critic``): the flat weights after the update of
+  the recorded step. Their layout JSON holds ``mlp`` (see :class:`analysis.networks.MLPSpec`),
+  ``dim`` and ``training_loss`` (what the network is trained to minimise, see :func:`training_loss`).
+* Config: ``task.dt`` (s), ``task.max_torque`` (N·m) and ``saturation_threshold`` (the fraction of
+  the torque limit that counts as saturated).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from analysis.errors import AnalysisError
+from analysis.networks import MLPSpec
+from telemetry import Recording
+
+#: The trainer's per-step stream and its per-episode summaries.
+TRAIN_STREAM = "train"
+EPISODE_STREAM = "episodes"
+#: The layout key that states a network's training loss.
+TRAINING_LOSS_KEY = "training_loss"
+#: Where the quaternion q0..q3 and the angular velocity ω1..ω3 (rad/s) sit in a recorded state.
+STATE_QUATERNION = slice(0, 4)
+STATE_ANGULAR_VELOCITY = slice(4, 7)
+#: At least this many checkpoints make a trajectory (and a PCA plane).
+MIN_CHECKPOINTS = 3
+
+
+@dataclass(frozen=True)
+class Checkpoints:
+    """The recorded weight vectors of one network."""
+
+    network: str
+    steps: np.ndarray  # (N,) recorded steps
+    weights: np.ndarray  # (N, D) float32
+    spec: MLPSpec
+
+    @property
+    def moved(self) -> bool:
+        """False if every checkpoint equals the last one (e.g. an actor frozen for the whole run)."""
+        return bool(np.any(self.weights != self.weights[-1]))
+
+
+def checkpoints(recording: Recording, network: str) -> Checkpoints:
+    """The ``network`` vector stream, with at least :data:`MIN_CHECKPOINTS` checkpoints."""
+    if network not in recording.vector_streams:
+        raise AnalysisError(
+            f"{recording.path}: the recording has no {network!r} weight vectors "
+            f"(vector streams: {sorted(recording.vector_streams) or 'none'})"
+        )
+    steps, weights = recording.vectors(network)
+    if len(steps) < MIN_CHECKPOINTS:
+        raise AnalysisError(
+            f"{recording.path}: only {len(steps)} {network!r} checkpoints; need at least {MIN_CHECKPOINTS}"
+        )
+    return Checkpoints(network, steps, weights, MLPSpec.from_layout(recording.layouts[network]))
+
+
+def train_steps(recording: Recording) -> dict[str, np.ndarray]:
+    """Every field of the ``train`` stream, as arrays."""
+    if TRAIN_STREAM not in recording.step_streams:
+        raise AnalysisError(f"{recording.path}: no {TRAIN_STREAM!r} step stream")
+    return recording.scalars(TRAIN_STREAM)
+
+
+def spread(n_total: int, n: int) -> np.ndarray:
+    """``n`` indices spread evenly over ``range(n_total)``, first and last included."""
+    if n_total == 0:
+        raise AnalysisError("the recording holds no training steps")
+    return np.unique(np.linspace(0, n_total - 1, min(n, n_total)).round().astype(np.int64))
+
+
+def training_loss(recording: Recording, network: str) -> dict:
+    """The training loss the layout of ``network`` states, e.g. ``{"kind": "huber", "kappa": 1.0}``,
+    ``{"kind": "half_squared"}`` (critic) or ``{"kind": "critic_value", "l2": 0.1}`` (actor)."""
+    layout = recording.layouts.get(network, {})
+    if TRAINING_LOSS_KEY not in layout:
+        raise AnalysisError(
+            f"{recording.path}: the {network!r} layout does not state its training loss (no "
+            f"{TRAINING_LOSS_KEY!r} key), so the trained-loss landscapes cannot be computed"
+        )
+    loss = layout[TRAINING_LOSS_KEY]
+    if not isinstance(loss, dict) or "kind" not in loss:
+        raise AnalysisError(f"{recording.path}: the {network!r} training loss {loss!r} has no 'kind'")
+    return loss
+
+
+@dataclass(frozen=True)
+class RecordedTask:
+    """The physical facts of the recorded task (None where the recording does not state them)."""
+
+    dt: float | None  # control period (s)
+    max_torque: float | None  # actuator limit per axis (N·m)
+    saturation_threshold: float | None  # |torque| ≥ this fraction of the limit counts as saturated
+
+    @classmethod
+    def from_recording(cls, recording: Recording) -> RecordedTask:
+        config = recording.config or {}
+        task = config.get("task", {})
+
+        def number(value) -> float | None:
+            return None if value is None else float(value)
+
+        return cls(
+            dt=number(task.get("dt")),
+            max_torque=number(task.get("max_torque")),
+            saturation_threshold=number(config.get("saturation_threshold")),
+        )
+
+    def require_dt(self, recording: Recording) -> float:
+        if self.dt is None:
+            raise AnalysisError(f"{recording.path}: the recorded config has no task.dt (the time step)")
+        return self.dt

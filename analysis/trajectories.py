@@ -1,0 +1,139 @@
+"""Trajectories through training: time – TD – actor PC1, state PC1 – TD, TD by episode, last episode.
+
+The paper's third and fourth indices (Table 1) and the supporting per-episode views.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.decomposition import PCA
+
+from analysis.errors import AnalysisError
+from analysis.planes import pca_plane
+from analysis.recorded import (
+    EPISODE_STREAM,
+    STATE_ANGULAR_VELOCITY,
+    STATE_QUATERNION,
+    RecordedTask,
+    checkpoints,
+    spread,
+    train_steps,
+)
+from telemetry import Recording
+
+#: State–TD points returned at most (evenly thinned; the PCA sees every state).
+STATE_TD_MAX_POINTS = 20_000
+#: A state PCA needs at least this many finite states.
+_MIN_STATES = 3
+#: Fields of the trainer's per-episode summaries that :func:`td_by_episode` returns.
+_EPISODE_FIELDS = (
+    "mean_td",
+    "std_td",
+    "mean_abs_td",
+    "terminated",
+    "saturation_fraction",
+    "final_attitude_error",
+)
+
+
+@dataclass
+class ActorTDTrajectory:
+    steps: np.ndarray  # actor checkpoints
+    time: np.ndarray  # training time (s of simulated time across episodes) at each checkpoint
+    pc1: np.ndarray  # actor weights' first principal coordinate (0 for a frozen actor)
+    td_error: np.ndarray  # mean TD error over the steps since the previous checkpoint
+    td_abs: np.ndarray  # mean |TD error| over the same window
+    explained_variance: float  # of PC1; NaN if the actor never moved (there is no PC1)
+    frozen: bool  # the actor never moved: every checkpoint is the same
+
+
+def actor_td_trajectory(recording: Recording) -> ActorTDTrajectory:
+    """Time – TD – actor-weight PC1 (the paper's third index)."""
+    ckpt = checkpoints(recording, "actor")
+    steps = ckpt.steps
+    if ckpt.moved:
+        plane = pca_plane(ckpt.weights)
+        pc1, explained = plane.coords[:, 0], float(plane.explained_variance_ratio[0])
+    else:  # a frozen actor: no direction of change
+        pc1, explained = np.zeros(len(steps)), float("nan")
+    train = train_steps(recording)
+    td, rec_steps = train["td_error"], train["step"]
+    ends = np.searchsorted(rec_steps, steps, side="right")
+    starts = np.concatenate([[0], ends[:-1]])
+    cum = np.concatenate([[0.0], np.cumsum(np.nan_to_num(td))])
+    cum_abs = np.concatenate([[0.0], np.cumsum(np.abs(np.nan_to_num(td)))])
+    n = np.maximum(ends - starts, 1)
+    dt = RecordedTask.from_recording(recording).require_dt(recording)
+    return ActorTDTrajectory(
+        steps=steps,
+        time=steps * dt,
+        pc1=pc1,
+        td_error=(cum[ends] - cum[starts]) / n,
+        td_abs=(cum_abs[ends] - cum_abs[starts]) / n,
+        explained_variance=explained,
+        frozen=not ckpt.moved,
+    )
+
+
+@dataclass
+class StateTD:
+    steps: np.ndarray
+    pc1: np.ndarray  # first principal coordinate of the recorded states
+    td_error: np.ndarray
+    explained_variance: float
+
+
+def state_td(recording: Recording, max_points: int = STATE_TD_MAX_POINTS) -> StateTD:
+    """State PC1 against TD error (the paper's fourth index); PCA over every recorded state, the
+    returned points thinned evenly to at most ``max_points``."""
+    train = train_steps(recording)
+    states = train["state"]
+    ok = np.isfinite(states).all(axis=1)
+    if ok.sum() < _MIN_STATES:
+        raise AnalysisError(f"{recording.path}: fewer than {_MIN_STATES} finite states")
+    pca = PCA(n_components=1).fit(states[ok])
+    idx = spread(len(states), max_points)
+    idx = idx[ok[idx]]
+    return StateTD(
+        steps=train["step"][idx],
+        pc1=pca.transform(states[idx])[:, 0],
+        td_error=train["td_error"][idx],
+        explained_variance=float(pca.explained_variance_ratio_[0]),
+    )
+
+
+def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
+    """Per episode: mean, spread (std) and mean |.| of the TD error, whether it terminated, its
+    torque saturation and final attitude error (from the episode summaries, else from the steps)."""
+    if EPISODE_STREAM in recording.step_streams:
+        ep = recording.scalars(EPISODE_STREAM)
+        if len(ep["step"]):
+            return {"episode": ep["episode"], **{name: ep[name] for name in _EPISODE_FIELDS}}
+    train = train_steps(recording)  # no summaries (e.g. a salvaged run): compute from the steps
+    episodes = np.unique(train["episode"])
+    rows = [train["episode"] == e for e in episodes]
+    td = [train["td_error"][r] for r in rows]
+    return {
+        "episode": episodes,
+        "mean_td": np.array([t.mean() for t in td]),
+        "std_td": np.array([t.std() for t in td]),
+        "mean_abs_td": np.array([np.abs(t).mean() for t in td]),
+        "terminated": np.array([bool(train["terminal"][r].any()) for r in rows]),
+        "saturation_fraction": np.full(len(episodes), np.nan),  # not recorded per step
+        "final_attitude_error": np.array([train["attitude_error"][r][-1] for r in rows]),
+    }
+
+
+def last_episode_traces(recording: Recording) -> dict[str, np.ndarray]:
+    """The last episode's quaternion, angular velocity and applied torque against sim time."""
+    train = train_steps(recording)
+    last = train["episode"] == train["episode"].max()
+    return {
+        "episode": int(train["episode"].max()),
+        "sim_time": train["sim_time"][last],
+        "quaternion": train["state"][last, STATE_QUATERNION],
+        "angular_velocity": train["state"][last, STATE_ANGULAR_VELOCITY],
+        "torque": train["action"][last],
+    }
