@@ -6,37 +6,12 @@ import argparse
 from pathlib import Path
 
 from agents.config import VARIANTS
-from telemetry.recorder import DEFAULT_WEIGHTS_EVERY
-
-
-class UsageError(ValueError):
-    """Bad command-line input (one line, exit status 2)."""
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"3"``, ``"0-7"`` or ``"0,2,5"`` → a list of non-negative seeds."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        try:
-            if "-" in part[1:]:
-                lo, hi = part.split("-", 1)
-                lo_i, hi_i = int(lo), int(hi)
-                if hi_i < lo_i:
-                    raise ValueError
-                seeds.extend(range(lo_i, hi_i + 1))
-            else:
-                seeds.append(int(part))
-        except ValueError:
-            raise UsageError(f"bad seed list {text!r}: use e.g. 0, 0-7 or 0,2,5") from None
-    if any(s < 0 for s in seeds):
-        raise UsageError(f"seeds must be non-negative, got {text!r}")
-    if len(set(seeds)) != len(seeds):
-        raise UsageError(f"seed list {text!r} repeats a seed")
-    return seeds
+from landscape_args import UsageError, parse_seeds, positive_int
+from telemetry import DEFAULT_WEIGHTS_EVERY
 
 
 def parse_variants(text: str) -> list[str]:
+    """``"all"`` or a comma list of :data:`agents.VARIANTS` names."""
     names = list(VARIANTS) if text == "all" else [v.strip() for v in text.split(",") if v.strip()]
     unknown = [n for n in names if n not in VARIANTS]
     if unknown or not names:
@@ -44,17 +19,6 @@ def parse_variants(text: str) -> list[str]:
             f"unknown variant {', '.join(unknown) or text!r}; choose from {', '.join(VARIANTS)} or all"
         )
     return names
-
-
-def positive_int(text: str) -> int:
-    """argparse type: a positive integer, with a one-line error otherwise."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
 
 
 def add_train(sub: argparse._SubParsersAction):

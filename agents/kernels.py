@@ -25,10 +25,11 @@ import math
 import numpy as np
 from numba import njit
 
+from dynamics import ACTION_DIM, STATE_DIM
+
 _FAST = {"reassoc", "contract"}
 _JIT = dict(cache=True, fastmath=_FAST, boundscheck=False, error_model="numpy")
 
-STATE_DIM, ACTION_DIM = 7, 3
 CRITIC_IN = STATE_DIM + ACTION_DIM
 BETA1, BETA2, EPS = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
 
@@ -84,7 +85,8 @@ def _dense(p, w_off, b_off, n_in, n_out, x, out, activate):
 
 @njit(inline="always", **_JIT)
 def _offsets(n_in, hidden):
-    """Where layers 2 and 3 (their weights) start in a flat MLP vector."""
+    """Where layers 2 and 3 (their weights) start in a flat MLP vector (``agents.networks.tensors``
+    defines the layout; a test holds the two together)."""
     w2 = hidden * n_in + hidden
     return w2, w2 + hidden * hidden + hidden
 

@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 
 from agents.config import ADHDPConfig
-from agents.networks import Actor, Critic, NoiseStream, agent_generator, initial_parameters
+from agents.networks import Actor, Critic, initial_parameters
+from agents.noise import NoiseStream, agent_generator
 
 
 class ReferenceADHDP:

@@ -19,38 +19,86 @@ Per step (one transition x_t, u_t → x_{t+1} per agent), in the reference's ord
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from agents import kernels
 from agents.config import ADHDPConfig
-from agents.networks import ACTION_DIM, STATE_DIM, NoiseStream, agent_generator, initial_parameters
+from agents.networks import initial_parameters
+from agents.noise import StackedNoise, agent_generator
+from dynamics import ACTION_DIM, STATE_DIM
 
 
-class _StackedNoise:
-    """The K agents' :class:`NoiseStream` draws, handed out as (K, 3) arrays; refilled in blocks so
-    that each agent's noise still comes from its own seed alone."""
+@dataclass
+class LearnerState:
+    """Everything the learner updates, one row per agent: flat float32 weights (K, P) and their Adam
+    moments, and int64 Adam step counts (K,). Fields are in the order the kernel takes them."""
 
-    def __init__(self, seeds: Sequence[int], block: int = 4096) -> None:
-        self.streams = [NoiseStream(s, block) for s in seeds]
-        self.block = block
-        self._buffers: dict[str, np.ndarray] = {}
-        self._pos: dict[str, int] = {}
+    actor: np.ndarray
+    critic: np.ndarray
+    target: np.ndarray  # the target critic
+    actor_m: np.ndarray
+    actor_v: np.ndarray
+    critic_m: np.ndarray
+    critic_v: np.ndarray
+    actor_steps: np.ndarray
+    critic_steps: np.ndarray
 
-    def next(self, name: str) -> np.ndarray:
-        pos = self._pos.get(name, self.block)
-        if pos == self.block:
-            self._buffers[name] = np.stack([s.draw_block(name) for s in self.streams], axis=0)
-            pos = 0
-        self._pos[name] = pos + 1
-        return self._buffers[name][:, pos]
+    @classmethod
+    def initial(cls, seeds: Sequence[int], hidden: int) -> LearnerState:
+        """Fresh agents: PyTorch's default init from each agent's seed, target = critic, Adam at 0."""
+        actors, critics = [], []
+        for seed in seeds:
+            gen = agent_generator(seed)
+            actors.append(initial_parameters("actor", hidden, gen).numpy())
+            critics.append(initial_parameters("critic", hidden, gen).numpy())
+        actor, critic = np.stack(actors), np.stack(critics)
+        zeros = np.zeros_like
+        return cls(
+            actor, critic, critic.copy(), zeros(actor), zeros(actor), zeros(critic), zeros(critic),
+            np.zeros(len(seeds), np.int64), np.zeros(len(seeds), np.int64),
+        )  # fmt: skip
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The fields as the kernel's ``learner`` tuple (no copies)."""
+        return tuple(getattr(self, f.name) for f in dataclasses.fields(self))
+
+    def select(self, rows: Sequence[int]) -> LearnerState:
+        """Agents ``rows`` only (contiguous copies: the kernel is compiled for C order)."""
+        return LearnerState(*(np.ascontiguousarray(a[list(rows)]) for a in self.arrays()))
+
+
+def _hyperparameters(configs: Sequence[ADHDPConfig]) -> np.ndarray:
+    """The kernel's per-agent constants ``hyper`` (K, N_HYPER), with the two identities that make
+    every variant one program: τ = 1 without a target network, κ = ∞ for ½e²."""
+    hyper = np.zeros((len(configs), kernels.N_HYPER))
+    for row, c in zip(hyper, configs):
+        row[kernels.GAMMA], row[kernels.COST_SCALE] = c.gamma, c.cost_scale
+        row[kernels.ACTOR_FREEZE], row[kernels.ACTOR_EVERY] = c.actor_freeze_steps, c.actor_every
+        row[kernels.KAPPA] = c.huber_kappa if c.critic_loss == "huber" else np.inf
+        row[kernels.TAU] = c.tau if c.target_network else 1.0
+        row[kernels.ACTOR_L2] = c.actor_l2
+        row[kernels.GRAD_CLIP] = c.grad_clip
+        row[kernels.CRITIC_LR], row[kernels.ACTOR_LR] = c.critic_lr, c.actor_lr
+        row[kernels.MAX_TORQUE] = c.max_torque
+    return hyper
 
 
 class StackedADHDP:
-    """K ADHDP agents trained in lockstep. Agent k has ``configs[k]`` and ``seeds[k]``."""
+    """K ADHDP agents trained in lockstep. Agent k has ``configs[k]`` and ``seeds[k]``; ``state`` and
+    ``noise`` continue agents already trained (see :meth:`select`), else they start fresh."""
 
-    def __init__(self, configs: Sequence[ADHDPConfig], seeds: Sequence[int]) -> None:
+    def __init__(
+        self,
+        configs: Sequence[ADHDPConfig],
+        seeds: Sequence[int],
+        *,
+        state: LearnerState | None = None,
+        noise: StackedNoise | None = None,
+    ) -> None:
         if len(configs) != len(seeds) or not configs:
             raise ValueError("need one config per seed")
         hidden = {c.hidden for c in configs}
@@ -60,45 +108,30 @@ class StackedADHDP:
         self.configs, self.seeds = list(configs), list(seeds)
         self.k = len(configs)
         self.hidden, self.max_torque = hidden.pop(), torque.pop()
-        actors, critics = [], []
-        for seed in seeds:
-            gen = agent_generator(seed)
-            actors.append(initial_parameters("actor", self.hidden, gen).numpy())
-            critics.append(initial_parameters("critic", self.hidden, gen).numpy())
-        self.actor = np.stack(actors)
-        self.critic = np.stack(critics)
-        self.target = self.critic.copy()  # target critics start as copies
-        # Adam state (torch.optim.Adam defaults); each agent keeps its own step counts.
-        self.actor_m, self.actor_v = np.zeros_like(self.actor), np.zeros_like(self.actor)
-        self.critic_m, self.critic_v = np.zeros_like(self.critic), np.zeros_like(self.critic)
-        self.actor_steps = np.zeros(self.k, np.int64)
-        self.critic_steps = np.zeros(self.k, np.int64)
-        self.noise = _StackedNoise(seeds)
-        # Per-agent constants.
-        self.hyper = np.zeros((self.k, kernels.N_HYPER))
-        for row, c in zip(self.hyper, configs):
-            row[kernels.GAMMA], row[kernels.COST_SCALE] = c.gamma, c.cost_scale
-            row[kernels.ACTOR_FREEZE], row[kernels.ACTOR_EVERY] = c.actor_freeze_steps, c.actor_every
-            row[kernels.KAPPA] = c.huber_kappa if c.critic_loss == "huber" else np.inf
-            row[kernels.TAU] = c.tau if c.target_network else 1.0
-            row[kernels.ACTOR_L2] = c.actor_l2
-            row[kernels.GRAD_CLIP] = c.grad_clip
-            row[kernels.CRITIC_LR], row[kernels.ACTOR_LR] = c.critic_lr, c.actor_lr
-            row[kernels.MAX_TORQUE] = c.max_torque
+        self.state = state if state is not None else LearnerState.initial(seeds, self.hidden)
+        self.noise = noise if noise is not None else StackedNoise.from_seeds(seeds)
+        # Per-agent constants, derived from the configs.
+        self.hyper = _hyperparameters(configs)
         self.tps_sigma = np.array([c.tps_sigma_fraction * c.max_torque if c.tps else 0.0 for c in configs])
+        self._tps = bool(self.tps_sigma.any())
         self._sigma_start = np.array([c.exploration_sigma_start for c in configs])
         self._sigma_span = np.array([c.exploration_sigma_end for c in configs]) - self._sigma_start
         self._inv_decay = np.array(
             [1.0 / c.exploration_decay_steps if c.exploration_decay_steps > 0 else np.inf for c in configs]
         )
-        self._alloc_outputs()
+        self._no_smoothing = np.zeros((self.k, ACTION_DIM))
+        self._mean = np.empty((self.k, ACTION_DIM), np.float32)
         self._mean_at: np.ndarray | None = None  # the states self._mean is π of
 
-    def _alloc_outputs(self) -> None:
-        k = self.k
-        self._mean = np.empty((k, ACTION_DIM), np.float32)
-        self._no_smoothing = np.zeros((k, ACTION_DIM))
-        self._tps = bool(self.tps_sigma.any())
+    def select(self, rows: Sequence[int]) -> StackedADHDP:
+        """A learner of agents ``rows`` only, each with its weights, Adam state and noise as they are."""
+        rows = list(rows)
+        return StackedADHDP(
+            [self.configs[i] for i in rows],
+            [self.seeds[i] for i in rows],
+            state=self.state.select(rows),
+            noise=self.noise.select(rows),
+        )
 
     # --- acting --------------------------------------------------------------------------------
 
@@ -108,7 +141,7 @@ class StackedADHDP:
             self._mean_at is states or (self._mean_at is not None and np.array_equal(self._mean_at, states))
         ):
             x = np.ascontiguousarray(states, dtype=np.float32).reshape(self.k, STATE_DIM)
-            kernels.actor_means(self.hidden, self.actor, self.max_torque, x, self._mean)
+            kernels.actor_means(self.hidden, self.state.actor, self.max_torque, x, self._mean)
             self._mean_at = states
         return self._mean
 
@@ -155,17 +188,7 @@ class StackedADHDP:
         }
         kernels.adhdp_update(
             self.hidden,
-            (
-                self.actor,
-                self.critic,
-                self.target,
-                self.actor_m,
-                self.actor_v,
-                self.critic_m,
-                self.critic_v,
-                self.actor_steps,
-                self.critic_steps,
-            ),
+            self.state.arrays(),
             int(step),
             (
                 contiguous(states, f64).reshape(k, STATE_DIM),
@@ -185,36 +208,20 @@ class StackedADHDP:
 
     def vectors(self, agent: int) -> dict[str, np.ndarray]:
         """Flat float32 parameter vectors of one agent (fresh copies, torch parameter order)."""
-        out = {"actor": self.actor[agent].copy(), "critic": self.critic[agent].copy()}
+        s = self.state
+        out = {"actor": s.actor[agent].copy(), "critic": s.critic[agent].copy()}
         if self.configs[agent].target_network:
-            out["target_critic"] = self.target[agent].copy()
+            out["target_critic"] = s.target[agent].copy()
         return out
 
     def finite(self) -> np.ndarray:
         """Per agent: are all its weights finite?"""
+        s = self.state
         return (
-            np.isfinite(self.actor).all(axis=1)
-            & np.isfinite(self.critic).all(axis=1)
-            & np.isfinite(self.target).all(axis=1)
+            np.isfinite(s.actor).all(axis=1)
+            & np.isfinite(s.critic).all(axis=1)
+            & np.isfinite(s.target).all(axis=1)
         )
-
-
-_PER_AGENT = (
-    "actor",
-    "critic",
-    "target",
-    "actor_m",
-    "actor_v",
-    "critic_m",
-    "critic_v",
-    "actor_steps",
-    "critic_steps",
-    "hyper",
-    "tps_sigma",
-    "_sigma_start",
-    "_sigma_span",
-    "_inv_decay",
-)
 
 
 def compile_kernels(config: ADHDPConfig) -> None:
@@ -225,24 +232,3 @@ def compile_kernels(config: ADHDPConfig) -> None:
     state[0, 0] = 1.0
     actions, _ = learner.act(state, 0)
     learner.update(state, actions, np.zeros(1), state, np.zeros(1, bool), 0)
-
-
-def select_agents(learner: StackedADHDP, rows: Sequence[int]) -> StackedADHDP:
-    """A learner holding only agents ``rows`` of ``learner`` (their weights, Adam and noise state)."""
-    rows = list(rows)
-    out = StackedADHDP.__new__(StackedADHDP)
-    out.__dict__.update(learner.__dict__)
-    out.k = len(rows)
-    out.configs = [learner.configs[i] for i in rows]
-    out.seeds = [learner.seeds[i] for i in rows]
-    for name in _PER_AGENT:
-        setattr(out, name, np.ascontiguousarray(getattr(learner, name)[rows]))
-    noise = _StackedNoise.__new__(_StackedNoise)
-    noise.streams = [learner.noise.streams[i] for i in rows]
-    noise.block = learner.noise.block
-    noise._buffers = {name: buf[rows] for name, buf in learner.noise._buffers.items()}
-    noise._pos = dict(learner.noise._pos)
-    out.noise = noise
-    out._alloc_outputs()
-    out._mean_at = None
-    return out

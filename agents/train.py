@@ -27,16 +27,16 @@ import numpy as np
 import torch
 
 from agents.config import ADHDPConfig
-from agents.networks import layout, num_params
-from agents.stacked import StackedADHDP, compile_kernels, select_agents
-from dynamics import AttitudeTask, SpacecraftBatch
-from telemetry import FieldSpec, Recorder, RecorderGroup
-from telemetry.errors import RecordingExistsError
+from agents.networks import layout
+from agents.stacked import StackedADHDP, compile_kernels
+from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
+from telemetry import DEFAULT_WEIGHTS_EVERY, FieldSpec, Recorder, RecorderGroup
+from telemetry.files import refuse_existing
 
 TRAIN_FIELDS = [
-    FieldSpec("state", (7,)),
-    FieldSpec("action", (3,)),
-    FieldSpec("noise", (3,)),
+    FieldSpec("state", (STATE_DIM,)),
+    FieldSpec("action", (ACTION_DIM,)),
+    FieldSpec("noise", (ACTION_DIM,)),
     FieldSpec("cost"),
     FieldSpec("scaled_cost"),
     FieldSpec("td_error"),
@@ -58,6 +58,10 @@ EPISODE_FIELDS = [
 ]
 #: |torque| at or above this fraction of the limit counts as saturated.
 SATURATION_THRESHOLD = 0.99
+#: Weights are checked for non-finite values this often (and at once when a TD error is not finite).
+FINITE_CHECK_EVERY = 100
+#: The progress bar's rate is refreshed this often (steps).
+PROGRESS_EVERY = 2000
 
 
 @dataclass
@@ -74,19 +78,9 @@ class AgentSpec:
 
 
 @dataclass
-class EpisodeStats:
-    """Running statistics of an agent's current episode."""
-
-    steps: int = 0
-    total_cost: float = 0.0
-    saturated: int = 0
-    td_sum: float = 0.0
-    td_sq: float = 0.0
-    td_abs: float = 0.0
-
-
-@dataclass
 class RunSummary:
+    """How one agent's run went (printed by :func:`format_summary`)."""
+
     label: str
     path: Path
     episodes: int = 0
@@ -103,38 +97,61 @@ def output_paths(out_dir: Path, configs: Sequence[ADHDPConfig], seeds: Sequence[
     return [AgentSpec(c, s, out_dir / f"{c.name}-seed{s}.mcap") for c in configs for s in seeds]
 
 
+@dataclass(frozen=True)
+class TrainOptions:
+    """How a lockstep run trains and what it records (the keywords of :func:`train_agents`)."""
+
+    #: Episodes per agent.
+    episodes: int
+    #: Steps per episode (an episode that does not terminate is truncated here).
+    steps: int
+    #: Weight vectors are recorded every this many global steps, and at every episode end.
+    weights_every: int = DEFAULT_WEIGHTS_EVERY
+    #: Also write a Rerun ``.rrd`` beside each MCAP.
+    rrd: bool = True
+    #: Replace existing recordings (else refuse before anything starts).
+    force: bool = False
+    #: Show a progress bar on stderr.
+    progress: bool = True
+    #: Stop after this many lockstep steps (benchmarks), whatever the episodes.
+    step_limit: int | None = None
+    #: Also stream every .rrd to a Rerun viewer at this gRPC URL.
+    live_url: str | None = None
+    #: Called with the number of steps done after every lockstep step.
+    on_step: Callable[[int], None] | None = None
+
+
 def check_outputs(agents: Sequence[AgentSpec], rrd: bool, force: bool) -> None:
     """Refuse before anything starts if an output exists (so nothing is half-overwritten)."""
-    if force:
-        return
     for agent in agents:
-        for path in (agent.path, agent.path.with_suffix(".rrd") if rrd else None):
-            if path is not None and path.exists():
-                raise RecordingExistsError(path, "already exists; refusing to overwrite (use --force)")
+        refuse_existing(agent.path, force)
+        if rrd:
+            refuse_existing(agent.path.with_suffix(".rrd"), force)
 
 
-def _recorder(
-    agent: AgentSpec,
-    task: AttitudeTask,
-    episodes: int,
-    weights_every: int,
-    rrd: bool,
-    force: bool,
-    lockstep: list[str],
-    live_url: str | None = None,
-) -> Recorder:
+def training_loss(config: ADHDPConfig, network: str) -> dict:
+    """What ``network`` ("actor", "critic", "target_critic") is trained to minimise, as recorded in its
+    layout (docs/recording-format.md): the critic ``huber`` (κ) or ``half_squared`` (½e²) on
+    e = J(x, u) − y per sample; the actor the critic's value of its own action plus ½ λ ‖w‖²."""
+    if network == "actor":
+        return {"kind": "critic_value", "l2": config.actor_l2}
+    if config.critic_loss == "huber":
+        return {"kind": "huber", "kappa": config.huber_kappa}
+    return {"kind": "half_squared"}
+
+
+def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, lockstep: list[str]) -> Recorder:
     c = agent.config
     config = {
         "agent": c.to_dict(),
         "task": {
             k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in dataclasses.asdict(task).items()
         },
-        "episodes": episodes,
+        "episodes": options.episodes,
         "steps_per_episode": task.max_steps,
         "seed": agent.seed,
-        "weights_every": weights_every,
+        "weights_every": options.weights_every,
         "lockstep_with": lockstep,
-        "torch_threads": torch.get_num_threads(),
         "flush_denormal": True,
         "saturation_threshold": SATURATION_THRESHOLD,
         "record_semantics": "train[t]: transition x_t -> x_{t+1}; critic_value/td_error use the critic "
@@ -142,23 +159,21 @@ def _recorder(
     }
     rec = Recorder(
         agent.path,
-        rrd_path=agent.path.with_suffix(".rrd") if rrd else None,
+        rrd_path=agent.path.with_suffix(".rrd") if options.rrd else None,
         config=config,
         seed=agent.seed,
-        weights_every=weights_every,
-        overwrite=force,
+        weights_every=options.weights_every,
+        overwrite=options.force,
         extra_metadata={"variant": c.name, "producer": "agents.train"},
-        live_url=live_url,
+        live_url=options.live_url,
     )
     rec.add_step_stream("train", TRAIN_FIELDS)
     rec.add_step_stream("episodes", EPISODE_FIELDS)
-    names = ["actor", "critic"] + (["target_critic"] if c.target_network else [])
-    for name in names:
+    for name in ["actor", "critic"] + (["target_critic"] if c.target_network else []):
         kind_layout = layout(name, c.hidden, c.max_torque)
         kind_layout["timing"] = "after the update of the recorded step"
-        rec.add_vector_stream(
-            name, num_params("actor" if name == "actor" else "critic", c.hidden), kind_layout
-        )
+        kind_layout["training_loss"] = training_loss(c, name)
+        rec.add_vector_stream(name, kind_layout["dim"], kind_layout)
     return rec.start()
 
 
@@ -167,7 +182,7 @@ def train_agents(
     *,
     episodes: int,
     steps: int,
-    weights_every: int,
+    weights_every: int = DEFAULT_WEIGHTS_EVERY,
     rrd: bool = True,
     force: bool = False,
     progress: bool = True,
@@ -175,21 +190,26 @@ def train_agents(
     step_limit: int | None = None,
     live_url: str | None = None,
 ) -> list[RunSummary]:
-    """Train all ``agents`` in lockstep for ``episodes`` episodes of at most ``steps`` steps each
-    (or until ``step_limit`` lockstep steps, for benchmarks). ``on_step(step)`` is called after each."""
-    check_outputs(agents, rrd, force)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny matrices: threads only add overhead, and one thread is deterministic
+    """Train all ``agents`` in lockstep and record each; the keywords are :class:`TrainOptions`."""
+    options = TrainOptions(
+        episodes=episodes,
+        steps=steps,
+        weights_every=weights_every,
+        rrd=rrd,
+        force=force,
+        progress=progress,
+        step_limit=step_limit,
+        live_url=live_url,
+        on_step=on_step,
+    )
+    check_outputs(agents, options.rrd, options.force)
     # Denormal Adam moments make every update ~2x slower and change nothing; flush them while
-    # training, then restore the default (the flag is per thread and affects numpy too).
+    # training, then restore the default (the flag is per thread and affects numpy and numba too).
     torch.set_flush_denormal(True)
     try:
-        return _train(
-            agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit, live_url
-        )
+        return _train(agents, options)
     finally:
         torch.set_flush_denormal(False)
-        torch.set_num_threads(threads)
 
 
 def _prepare_kernels(config: ADHDPConfig) -> None:
@@ -208,151 +228,36 @@ def _prepare_kernels(config: ADHDPConfig) -> None:
         notice.cancel()
 
 
-def _train(agents, episodes, steps, weights_every, rrd, force, progress, on_step, step_limit, live_url):
-    task = AttitudeTask(max_steps=steps, max_torque=agents[0].config.max_torque)
+def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
+    task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
     _prepare_kernels(agents[0].config)
     labels = [a.label for a in agents]
-    learner = StackedADHDP([a.config for a in agents], [a.seed for a in agents])
     summaries = [RunSummary(a.label, a.path) for a in agents]
     recorders: list[Recorder] = []
     try:
         for agent in agents:
-            recorders.append(_recorder(agent, task, episodes, weights_every, rrd, force, labels, live_url))
-        _loop(learner, agents, recorders, summaries, task, episodes, progress, on_step, step_limit)
+            recorders.append(_recorder(agent, task, options, labels))
+        population = Population(
+            agents,
+            summaries,
+            recorders,
+            StackedADHDP([a.config for a in agents], [a.seed for a in agents]),
+            SpacecraftBatch(len(agents), task),
+        )
+        _loop(population, options)
     finally:
         for rec in recorders:
             rec.close()
     return summaries
 
 
-def _loop(learner, agents, recorders, summaries, task, episodes, progress, on_step, step_limit) -> None:
-    from tqdm import tqdm
-
-    active = list(range(len(agents)))  # agent index of each learner row
-    group = RecorderGroup([recorders[a] for a in active], "train")
-    env = SpacecraftBatch(len(active), task)
-    x = env.reset()
-    k = len(active)
-    episode = np.zeros(k, dtype=np.int64)
-    stats = _EpisodeArrays(k)
-    limit = task.max_torque * SATURATION_THRESHOLD
-    bar = tqdm(
-        total=len(agents) * episodes,
-        unit="episode",
-        disable=not progress,
-        file=sys.stderr,
-        desc="training",
-        dynamic_ncols=True,
-    )
-    t0 = time.perf_counter()
-    step = 0
-    try:
-        while active and (step_limit is None or step < step_limit):
-            actions, noise = learner.act(x, step)
-            sane = np.isfinite(actions).all()  # a diverged actor must not reach the simulator
-            if not sane:
-                sane = np.logical_and.reduce(np.isfinite(actions), axis=1)
-                actions = np.where(sane[:, None], actions, 0.0)
-            x_next, cost, terminated, truncated, info = env.step(actions)
-            out = learner.update(x, info["applied_torque"], cost, x_next, terminated, step)
-            applied, error, td = info["applied_torque"], info["attitude_error"], out["td_error"]
-            finite = np.isfinite(td) & sane  # a finite TD error means a finite value and target
-            if step % 100 == 0 or not finite.all():
-                finite &= learner.finite()
-            sim_time = stats.steps * task.dt
-            group.record(
-                step,
-                episode,
-                sim_time,
-                state=x,
-                action=applied,
-                noise=noise,
-                cost=cost,
-                scaled_cost=out["scaled_cost"],
-                td_error=td,
-                td_target=out["td_target"],
-                critic_value=out["critic_value"],
-                attitude_error=error,
-                terminal=terminated,
-                actor_updated=out["actor_updated"],
-            )
-            stats.add(cost, np.add.reduce(np.abs(applied) >= limit, axis=1), td)
-            done = terminated | truncated
-            ended = done | ~finite
-            any_ended = ended.any()
-            # Every recorder shares one weights_every: all rows at the stride, else the rows that ended.
-            if recorders[active[0]].wants_vector(step):
-                vector_rows = range(k)
-            else:
-                vector_rows = np.flatnonzero(done) if any_ended else ()
-            finished: list[int] = []
-            if len(vector_rows) or any_ended:
-                group.flush()  # keep each recording in step order
-            for row in vector_rows:
-                if finite[row]:
-                    a = active[row]
-                    for name, vec in learner.vectors(row).items():
-                        recorders[a].record_vector(name, step, int(episode[row]), sim_time[row], vec)
-            for row in np.flatnonzero(ended) if any_ended else ():
-                a = active[row]
-                rec = recorders[a]
-                if not finite[row]:
-                    message = (
-                        f"non-finite TD error or weights at step {step} (episode {episode[row]}); "
-                        "run ended, recording kept"
-                    )
-                    rec.event("diverged", message, step, int(episode[row]), sim_time[row])
-                    summaries[a].diverged = message
-                    print(f"{agents[a].label}: diverged: {message}", file=sys.stderr)
-                _end_episode(
-                    rec,
-                    summaries[a],
-                    stats.row(row),
-                    step,
-                    int(episode[row]),
-                    task,
-                    terminated[row],
-                    error[row],
-                )
-                stats.reset(row)
-                episode[row] += 1
-                bar.update(1)
-                if episode[row] >= episodes or not finite[row]:
-                    finished.append(int(row))
-                    summaries[a].steps, summaries[a].seconds = step + 1, time.perf_counter() - t0
-            step += 1
-            if on_step is not None:
-                on_step(step)
-            if finished:
-                keep = [r for r in range(k) if r not in finished]
-                group.remove(finished)
-                if not keep:
-                    break
-                learner = select_agents(learner, keep)
-                active = [active[r] for r in keep]
-                episode, stats = episode[keep], stats.select(keep)
-                old_env, env = env, SpacecraftBatch(len(keep), task)
-                env.q, env.omega = old_env.q[keep].copy(), old_env.omega[keep].copy()
-                env.steps, env.done = old_env.steps[keep].copy(), old_env.done[keep].copy()
-                x_next, done = x_next[keep], done[keep]
-                k = len(keep)
-            x = env.reset(mask=done) if any_ended and done.any() else x_next
-            if step % 2000 == 0:
-                bar.set_postfix_str(f"{step * k / (time.perf_counter() - t0):,.0f} agent-steps/s")
-    finally:
-        group.flush()
-        bar.close()
-        for a in active:  # still running at the end (step limit, interrupt)
-            summaries[a].steps, summaries[a].seconds = step, time.perf_counter() - t0
-
-
-class _EpisodeArrays:
-    """Running per-agent statistics of the current episodes, as (K,) arrays."""
+class EpisodeStats:
+    """Running statistics of each agent's current episode, as (K,) arrays."""
 
     def __init__(self, k: int) -> None:
         self.steps = np.zeros(k, np.int64)
         self.total_cost = np.zeros(k)
-        self.saturated = np.zeros(k, np.int64)
+        self.saturated = np.zeros(k, np.int64)  # torque components at the limit
         self.td_sum = np.zeros(k)
         self.td_sq = np.zeros(k)
         self.td_abs = np.zeros(k)
@@ -365,46 +270,194 @@ class _EpisodeArrays:
         self.td_sq += td * td
         self.td_abs += np.abs(td)
 
-    def row(self, r: int) -> EpisodeStats:
-        return EpisodeStats(
-            int(self.steps[r]),
-            float(self.total_cost[r]),
-            int(self.saturated[r]),
-            float(self.td_sum[r]),
-            float(self.td_sq[r]),
-            float(self.td_abs[r]),
+    def summary(self, row: int) -> dict:
+        """Row ``row``'s episode so far as the fields of an ``episodes`` record (TD included)."""
+        n = max(int(self.steps[row]), 1)
+        mean = float(self.td_sum[row]) / n
+        return dict(
+            steps=int(self.steps[row]),
+            total_cost=float(self.total_cost[row]),
+            saturation_fraction=int(self.saturated[row]) / (ACTION_DIM * n),
+            mean_abs_td=float(self.td_abs[row]) / n,
+            mean_td=mean,
+            std_td=float(np.sqrt(max(float(self.td_sq[row]) / n - mean * mean, 0.0))),
         )
 
-    def reset(self, r: int) -> None:
+    def reset(self, row: int) -> None:
         for arr in vars(self).values():
-            arr[r] = 0
+            arr[row] = 0
 
-    def select(self, rows: list[int]) -> _EpisodeArrays:
-        out = _EpisodeArrays(len(rows))
+    def select(self, rows: list[int]) -> EpisodeStats:
+        out = EpisodeStats(len(rows))
         for name, arr in vars(self).items():
             setattr(out, name, arr[rows].copy())
         return out
 
 
-def _end_episode(rec, summary: RunSummary, st: EpisodeStats, step, episode, task, terminated, error) -> None:
-    n = max(st.steps, 1)
-    mean = st.td_sum / n
-    row = dict(
-        steps=st.steps,
-        total_cost=st.total_cost,
-        terminated=bool(terminated),
-        final_attitude_error=float(error),
-        saturation_fraction=st.saturated / (3 * n),
-        mean_abs_td=st.td_abs / n,
-        mean_td=mean,
-        std_td=float(np.sqrt(max(st.td_sq / n - mean * mean, 0.0))),
+class Population:
+    """The agents still training, row r the same agent in every part: its spacecraft, its learner
+    (weights, Adam, noise), its running episode statistics and episode count, its recorder (and
+    the group that buffers the step records of all of them), and its summary. Each part keeps a
+    subset of rows itself, so agents that finish are dropped with :meth:`select`."""
+
+    def __init__(
+        self,
+        agents: Sequence[AgentSpec],
+        summaries: Sequence[RunSummary],
+        recorders: Sequence[Recorder],
+        learner: StackedADHDP,
+        env: SpacecraftBatch,
+        stats: EpisodeStats | None = None,
+        episode: np.ndarray | None = None,
+        group: RecorderGroup | None = None,
+    ) -> None:
+        self.agents, self.summaries, self.recorders = list(agents), list(summaries), list(recorders)
+        self.learner, self.env = learner, env
+        self.k = len(self.agents)
+        self.stats = stats if stats is not None else EpisodeStats(self.k)
+        self.episode = episode if episode is not None else np.zeros(self.k, np.int64)
+        self.group = group if group is not None else RecorderGroup(self.recorders, "train")
+
+    def select(self, rows: list[int]) -> Population:
+        """The agents ``rows`` only, each part as it is (the group flushes what it holds first)."""
+        self.group.remove([r for r in range(self.k) if r not in rows])
+        return Population(
+            [self.agents[r] for r in rows],
+            [self.summaries[r] for r in rows],
+            [self.recorders[r] for r in rows],
+            self.learner.select(rows),
+            self.env.select(rows),
+            self.stats.select(rows),
+            self.episode[rows],
+            self.group,
+        )
+
+    def record_step(self, step: int, sim_time, x, noise, cost, terminated, info: dict, out: dict) -> None:
+        self.group.record(
+            step,
+            self.episode,
+            sim_time,
+            state=x,
+            action=info["applied_torque"],
+            noise=noise,
+            cost=cost,
+            scaled_cost=out["scaled_cost"],
+            td_error=out["td_error"],
+            td_target=out["td_target"],
+            critic_value=out["critic_value"],
+            attitude_error=info["attitude_error"],
+            terminal=terminated,
+            actor_updated=out["actor_updated"],
+        )
+
+    def record_vectors(self, step: int, sim_time, rows, finite) -> None:
+        """The weights of agents ``rows`` (those still finite) after this step's update."""
+        self.group.flush()  # keep each recording in step order
+        for row in rows:
+            if finite[row]:
+                rec, episode = self.recorders[row], int(self.episode[row])
+                for name, vec in self.learner.vectors(row).items():
+                    rec.record_vector(name, step, episode, sim_time[row], vec)
+
+    def end_episode(self, row: int, step: int, terminated: bool, error: float, diverged: str | None) -> None:
+        """Record row ``row``'s episode (and its divergence, if any) and start its next one."""
+        rec, summary, episode = self.recorders[row], self.summaries[row], int(self.episode[row])
+        stats = self.stats.summary(row)
+        sim_time = stats["steps"] * self.env.task.dt
+        if diverged is not None:
+            rec.event("diverged", diverged, step, episode, sim_time)
+            summary.diverged = diverged
+            print(f"{self.agents[row].label}: diverged: {diverged}", file=sys.stderr)
+        row_values = dict(stats, terminated=bool(terminated), final_attitude_error=float(error))
+        rec.record_step("episodes", step, episode, sim_time, **row_values)
+        summary.episodes = episode + 1
+        summary.final_attitude_error = row_values["final_attitude_error"]
+        summary.saturation_fraction = row_values["saturation_fraction"]
+        summary.mean_abs_td = row_values["mean_abs_td"]
+        summary.terminated = row_values["terminated"]
+        self.stats.reset(row)
+        self.episode[row] += 1
+
+
+def _loop(pop: Population, options: TrainOptions) -> None:
+    """The lockstep training loop: act, step the spacecraft, learn, record, end episodes, drop the
+    agents that are done."""
+    from tqdm import tqdm
+
+    task = pop.env.task
+    limit = task.max_torque * SATURATION_THRESHOLD
+    bar = tqdm(
+        total=pop.k * options.episodes,
+        unit="episode",
+        disable=not options.progress,
+        file=sys.stderr,
+        desc="training",
+        dynamic_ncols=True,
     )
-    rec.record_step("episodes", step, episode, st.steps * task.dt, **row)
-    summary.episodes = episode + 1
-    summary.final_attitude_error = row["final_attitude_error"]
-    summary.saturation_fraction = row["saturation_fraction"]
-    summary.mean_abs_td = row["mean_abs_td"]
-    summary.terminated = row["terminated"]
+    t0 = time.perf_counter()
+    step = 0
+    finished: list[int] = []  # rows of ``pop`` whose run has ended
+    x = pop.env.reset()
+    try:
+        while options.step_limit is None or step < options.step_limit:
+            # 1. Act: π(x) + exploration noise. A diverged actor's torque never reaches the simulator.
+            actions, noise = pop.learner.act(x, step)
+            sane = np.isfinite(actions).all()
+            if not sane:
+                sane = np.logical_and.reduce(np.isfinite(actions), axis=1)
+                actions = np.where(sane[:, None], actions, 0.0)
+            # 2. Step every spacecraft, then 3. learn from the transition (the applied torque).
+            x_next, cost, terminated, truncated, info = pop.env.step(actions)
+            out = pop.learner.update(x, info["applied_torque"], cost, x_next, terminated, step)
+            finite = np.isfinite(out["td_error"]) & sane  # a finite TD error: finite value and target
+            if step % FINITE_CHECK_EVERY == 0 or not finite.all():
+                finite &= pop.learner.finite()
+            # 4. Record the transition (sim time of x_t within its episode).
+            sim_time = pop.stats.steps * task.dt
+            pop.record_step(step, sim_time, x, noise, cost, terminated, info, out)
+            saturated = np.add.reduce(np.abs(info["applied_torque"]) >= limit, axis=1)
+            pop.stats.add(cost, saturated, out["td_error"])
+            # 5. Checkpoints: every agent at the stride (all share it), else the agents whose episode ended.
+            done = terminated | truncated
+            ended = done | ~finite
+            any_ended = ended.any()
+            if pop.recorders[0].wants_vector(step):
+                pop.record_vectors(step, sim_time, range(pop.k), finite)
+            elif any_ended:
+                pop.record_vectors(step, sim_time, np.flatnonzero(done), finite)
+            # 6. Episode ends; an agent is done after its last episode, or when it diverged.
+            for row in np.flatnonzero(ended) if any_ended else ():
+                diverged = None
+                if not finite[row]:
+                    diverged = (
+                        f"non-finite TD error or weights at step {step} (episode {pop.episode[row]}); "
+                        "run ended, recording kept"
+                    )
+                pop.end_episode(row, step, terminated[row], info["attitude_error"][row], diverged)
+                bar.update(1)
+                if pop.episode[row] >= options.episodes or diverged:
+                    finished.append(int(row))
+                    summary = pop.summaries[row]
+                    summary.steps, summary.seconds = step + 1, time.perf_counter() - t0
+            step += 1
+            if options.on_step is not None:
+                options.on_step(step)
+            # 7. Drop the agents that are done; reset the spacecraft whose episode ended.
+            if finished:
+                keep = [r for r in range(pop.k) if r not in finished]
+                if not keep:
+                    break
+                x_next, done = x_next[keep], done[keep]
+                pop, finished = pop.select(keep), []
+            x = pop.env.reset(mask=done) if any_ended and done.any() else x_next
+            if step % PROGRESS_EVERY == 0:
+                bar.set_postfix_str(f"{step * pop.k / (time.perf_counter() - t0):,.0f} agent-steps/s")
+    finally:
+        pop.group.flush()
+        bar.close()
+        for row, summary in enumerate(pop.summaries):
+            if row not in finished:  # still running at the end (step limit, interrupt)
+                summary.steps, summary.seconds = step, time.perf_counter() - t0
 
 
 def format_summary(summaries: Sequence[RunSummary]) -> str:

@@ -11,11 +11,12 @@ import torch
 
 from agents import kernels
 from agents.config import VARIANTS
-from agents.networks import Actor, Critic, NoiseStream
+from agents.networks import Actor, Critic, layout, num_params, tensors
+from agents.noise import NoiseStream
 from agents.reference import ReferenceADHDP
-from agents.stacked import StackedADHDP, select_agents
+from agents.stacked import StackedADHDP
 from agents.train import output_paths, train_agents
-from dynamics import SpacecraftAttitudeEnv, SpacecraftBatch
+from dynamics import ACTION_DIM, STATE_DIM, SpacecraftAttitudeEnv, SpacecraftBatch
 from telemetry import open_recording
 
 
@@ -143,9 +144,27 @@ def test_lockstep_agents_equal_agents_trained_alone():
         for name, vec in agent.vectors(0).items():
             np.testing.assert_allclose(together.vectors(i)[name], vec, atol=1e-5)
     # Dropping an agent from the lockstep keeps the others' state.
-    kept = select_agents(together, [0, 2])
+    kept = together.select([0, 2])
     np.testing.assert_array_equal(kept.vectors(1)["actor"], together.vectors(2)["actor"])
-    assert kept.actor_steps.tolist() == [together.actor_steps[0], together.actor_steps[2]]
+    assert kept.state.actor_steps.tolist() == [together.state.actor_steps[0], together.state.actor_steps[2]]
+
+
+@pytest.mark.parametrize("hidden", [64, 5])
+def test_the_kernels_flat_layout_is_the_recorded_layout_and_torchs_order(hidden):
+    for kind, n_in, module in (
+        ("actor", STATE_DIM, Actor(hidden, 0.5)),
+        ("critic", STATE_DIM + ACTION_DIM, Critic(hidden, 0.5)),
+    ):
+        by_name = {t["name"]: t for t in tensors(kind, hidden)}
+        # torch's own parameter order and shapes, against the layout's
+        offset = 0
+        for name, param in module.named_parameters():
+            assert by_name[name]["offset"] == offset and by_name[name]["shape"] == list(param.shape)
+            offset += param.numel()
+        assert offset == num_params(kind, hidden) == layout(kind, hidden, 0.5)["dim"]
+        # the compiled kernel's offsets of layers 2 and 3
+        w2, w3 = kernels._offsets.py_func(n_in, hidden)
+        assert (w2, w3) == (by_name["fc2.weight"]["offset"], by_name["out.weight"]["offset"])
 
 
 def _one_update(config, x, u, cost, x_next, terminated, step=0, seed=3):
@@ -194,7 +213,7 @@ def test_polyak_update_of_the_target_critic_and_basic_bootstraps_from_itself():
     # basic: no target network; its bootstrap is the online critic before the update (τ = 1).
     basic = VARIANTS["basic"]
     learner, before, out = _one_update(basic, X, U, 3.0, X_NEXT, terminated=False)
-    np.testing.assert_array_equal(learner.target[0], learner.critic[0])
+    np.testing.assert_array_equal(learner.state.target[0], learner.state.critic[0])
     actor, critic, _ = _modules(before, basic)
     with torch.no_grad():
         x_next = torch.tensor(X_NEXT, dtype=torch.float32)[None]

@@ -1,0 +1,83 @@
+"""`landscape study`: reproduce the paper - train all variants, analyse, compare, report."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from analysis.cli import resolution_arg
+from landscape_args import parse_seeds, positive_int
+from study.run import QUICK
+
+#: The paper's protocol (Section 3.2): 100 episodes of up to 5000 steps.
+PAPER_EPISODES, PAPER_STEPS = 100, 5000
+
+
+def add_study(sub: argparse._SubParsersAction):
+    p = sub.add_parser(
+        "study",
+        help="reproduce the paper: train all variants, analyse, compare, report",
+        description="Train the paper's ADHDP variants (in lockstep), analyse every run and write "
+        "OUT/study.rrd (open it with `rerun`) and OUT/report.md beside the per-run recordings.",
+    )
+    p.add_argument("--variants", default="all", help="all, or a comma list of variants")
+    p.add_argument("--seeds", default="0", help="seeds: 0, 0-3 or 0,2,5 (default 0)")
+    p.add_argument(
+        "--episodes",
+        type=positive_int,
+        default=None,
+        help=f"episodes per run (default {PAPER_EPISODES}; --quick: {QUICK['episodes']})",
+    )
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        default=None,
+        help=f"steps per episode (default {PAPER_STEPS}; --quick: {QUICK['steps']})",
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/study"), help="output folder (default runs/study)")
+    p.add_argument("--quick", action="store_true", help="a few-minute version for a first look")
+    p.add_argument("--spawn", action="store_true", help="also stream to a live Rerun viewer while training")
+    p.add_argument(
+        "--resolution",
+        type=resolution_arg,
+        default=51,
+        help="landscape grid points per axis, odd (default 51)",
+    )
+    p.add_argument("--force", action="store_true", help="replace a previous study in OUT")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return run_study_command
+
+
+def run_study_command(args: argparse.Namespace) -> int:
+    from agents.cli import parse_variants
+    from analysis.run import AnalysisOptions
+    from study.run import run_study
+
+    variants = parse_variants(args.variants)
+    seeds = parse_seeds(args.seeds)
+    episodes = args.episodes or (QUICK["episodes"] if args.quick else PAPER_EPISODES)
+    steps = args.steps or (QUICK["steps"] if args.quick else PAPER_STEPS)
+    t0 = time.perf_counter()
+    result = run_study(
+        variants,
+        seeds,
+        episodes=episodes,
+        steps=steps,
+        out=args.out,
+        analysis=AnalysisOptions(resolution=args.resolution),
+        force=args.force,
+        spawn=args.spawn,
+        progress=not args.no_progress,
+    )
+    total = time.perf_counter() - t0
+    print(
+        f"study done in {total:.0f} s (training {result.train_seconds:.0f} s, analysis "
+        f"{result.analysis_seconds:.0f} s)"
+    )
+    print(f"  report:     {result.out / 'report.md'}")
+    print(f"  recording:  {result.out / 'study.rrd'}")
+    print(f"  runs:       {result.out}/<variant>-seed<N>.mcap (+ .rrd)")
+    print(f"open it with: rerun {result.out / 'study.rrd'}")
+    print(f"or in a browser: rerun --web-viewer --bind 127.0.0.1 {result.out / 'study.rrd'}")
+    return 0

@@ -1,0 +1,139 @@
+"""``report.md`` of a study: our numbers per variant, set beside what the paper reports."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from study.run import StudyResult, StudyRun
+
+#: Share of the weight variance the actor's PC1 explains in the paper (Section 3), where it says.
+PAPER_ACTOR_PC1 = {"basic": 0.972, "target": 0.97, "stabilized-tps": 0.86}
+#: Our reading of "fails": the last episode terminated or ended more than this far from the target.
+FAIL_ERROR_DEG = 5.0
+#: Our reading of "torques saturate": at least this share of the last episode's torques at the limit.
+SATURATION_SHARE = 0.5
+#: How close (in share of variance) our actor PC1 must be to the paper's to count as agreeing.
+PC1_TOLERANCE = 0.05
+
+
+def _stat(values: list[float], fmt: str) -> str:
+    """Mean ± spread over seeds (one value alone as it is); non-finite values are left out."""
+    values = [v for v in values if v is not None and np.isfinite(v)]
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return format(values[0], fmt)
+    return f"{format(float(np.mean(values)), fmt)} ± {format(float(np.std(values)), fmt)}"
+
+
+def _agreement(hits: int, total: int) -> str:
+    """How many of ``total`` runs show what the paper reports, in words."""
+    return "agrees" if hits == total else "does not agree" if hits == 0 else "partly agrees"
+
+
+def _failed(run: StudyRun) -> bool:
+    td = run.analysis.td_by_episode
+    return bool(td["terminated"][-1]) or np.rad2deg(td["final_attitude_error"][-1]) > FAIL_ERROR_DEG
+
+
+def _last(run: StudyRun, key: str) -> float:
+    return float(run.analysis.td_by_episode[key][-1])
+
+
+def _index(runs: list[StudyRun], network: str, name: str) -> list[float]:
+    """An index of every run; ``None`` where it is not a number (e.g. anisotropy of a flat surface)."""
+    key = "critic_indices" if network == "critic" else "actor_indices"
+    values = [getattr(r.analysis, key).get(name) for r in runs]
+    return [v if isinstance(v, (int, float)) else None for v in values]
+
+
+def _anisotropy(runs: list[StudyRun], network: str) -> str:
+    values = _index(runs, network, "anisotropy")
+    flat = sum(v is None or not np.isfinite(v) for v in values)
+    if not flat:
+        return _stat(values, ".3g")
+    note = f"flat in one direction in {flat}/{len(runs)}"
+    return note if flat == len(runs) else f"{_stat(values, '.3g')}; {note}"
+
+
+def _actor_pc1(runs: list[StudyRun]) -> list[float | None]:
+    """Actor PC1's share of the weight variance per run; None for an actor that never moved."""
+    return [None if r.analysis.actor_td.frozen else r.analysis.actor_td.explained_variance for r in runs]
+
+
+def report(result: StudyResult) -> str:
+    task = next(iter(result.runs.values()))[0].analysis.task  # all runs of a study share the task
+    seeds = result.seeds
+    lines = ["# rl-landscape study: ADHDP variants on spacecraft attitude control", ""]
+    lines += [
+        f"{len(result.runs)} variants × {len(seeds)} seed(s) ({', '.join(map(str, seeds))}), "
+        f"{result.episodes} episodes × {result.steps} steps of {task.dt:g} s; training "
+        f"{result.train_seconds:.0f} s, analysis {result.analysis_seconds:.0f} s.",
+        "",
+        "Values are mean ± spread over seeds ('–': none, e.g. the PC1 of an actor that never moved). 'Fails' "
+        f"means the last episode terminated or ended more than {FAIL_ERROR_DEG:g}° from the target; "
+        f"'saturates' means ≥ {SATURATION_SHARE:.0%} of the last episode's torque components at the "
+        f"{task.max_torque:g} N·m limit.",
+        "",
+    ]
+    head = (
+        "| variant | outcome (last episode) | torque saturation | final error [deg] | mean abs TD | "
+        "actor PC1 var. | critic sharpness | critic anisotropy | actor sharpness | actor anisotropy |"
+    )
+    lines += [head, "|" + "---|" * (head.count("|") - 1)]
+    for variant, runs in result.runs.items():
+        failed = sum(_failed(r) for r in runs)
+        terminated = sum(bool(r.analysis.td_by_episode["terminated"][-1]) for r in runs)
+        outcome = f"{failed}/{len(runs)} fail" + (f" ({terminated} terminated)" if terminated else "")
+        lines.append(
+            f"| {variant} | {outcome} | {_stat([_last(r, 'saturation_fraction') for r in runs], '.1%')} | "
+            f"{_stat([np.rad2deg(_last(r, 'final_attitude_error')) for r in runs], '.1f')} | "
+            f"{_stat([_last(r, 'mean_abs_td') for r in runs], '.3g')} | "
+            f"{_stat(_actor_pc1(runs), '.1%')} | "
+            f"{_stat(_index(runs, 'critic', 'sharpness'), '.3g')} | {_anisotropy(runs, 'critic')} | "
+            f"{_stat(_index(runs, 'actor', 'sharpness'), '.3g')} | {_anisotropy(runs, 'actor')} |"
+        )
+    lines += ["", "## Against the paper", ""]
+    for variant, runs in result.runs.items():
+        failed = sum(_failed(r) for r in runs)
+        saturation = [_last(r, "saturation_fraction") for r in runs]
+        saturating = sum(s >= SATURATION_SHARE for s in saturation)
+        parts = [
+            f"**{variant}**: the paper reports failure; we see {failed}/{len(runs)} runs fail "
+            f"({_agreement(failed, len(runs))}).",
+            f"Paper: torques saturate; we see saturation in {saturating}/{len(runs)} runs "
+            f"({_stat(saturation, '.1%')}) — {_agreement(saturating, len(runs))}.",
+        ]
+        if variant in PAPER_ACTOR_PC1:
+            paper, ours = PAPER_ACTOR_PC1[variant], [v for v in _actor_pc1(runs) if v is not None]
+            if ours:
+                close = abs(float(np.mean(ours)) - paper) <= PC1_TOLERANCE
+                verdict = f"agrees (within {PC1_TOLERANCE:.0%} points)" if close else "differs"
+            else:
+                verdict = "cannot compare: the actor never moved"
+            ours_text = _stat(_actor_pc1(runs), ".1%")
+            parts.append(f"Paper: actor PC1 explains ~{paper:.0%}; we get {ours_text} — {verdict}.")
+        lines += [" ".join(parts), ""]
+    if "stabilized" in result.runs and "stabilized-tps" in result.runs:
+        with_tps = _index(result.runs["stabilized-tps"], "critic", "sharpness")
+        without = _index(result.runs["stabilized"], "critic", "sharpness")
+        pairs = sum(w > t for w, t in zip(without, with_tps) if w is not None and t is not None)
+        lines += [
+            f"**TPS and critic sharpness**: the paper reports a sharper critic match-loss surface without "
+            f"target-policy smoothing. Our critic sharpness: without TPS {_stat(without, '.3g')}, with TPS "
+            f"{_stat(with_tps, '.3g')}; sharper without TPS in {pairs}/{len(with_tps)} seed pair(s) — "
+            f"{_agreement(pairs, len(with_tps))}.",
+            "",
+        ]
+    if len(seeds) > 1:
+        lines += [
+            f"With {len(seeds)} seeds, a finding counts as robust when every seed agrees (the counts above).",
+            "",
+        ]
+    lines += [
+        "Open `study.rrd` in the Rerun viewer for the figures: one tab per variant (last-episode "
+        "quaternion, angular velocity and torque; critic match loss and actor loss landscapes; TD by "
+        "episode; time–TD–actor PC1; state–TD) and a comparison tab.",
+        "",
+    ]
+    return "\n".join(lines)
