@@ -73,7 +73,7 @@ def report(result: StudyResult) -> str:
         "Values are mean ± spread over seeds ('–': none, e.g. the PC1 of an actor that never moved). 'Fails' "
         f"means the last episode terminated or ended more than {FAIL_ERROR_DEG:g}° from the target; "
         f"'saturates' means ≥ {SATURATION_SHARE:.0%} of the last episode's torque components at the "
-        f"{task.max_torque:g} N·m limit.",
+        f"limit (|M| ≥ {task.saturation_threshold:.0%} of {task.max_torque:g} N·m, as recorded).",
         "",
     ]
     head = (
