@@ -108,7 +108,7 @@ def report(result: StudyResult) -> str:
             paper, ours = PAPER_ACTOR_PC1[variant], [v for v in _actor_pc1(runs) if v is not None]
             if ours:
                 close = abs(float(np.mean(ours)) - paper) <= PC1_TOLERANCE
-                verdict = f"agrees (within {PC1_TOLERANCE:.0%} points)" if close else "differs"
+                verdict = f"agrees (within {PC1_TOLERANCE * 100:g} percentage points)" if close else "differs"
             else:
                 verdict = "cannot compare: the actor never moved"
             ours_text = _stat(_actor_pc1(runs), ".1%")
