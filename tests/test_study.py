@@ -95,3 +95,33 @@ def test_study_refuses_unknown_variants_and_a_previous_study(study, tmp_path):
     assert again.returncode == 2 and "previous study" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
     assert {p.name: p.stat().st_mtime_ns for p in study.iterdir()} == before  # untouched
+
+
+def test_a_bad_resolution_is_a_usage_error_and_writes_nothing(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "study", "--resolution", "4", "--out", str(tmp_path / "s")],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "--resolution" in out.stderr.strip().splitlines()[-1] and "odd" in out.stderr
+    assert not (tmp_path / "s").exists() and not list(tmp_path.glob("s.partial-*"))
+
+
+def test_a_viewer_that_does_not_come_up_is_a_viewer_error_not_an_existing_recording(tmp_path, monkeypatch):
+    import rerun as rr
+
+    from study import ViewerError, run
+    from telemetry import RecordingExistsError
+
+    monkeypatch.setattr(rr, "spawn", lambda **kwargs: None)  # no viewer starts (no display)
+    monkeypatch.setattr(run, "SPAWN_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(run, "SPAWN_PORT", 1)  # nothing listens there
+    with pytest.raises(ViewerError, match="--spawn") as err:
+        run.run_study(["basic"], [0], episodes=1, steps=10, out=tmp_path / "s", spawn=True)
+    assert not isinstance(err.value, RecordingExistsError)
+    assert not (tmp_path / "s").exists() and not list(tmp_path.glob("s.partial-*"))
+    code = landscape_cli.main(
+        ["study", "--spawn", "--episodes", "1", "--steps", "10", "--out", str(tmp_path / "s")]
+    )
+    assert code == 2
