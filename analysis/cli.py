@@ -81,5 +81,6 @@ def run_analyze(args: argparse.Namespace) -> int:
     for line in summary_lines(result):
         print(line)
     print(f"wrote {out}, {out.with_suffix('.npz')}, {out.with_suffix('.md')}")
-    print(f"open with: rerun {args.run.with_suffix('.rrd')} {out}")
+    run_rrd = args.run.with_suffix(".rrd")  # the training run's own, when it was recorded
+    print(f"open with: rerun {run_rrd} {out}" if run_rrd.exists() else f"open with: rerun {out}")
     return 0

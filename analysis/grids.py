@@ -26,7 +26,7 @@ from analysis.losses import (
 )
 from analysis.networks import check_device, torch_device
 from analysis.planes import Plane, PlaneKind, check_plane_kind, trajectory_plane
-from analysis.recorded import Checkpoints, checkpoints, spread, train_steps, training_loss
+from analysis.recorded import Checkpoints, checkpoints, objective, spread, train_steps, training_loss
 from telemetry import Recording
 
 # Activation bytes per chunk of grid points. With reused buffers (``Workspace``) larger chunks only cut
@@ -246,7 +246,7 @@ def actor_landscape(
     frozen = torch.as_tensor(critic.weights[-1:], device=data.device)
     value = (data.ckpt.spec, data.tensor("state"), critic.spec, frozen)
     if data.stated_loss is None:
-        weight_loss = actor_loss(*value)
+        weight_loss = actor_loss(*value, objective=objective(recording))
     else:
         weight_loss = actor_training_loss(*value, data.stated_loss)
     return _landscape(data, weight_loss, grid=grid, plane=plane)

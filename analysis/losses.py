@@ -52,7 +52,7 @@ def _critic_residual_loss(
         values = spec.forward(weights, inputs, workspace)[..., 0]  # (G, S)
         return per_sample(values, targets.expand_as(values)).mean(dim=1)
 
-    return WeightLoss(loss, _FLOAT32_BYTES * len(inputs) * sum(spec.sizes[1:]), description)
+    return WeightLoss(loss, _FLOAT32_BYTES * len(inputs) * spec.activation_floats, description)
 
 
 def critic_match_loss(spec: MLPSpec, inputs: torch.Tensor, targets: torch.Tensor) -> WeightLoss:
@@ -93,22 +93,37 @@ def critic_training_loss(
     raise AnalysisError(f"unknown critic training loss {training_loss!r} (huber or half_squared)")
 
 
-def actor_loss(spec: MLPSpec, states: torch.Tensor, critic_spec: MLPSpec, critic: torch.Tensor) -> WeightLoss:
+def actor_loss(
+    spec: MLPSpec,
+    states: torch.Tensor,
+    critic_spec: MLPSpec,
+    critic: torch.Tensor,
+    *,
+    objective: str = "cost",
+) -> WeightLoss:
     """L(w) = mean_x Ĵ(x, π_w(x)) for each row w of a (G, D) actor-weight tensor, on probe ``states``
-    (S, 7), under one frozen ``critic`` weight row (1, D_c)."""
+    (S, obs), under one frozen ``critic`` weight row (1, D_c). With ``objective="reward"`` the critic
+    estimates a return, so L = −mean_x Q(x, π_w(x)): every surface reads "lower is better"."""
     workspace = Workspace()
+    sign = -1.0 if objective == "reward" else 1.0
 
     def loss(weights: torch.Tensor) -> torch.Tensor:
-        actions = spec.forward(weights, states, workspace)  # (G, S, 3)
+        actions = spec.forward(weights, states, workspace)  # (G, S, action)
         z = torch.cat([states.expand(len(weights), *states.shape), actions], dim=-1)
         g, s = z.shape[:2]
         values = critic_spec.forward(critic, z.reshape(1, g * s, -1), workspace)
-        return values[0, :, 0].view(g, s).mean(dim=1)
+        mean = values[0, :, 0].view(g, s).mean(dim=1)
+        return mean if sign > 0 else -mean
 
+    what = (
+        "mean Ĵ(x, π(x))" if sign > 0 else "−mean Q(x, π(x)) (the critic's return, negated: lower is better)"
+    )
     return WeightLoss(
         loss,
-        _FLOAT32_BYTES * len(states) * (sum(spec.sizes[1:]) + sum(critic_spec.sizes)),
-        "the paper's actor loss, mean Ĵ(x, π(x)) over the probe states, final critic frozen",
+        _FLOAT32_BYTES
+        * len(states)
+        * (spec.activation_floats + critic_spec.input_floats + critic_spec.activation_floats),
+        f"the paper's actor loss, {what} over the probe states, final critic frozen",
     )
 
 

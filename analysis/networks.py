@@ -56,6 +56,20 @@ class MLPSpec:
     def num_params(self) -> int:
         return sum(o * i + o for i, o in zip(self.sizes[:-1], self.sizes[1:]))
 
+    @property
+    def activation_floats(self) -> int:
+        """Activations one sample costs (every layer's outputs), for chunking to a memory budget."""
+        return sum(self.sizes[1:])
+
+    @property
+    def input_floats(self) -> int:
+        return self.sizes[0]
+
+    def filters(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, bool]]:
+        """Views of stacked flat vectors (G, P) for filter normalisation: per tensor, (G, out, -1)
+        and whether it is a weight matrix (normalised per output row) or a bias (zeroed)."""
+        return [part for w, b in self.layers(flat) for part in ((w, True), (b.transpose(1, 2), False))]
+
     def layers(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(weight (G, out, in), bias (G, 1, out)) views of stacked flat vectors (G, P)."""
         out, offset, g = [], 0, flat.shape[0]
@@ -129,3 +143,46 @@ def torch_device(name: str) -> torch.device:
     if check_device(name) == "cuda" and not torch.cuda.is_available():
         raise AnalysisError("--device cuda: no CUDA device is available")
     return torch.device(name)
+
+
+class ProgramNetwork:
+    """A recorded network program (:mod:`analysis.programs`, for networks that are not the trainer's
+    plain MLPs) behind :class:`MLPSpec`'s interface: :meth:`forward` takes the inputs side by side
+    (state, then action, as the losses build them) and splits them into the program's inputs; a
+    program with several outputs (e.g. twin Q-heads) shows output ``output``."""
+
+    def __init__(self, program, output: int = 0) -> None:
+        if not 0 <= output < program.num_outputs:
+            raise AnalysisError(f"the network has {program.num_outputs} output(s); output {output} asked")
+        self.program, self.output = program, output
+        self.num_params = program.dim
+        self._input_sizes = [math.prod(shape) for shape in program.input_shapes]  # per sample
+        self.input_floats = sum(self._input_sizes)
+        self.activation_floats = program.activations
+
+    def forward(
+        self, flat: torch.Tensor, inputs: torch.Tensor, workspace: Workspace | None = None
+    ) -> torch.Tensor:
+        """Outputs (G, S, out) of G networks (rows of ``flat``) on S inputs (S, in) or (1, S, in)."""
+        if inputs.dim() == 3:  # one set of inputs per weight row: only a single row here
+            if len(flat) != 1:
+                raise AnalysisError("per-row inputs are supported for a single weight row only")
+            inputs = inputs[0]
+        parts, start = [], 0
+        for size, shape in zip(self._input_sizes, self.program.input_shapes):
+            parts.append(inputs[:, start : start + size].reshape(len(inputs), *shape))
+            start += size
+        if start != inputs.shape[1]:
+            raise AnalysisError(f"the network takes {start} input values per sample, got {inputs.shape[1]}")
+        out = self.program.forward(flat, *parts, output=self.output)
+        return out.reshape(len(flat), len(inputs), -1)
+
+    def filters(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, bool]]:
+        """As :meth:`MLPSpec.filters`: tensors of two or more dimensions are weights (normalised per
+        output row, Li et al.), the rest (biases, norm scales) are zeroed."""
+        g = flat.shape[0]
+        return [
+            (flat[:, t["offset"] : t["offset"] + t["size"]].view(g, t["shape"][0] if t["shape"] else 1, -1),
+             len(t["shape"]) >= 2)
+            for t in self.program.tensors
+        ]  # fmt: skip

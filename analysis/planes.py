@@ -112,9 +112,13 @@ def random_plane(reference: np.ndarray, spec: MLPSpec, seed: int, vectors: np.nd
     directions = []
     for _ in range(2):
         d = torch.as_tensor(rng.standard_normal(ref.shape[1]).astype(np.float32))[None]
-        for (w_d, b_d), (w_r, _) in zip(spec.layers(d), spec.layers(ref)):
-            w_d.mul_(w_r.norm(dim=2, keepdim=True) / (w_d.norm(dim=2, keepdim=True) + _NORM_FLOOR))
-            b_d.zero_()
+        for (part_d, weight), (part_r, _) in zip(spec.filters(d), spec.filters(ref)):
+            if weight:
+                part_d.mul_(
+                    part_r.norm(dim=2, keepdim=True) / (part_d.norm(dim=2, keepdim=True) + _NORM_FLOOR)
+                )
+            else:
+                part_d.zero_()
         directions.append(d[0].double().numpy())
     directions = np.stack(directions)
     if vectors is not None:

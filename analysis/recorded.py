@@ -18,13 +18,15 @@ the trainer's streams, fields, layout keys and config entries.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
 
 from analysis.errors import AnalysisError
-from analysis.networks import MLPSpec
-from telemetry import Recording
+from analysis.networks import MLPSpec, ProgramNetwork
+from analysis.programs import Program
+from telemetry import Recording, StreamNotFoundError
 
 #: The trainer's per-step stream and its per-episode summaries.
 TRAIN_STREAM = "train"
@@ -65,7 +67,59 @@ def checkpoints(recording: Recording, network: str) -> Checkpoints:
         raise AnalysisError(
             f"{recording.path}: only {len(steps)} {network!r} checkpoints; need at least {MIN_CHECKPOINTS}"
         )
-    return Checkpoints(network, steps, weights, MLPSpec.from_layout(recording.layouts[network]))
+    return Checkpoints(network, steps, weights, network_of(recording, network))
+
+
+#: The layout key naming the attachment that holds a network's program (recorded user agents).
+PROGRAM_KEY = "program"
+#: Which output of a multi-output critic program (e.g. SB3's twin Q-heads) the landscapes show.
+DEFAULT_OUTPUT = 0
+
+
+def network_of(recording: Recording, network: str, output: int = DEFAULT_OUTPUT) -> MLPSpec | ProgramNetwork:
+    """The evaluator of a recorded network: the trainer's plain MLP from its ``mlp`` layout, or a
+    user's network from the program its layout names (validated before anything is built; nothing
+    in a recording is executed or unpickled)."""
+    layout = recording.layouts.get(network, {})
+    if "mlp" in layout:
+        return MLPSpec.from_layout(layout)
+    if layout.get("kind") == PROGRAM_KEY:
+        source = f"{recording.path}: {network!r} program"
+        try:
+            data = json.loads(recording.attachment(layout[PROGRAM_KEY]))
+        except (KeyError, StreamNotFoundError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise AnalysisError(f"{source} cannot be read ({exc})") from None
+        program = Program.from_json(data, source=source)
+        if program.dim != recording.vector_streams.get(network):
+            raise AnalysisError(f"{source} has {program.dim} parameters, its vectors do not")
+        return ProgramNetwork(program, output)
+    raise AnalysisError(
+        f"{recording.path}: the {network!r} layout describes an unknown kind of network "
+        f"(neither an 'mlp' nor a {PROGRAM_KEY!r}: keys {sorted(layout)})"
+    )
+
+
+#: What the recorded ``reward`` or cost means: minimised ("cost", the paper's ADHDP) or maximised.
+OBJECTIVES = ("cost", "reward")
+
+
+def objective(recording: Recording) -> str:
+    """``"cost"`` (the critic estimates a cost-to-go: lower is better) or ``"reward"`` (a return:
+    higher is better), as the config states; recordings of our own trainer are costs."""
+    sense = (recording.config or {}).get("objective", "cost")
+    if sense not in OBJECTIVES:
+        raise AnalysisError(f"{recording.path}: unknown objective {sense!r} (cost or reward)")
+    return sense
+
+
+def is_spacecraft(recording: Recording) -> bool:
+    """A recording of the paper's spacecraft (our ADHDP trainer): its states are quaternion and body
+    rates, its actions torques, and its episodes record attitude error and saturation."""
+    return recording.metadata.get("producer") == SPACECRAFT_PRODUCER
+
+
+#: The ``producer`` metadata of the ADHDP trainer's recordings.
+SPACECRAFT_PRODUCER = "agents.train"
 
 
 def train_steps(recording: Recording) -> dict[str, np.ndarray]:
@@ -104,6 +158,7 @@ class RecordedTask:
     dt: float | None  # control period (s)
     max_torque: float | None  # actuator limit per axis (N·m)
     saturation_threshold: float | None  # |torque| ≥ this fraction of the limit counts as saturated
+    time_unit: str = "s"  # of dt and sim_time ("steps" for a user's env without a time step)
 
     @classmethod
     def from_recording(cls, recording: Recording) -> RecordedTask:
@@ -117,6 +172,7 @@ class RecordedTask:
             dt=number(task.get("dt")),
             max_torque=number(task.get("max_torque")),
             saturation_threshold=number(config.get("saturation_threshold")),
+            time_unit=str(task.get("time_unit", "s")),
         )
 
     def require_dt(self, recording: Recording) -> float:

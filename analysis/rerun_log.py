@@ -246,10 +246,21 @@ def log_td_by_episode(rec: rr.RecordingStream, path: str, td: dict) -> None:
         rec.send_columns(f"{path}/{name}", indexes=times, columns=rr.Scalars.columns(scalars=values.copy()))
 
 
+def trace_views(traces: dict | None = None) -> tuple[tuple[str, str, list[str]], ...]:
+    """(key, title, series names) of the last-episode traces: the spacecraft's :data:`TRACES`, or
+    a user agent's state and action (see :func:`analysis.last_episode_traces`)."""
+    if traces is None or "quaternion" in traces:
+        return TRACES
+    return tuple(
+        (key, title, [f"{key}[{i}]" for i in range(np.shape(traces[key])[1])])
+        for key, title in (("state", "State (last episode)"), ("action", "Action"))
+    )
+
+
 def log_traces(rec: rr.RecordingStream, path: str, traces: dict) -> None:
-    """The last episode's q, ω and torque against sim time (timeline ``sim_time``)."""
+    """The last episode's traces (:func:`trace_views`) against sim time (timeline ``sim_time``)."""
     times = [rr.TimeColumn("sim_time", duration=np.asarray(traces["sim_time"], dtype=np.float64))]
-    for name, _title, labels in TRACES:
+    for name, _title, labels in trace_views(traces):
         values = np.asarray(traces[name], dtype=np.float64)
         rec.log(f"{path}/{name}", rr.SeriesLines(names=labels), static=True)
         rec.send_columns(
@@ -281,24 +292,28 @@ def surface_keys(trained_loss: bool = False) -> tuple[str, ...]:
     return PAPER_SURFACES + (TRAINED_SURFACES if trained_loss else ())
 
 
-def run_rows(root: str, *, label: str | None = None, trained_loss: bool = False) -> RunRows:
+def run_rows(
+    root: str, *, label: str | None = None, trained_loss: bool = False, traces: dict | None = None
+) -> RunRows:
     """The one definition of a run's views, for the entities :func:`log_run` writes under ``root``;
     titles are the paper's figure captions. ``label`` prefixes the row names (e.g. for tabs);
-    ``trained_loss`` adds the training-loss surfaces. Compose the rows as you like, e.g.
-    ``rrb.Vertical(*run_rows(root), name=variant)`` (the paper's layout) or :func:`run_views`."""
+    ``trained_loss`` adds the training-loss surfaces; ``traces`` (the run's last-episode traces)
+    picks their views (:func:`trace_views`; default the spacecraft's). Compose the rows as you like,
+    e.g. ``rrb.Vertical(*run_rows(root), name=variant)`` (the paper's layout) or :func:`run_views`."""
 
     def row(title: str, *views) -> rrb.Horizontal:
         return rrb.Horizontal(*views, name=f"{label}: {title}" if label else title)
 
-    traces = (
-        rrb.TimeSeriesView(origin=f"{root}/{LAST_EPISODE}/{name}", name=title) for name, title, _ in TRACES
+    trace_row = (
+        rrb.TimeSeriesView(origin=f"{root}/{LAST_EPISODE}/{name}", name=title)
+        for name, title, _ in trace_views(traces)
     )
     surfaces = (
         rrb.Spatial3DView(origin=f"{root}/{SURFACES[key][0]}", name=SURFACES[key][1])
         for key in surface_keys(trained_loss)
     )
     return RunRows(
-        traces=row("Last episode", *traces),
+        traces=row("Last episode", *trace_row),
         surfaces=row("Loss surfaces", *surfaces),
         td=row(
             "TD",
@@ -309,17 +324,21 @@ def run_rows(root: str, *, label: str | None = None, trained_loss: bool = False)
     )
 
 
-def run_views(root: str, name: str, *, trained_loss: bool = False) -> list[rrb.Horizontal]:
+def run_views(
+    root: str, name: str, *, trained_loss: bool = False, traces: dict | None = None
+) -> list[rrb.Horizontal]:
     """The rows of :func:`run_rows` as tabs named after the run: surfaces, TD, last episode."""
-    rows = run_rows(root, label=name, trained_loss=trained_loss)
+    rows = run_rows(root, label=name, trained_loss=trained_loss, traces=traces)
     return [rows.surfaces, rows.td, rows.traces]
 
 
-def blueprint(root: str = "analysis", name: str = "run", *, trained_loss: bool = False) -> rrb.Blueprint:
+def blueprint(
+    root: str = "analysis", name: str = "run", *, trained_loss: bool = False, traces: dict | None = None
+) -> rrb.Blueprint:
     """The layout of one analysed run: the tabs of :func:`run_views` and the report."""
     return rrb.Blueprint(
         rrb.Tabs(
-            *run_views(root, name, trained_loss=trained_loss),
+            *run_views(root, name, trained_loss=trained_loss, traces=traces),
             rrb.TextDocumentView(origin=f"{root}/{REPORT}", name="Report"),
         ),
         collapse_panels=True,

@@ -23,7 +23,7 @@ from analysis.grids import (
 )
 from analysis.indices import BASIN_LEVEL, landscape_indices
 from analysis.networks import check_device
-from analysis.recorded import RecordedTask, training_loss
+from analysis.recorded import RecordedTask, objective, training_loss
 from analysis.trajectories import ActorTDTrajectory, StateTD
 from telemetry import Recording, open_recording
 from telemetry.files import refuse_existing, replaced_whole
@@ -88,6 +88,7 @@ class RunAnalysis:
     state_td: StateTD
     td_by_episode: dict
     traces: dict
+    objective: str  # "cost" (lower is better) or "reward" (the recorded rewards are maximised)
     # with options.trained_loss: the training-loss surfaces, on the planes of critic and actor
     critic_trained: Landscape | None = None
     actor_trained: Landscape | None = None
@@ -147,6 +148,7 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
         state_td=trajectories.state_td(recording),
         td_by_episode=trajectories.td_by_episode(recording),
         traces=trajectories.last_episode_traces(recording),
+        objective=objective(recording),
         **trained,
     )
 
@@ -227,9 +229,10 @@ def summary_lines(a: RunAnalysis) -> list[str]:
 
 
 def _task_line(task: RecordedTask) -> str:
-    dt = f"{task.dt:g} s" if task.dt is not None else "not recorded"
-    limit = f"±{task.max_torque:g} N·m per axis" if task.max_torque is not None else "not recorded"
-    return f"- time step {dt}; torque limit {limit}"
+    dt = f"{task.dt:g} {task.time_unit}" if task.dt is not None else "not recorded"
+    if task.max_torque is None:  # a user's environment: no torque limit to state
+        return f"- time step {dt}"
+    return f"- time step {dt}; torque limit ±{task.max_torque:g} N·m per axis"
 
 
 def _saturation_rule(task: RecordedTask) -> str:
@@ -303,13 +306,25 @@ def report_markdown(a: RunAnalysis) -> str:
         f"- state PC1 explains {_percent(a.state_td.explained_variance, 'not finite')} of the state variance",
         f"- TD by episode: first {fmt(td['mean_td'][0])} ± {fmt(td['std_td'][0])}, "
         f"last {fmt(td['mean_td'][-1])} ± {fmt(td['std_td'][-1])} over {len(td['episode'])} episodes",
-        f"- last episode (episode {a.traces['episode']}, {last_time:.2f} s simulated): final attitude error "
-        f"{fmt(np.rad2deg(td['final_attitude_error'][-1]))}°, torque saturation "
-        f"{_percent(td['saturation_fraction'][-1], 'not recorded')}{_saturation_rule(a.task)}, "
-        f"{'terminated' if td['terminated'][-1] else 'not terminated'}",
+        _last_episode_line(a, last_time),
         "",
     ]
     return "\n".join(lines)
+
+
+def _last_episode_line(a: RunAnalysis, last_time: float) -> str:
+    """The last episode's outcome: the spacecraft's attitude error and saturation, or a user agent's
+    total reward (each only where recorded)."""
+    td, ended = a.td_by_episode, "terminated" if a.td_by_episode["terminated"][-1] else "not terminated"
+    head = f"- last episode (episode {a.traces['episode']}, {last_time:.4g} {a.task.time_unit} simulated):"
+    if "total_reward" in td:
+        return f"{head} total {a.objective} {fmt(td['total_reward'][-1])}, {ended}"
+    if not np.isfinite(td["final_attitude_error"][-1]):  # neither recorded: say what is known
+        return f"{head} {ended}"
+    return (
+        f"{head} final attitude error {fmt(np.rad2deg(td['final_attitude_error'][-1]))}°, torque saturation "
+        f"{_percent(td['saturation_fraction'][-1], 'not recorded')}{_saturation_rule(a.task)}, {ended}"
+    )
 
 
 def save_arrays(a: RunAnalysis, path: Path) -> None:
@@ -364,7 +379,9 @@ def analyse_file(
         result = analyse(recording, options)
     rec = rr.RecordingStream(result.application_id, recording_id=result.run_id)
     with replaced_whole(out) as tmp:  # an interrupted analysis leaves no half file
-        blueprint = rerun_log.blueprint(ANALYSIS_ROOT, result.label, trained_loss=options.trained_loss)
+        blueprint = rerun_log.blueprint(
+            ANALYSIS_ROOT, result.label, trained_loss=options.trained_loss, traces=result.traces
+        )
         rec.save(str(tmp), default_blueprint=blueprint)
         rerun_log.log_run(rec, ANALYSIS_ROOT, result)
         markdown = report_markdown(result)

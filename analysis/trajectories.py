@@ -18,6 +18,7 @@ from analysis.recorded import (
     STATE_QUATERNION,
     RecordedTask,
     checkpoints,
+    is_spacecraft,
     spread,
     train_steps,
 )
@@ -36,6 +37,8 @@ _EPISODE_FIELDS = (
     "saturation_fraction",
     "final_attitude_error",
 )
+#: What a user agent's episode summaries add (agents.recorder).
+_USER_EPISODE_FIELDS = ("total_reward", "env")
 
 
 @dataclass
@@ -105,35 +108,58 @@ def state_td(recording: Recording, max_points: int = STATE_TD_MAX_POINTS) -> Sta
 
 
 def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
-    """Per episode: mean, spread (std) and mean |.| of the TD error, whether it terminated, its
-    torque saturation and final attitude error (from the episode summaries, else from the steps)."""
+    """Per ended episode, in order: mean, spread (std) and mean |.| of the TD error and whether it
+    terminated; for the spacecraft also its torque saturation and final attitude error (NaN where not
+    recorded), for a user's agent its total reward (from the episode summaries, else from the steps).
+    ``episode`` numbers the episodes in the order they ended (several environments of a vector env
+    each count their own: ``env`` then says whose)."""
     if EPISODE_STREAM in recording.step_streams:
         ep = recording.scalars(EPISODE_STREAM)
         if len(ep["step"]):
-            return {"episode": ep["episode"], **{name: ep[name] for name in _EPISODE_FIELDS}}
+            n = len(ep["step"])
+            out = {"episode": ep["episode"] if "env" not in ep else np.arange(n)}
+            for name in _EPISODE_FIELDS + _USER_EPISODE_FIELDS:
+                if name in ep:
+                    out[name] = ep[name]
+                elif name in _EPISODE_FIELDS:
+                    out[name] = np.full(n, np.nan)
+            return out
     train = train_steps(recording)  # no summaries (e.g. a salvaged run): compute from the steps
     episodes = np.unique(train["episode"])
     rows = [train["episode"] == e for e in episodes]
     td = [train["td_error"][r] for r in rows]
+    final_error = (
+        np.array([train["attitude_error"][r][-1] for r in rows])
+        if "attitude_error" in train
+        else np.full(len(episodes), np.nan)
+    )
+    totals = {"total_reward": np.array([train["reward"][r].sum() for r in rows])} if "reward" in train else {}
     return {
+        **totals,
         "episode": episodes,
         "mean_td": np.array([t.mean() for t in td]),
         "std_td": np.array([t.std() for t in td]),
         "mean_abs_td": np.array([np.abs(t).mean() for t in td]),
         "terminated": np.array([bool(train["terminal"][r].any()) for r in rows]),
         "saturation_fraction": np.full(len(episodes), np.nan),  # not recorded per step
-        "final_attitude_error": np.array([train["attitude_error"][r][-1] for r in rows]),
+        "final_attitude_error": final_error,
     }
 
 
 def last_episode_traces(recording: Recording) -> dict[str, np.ndarray]:
-    """The last episode's quaternion, angular velocity and applied torque against sim time."""
+    """The last episode's states and actions against sim time: for the spacecraft its quaternion,
+    angular velocity and applied torque; for a user's agent ``state`` and ``action`` (of the first
+    environment, where a vector env recorded several)."""
     train = train_steps(recording)
-    last = train["episode"] == train["episode"].max()
-    return {
-        "episode": int(train["episode"].max()),
-        "sim_time": train["sim_time"][last],
-        "quaternion": train["state"][last, STATE_QUATERNION],
-        "angular_velocity": train["state"][last, STATE_ANGULAR_VELOCITY],
-        "torque": train["action"][last],
-    }
+    rows = train["env"] == 0 if "env" in train else np.ones(len(train["step"]), bool)
+    last = rows & (train["episode"] == train["episode"][rows].max())
+    out = {"episode": int(train["episode"][rows].max()), "sim_time": train["sim_time"][last]}
+    if is_spacecraft(recording):
+        out.update(
+            quaternion=train["state"][last, STATE_QUATERNION],
+            angular_velocity=train["state"][last, STATE_ANGULAR_VELOCITY],
+            torque=train["action"][last],
+        )
+    else:
+        out.update(state=train["state"][last], action=train["action"][last])
+    return out

@@ -24,7 +24,7 @@ import numpy as np
 
 from telemetry.errors import RecorderError
 from telemetry.files import refuse_existing
-from telemetry.format import APPLICATION_ID, STEP_CHUNK_ROWS, VECTOR_CHUNK_BYTES
+from telemetry.format import APPLICATION_ID, CONFIG_ATTACHMENT, STEP_CHUNK_ROWS, VECTOR_CHUNK_BYTES
 from telemetry.provenance import run_metadata
 from telemetry.rerun_sink import RerunSink
 from telemetry.sinks import Batch, McapSink, RunSpec, Sink, StepBlock, VectorBlock
@@ -118,6 +118,7 @@ class Recorder:
         self.step_codecs: dict[str, StepCodec] = {}
         self.vector_dims: dict[str, int] = {}
         self.vector_layouts: dict[str, dict] = {}
+        self.attachments: dict[str, tuple[str, bytes]] = {}  # name -> (media type, data)
         self._sinks: list[Sink] = []
         self._blocks: dict[str, StepBlock] = {}
         self._vector_blocks: dict[str, VectorBlock] = {}  # the block each stream is filling
@@ -147,6 +148,14 @@ class Recorder:
         self.vector_dims[name] = int(dim)
         self.vector_layouts[name] = {"dim": int(dim), **dict(layout or {})}
 
+    def add_attachment(self, name: str, media_type: str, data: bytes) -> None:
+        """Attach a file to the MCAP (e.g. a network's program), written with the run metadata at
+        :meth:`start` so that even a killed run keeps it. Names are unique; ``config.json`` is taken."""
+        self._check_not_started()
+        if name == CONFIG_ATTACHMENT or name in self.attachments:
+            raise ValueError(f"attachment name {name!r} is taken")
+        self.attachments[name] = (media_type, bytes(data))
+
     def _check_not_started(self) -> None:
         if self._started:
             raise RuntimeError("streams must be declared before start()")
@@ -174,6 +183,7 @@ class Recorder:
             vector_dims=dict(self.vector_dims),
             vector_layouts=dict(self.vector_layouts),
             metadata=metadata,
+            attachments=dict(self.attachments),
         )
 
     def start(self) -> Recorder:

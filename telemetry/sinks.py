@@ -69,6 +69,7 @@ class RunSpec:
     vector_dims: Mapping[str, int]
     vector_layouts: Mapping[str, Mapping[str, Any]]
     metadata: Mapping[str, str]
+    attachments: Mapping[str, tuple[str, bytes]] = field(default_factory=dict)  # name -> (media type, data)
 
 
 @dataclass
@@ -195,6 +196,8 @@ class McapSink(Sink):
         now = time.time_ns()
         config = json.dumps(run.config, indent=2, sort_keys=True, default=str).encode()
         self.writer.add_attachment(now, now, CONFIG_ATTACHMENT, CONFIG_MEDIA_TYPE, config)
+        for name, (media_type, data) in run.attachments.items():
+            self.writer.add_attachment(now, now, name, media_type, data)
         self.writer.flush()  # header, schemas and metadata reach the disk first: a killed run keeps them
 
     def _add_chunk(self, topic: str, log_times: np.ndarray, steps: np.ndarray, payloads: np.ndarray) -> None:

@@ -504,3 +504,182 @@ def test_run_views_are_the_papers_figures():
     assert len(run_rows("r").surfaces.contents) == 2
     tabs = [t.name for t in run_views("r", "basic-seed0")]
     assert tabs == [f"basic-seed0: {row}" for row in ("Loss surfaces", "TD", "Last episode")]
+
+
+# --- a user's own networks (recorded as programs) ---------------------------------------------------------
+
+
+class _ResidualCritic(torch.nn.Module):
+    """A two-input critic that is not a plain MLP: concat, LayerNorm, ReLU and a residual block."""
+
+    def __init__(self, obs: int = 3, act: int = 1, hidden: int = 16) -> None:
+        super().__init__()
+        self.inp = torch.nn.Linear(obs + act, hidden)
+        self.norm = torch.nn.LayerNorm(hidden)
+        self.block = torch.nn.Linear(hidden, hidden)
+        self.out = torch.nn.Linear(hidden, 1)
+
+    def forward(self, x, a):
+        h = torch.relu(self.norm(self.inp(torch.cat([x, a], dim=-1))))
+        return self.out(h + torch.relu(self.block(h)))
+
+
+class _ScaledActor(torch.nn.Module):
+    """CleanRL's TD3 actor shape: tanh output mapped to the action box by registered buffers."""
+
+    def __init__(self, obs: int = 3, act: int = 1, hidden: int = 16) -> None:
+        super().__init__()
+        self.fc1, self.fc_mu = torch.nn.Linear(obs, hidden), torch.nn.Linear(hidden, act)
+        self.register_buffer("action_scale", torch.tensor([2.0]))
+        self.register_buffer("action_bias", torch.tensor([0.5]))
+
+    def forward(self, x):
+        return torch.tanh(self.fc_mu(torch.relu(self.fc1(x)))) * self.action_scale + self.action_bias
+
+
+def _program_recording(path: Path, objective: str, steps: int = 300, checkpoints: int = 8) -> dict:
+    """A recording of a user's agent as ``agents.recorder`` writes it: programs as attachments, vectors
+    in named-parameter order, a ``train`` stream of transitions with TD targets."""
+    import json
+
+    from analysis.programs import export_program
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(1)
+    modules = {"actor": _ScaledActor(), "critic": _ResidualCritic()}
+    rec = Recorder(path, config={"objective": objective, "gamma": 0.99, "task": {"dt": 0.05}})
+    rec.add_step_stream(
+        "train",
+        [FieldSpec("state", (3,)), FieldSpec("action", (1,)), FieldSpec("td_target"), FieldSpec("td_error"),
+         FieldSpec("terminal", (), "bool")],
+    )  # fmt: skip
+    examples = {"actor": (torch.zeros(1, 3),), "critic": (torch.zeros(1, 3), torch.zeros(1, 1))}
+    for name, module in modules.items():
+        program = export_program(module, examples[name], name=name)
+        dim = program["dim"]
+        rec.add_attachment(f"program/{name}.json", "application/json", json.dumps(program).encode())
+        rec.add_vector_stream(
+            name, dim, {"network": name, "kind": "program", "program": f"program/{name}.json"}
+        )
+    rec.start()
+    x, a = rng.normal(size=(steps, 3)), rng.uniform(-1.5, 2.5, size=(steps, 1))
+    y = np.sin(x[:, 0]) + a[:, 0] ** 2
+    for s in range(steps):
+        rec.record_step("train", s, s // 100, (s % 100) * 0.05, state=x[s], action=a[s], td_target=y[s],
+                        td_error=0.0, terminal=False)  # fmt: skip
+    trajectory = {}
+    for name, module in modules.items():
+        flat = torch.nn.utils.parameters_to_vector(module.parameters()).detach().numpy()
+        drift = rng.normal(size=(2, flat.size)) * 0.05
+        trajectory[name] = np.stack(
+            [flat + np.cos(t) * drift[0] + t * drift[1] for t in np.linspace(0, 2, checkpoints)]
+        ).astype(np.float32)
+        for k, w in enumerate(trajectory[name]):
+            rec.record_vector(name, k * (steps // checkpoints), 0, 0.0, w)
+    rec.close()
+    return trajectory
+
+
+def _into(module: torch.nn.Module, flat) -> torch.nn.Module:
+    torch.nn.utils.vector_to_parameters(torch.as_tensor(np.asarray(flat, np.float32)), module.parameters())
+    return module
+
+
+@pytest.mark.parametrize("objective", ["reward", "cost"])
+def test_user_networks_grids_equal_their_own_module_evaluated_point_by_point(tmp_path, objective):
+    path = tmp_path / "user.mcap"
+    _program_recording(path, objective)
+    with open_recording(path) as rec:
+        grid = GridOptions(resolution=(7, 5))
+        critic = critic_landscape(rec, grid, samples=120)
+        actor = actor_landscape(rec, grid, probes=40)
+        train = rec.scalars("train")
+        final_critic = rec.vectors("critic")[1][-1]
+    assert critic.values.shape == (7, 5) and actor.values.shape == (7, 5)
+    assert critic.plane.kind == "pca" and actor.plane.kind == "pca"
+    x, a, y = _at_samples(train, critic, "state", "action", "td_target")
+    for i, j in [(0, 0), (6, 4), (3, 2), (1, 3), (5, 0)]:
+        with torch.no_grad():
+            expected = float(
+                ((_into(_ResidualCritic(), _grid_weights(critic, i, j))(x, a)[:, 0] - y) ** 2).mean()
+            )
+        assert critic.values[i, j] == pytest.approx(expected, rel=1e-5), (i, j)
+    (probes,) = _at_samples(train, actor, "state")
+    q = _into(_ResidualCritic(), final_critic)
+    sign = -1.0 if objective == "reward" else 1.0  # the surface is always "lower is better"
+    for i, j in [(0, 0), (6, 4), (3, 2), (2, 1)]:
+        with torch.no_grad():
+            value = float(q(probes, _into(_ScaledActor(), _grid_weights(actor, i, j))(probes)).mean())
+        assert actor.values[i, j] == pytest.approx(sign * value, rel=1e-5, abs=1e-6), (i, j)
+    assert ("negated" in actor.loss) == (objective == "reward")
+
+
+def test_a_user_recording_analyses_end_to_end_without_spacecraft_facts(tmp_path):
+    path = tmp_path / "user.mcap"
+    _program_recording(path, "reward")
+    out = tmp_path / "user.analysis.rrd"
+    done = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "-o", str(out), "--resolution", "9"],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    report = out.with_suffix(".md").read_text()
+    assert "attitude" not in report and "torque" not in report and "negated" in report
+    verify = subprocess.run([*RERUN, "rrd", "verify", str(out)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+
+
+@pytest.mark.parametrize(
+    ("tamper", "text"),
+    [
+        (lambda p: p["nodes"][0].update(op="builtins.eval"), "not supported"),
+        (lambda p: p.update(version=99), "version"),
+    ],
+)
+def test_a_tampered_program_attachment_is_refused_and_nothing_runs(tmp_path, tamper, text):
+    import json
+
+    from analysis.programs import export_program
+
+    path = tmp_path / "bad.mcap"
+    program = export_program(_ResidualCritic(), (torch.zeros(1, 3), torch.zeros(1, 1)), name="critic")
+    tamper(program)
+    rec = Recorder(path, config={"objective": "reward", "task": {"dt": 1.0}})
+    rec.add_step_stream(
+        "train", [FieldSpec("state", (3,)), FieldSpec("action", (1,)), FieldSpec("td_target")]
+    )
+    rec.add_attachment("program/critic.json", "application/json", json.dumps(program).encode())
+    rec.add_vector_stream("critic", program["dim"], {"kind": "program", "program": "program/critic.json"})
+    rec.start()
+    for s in range(4):
+        rec.record_step("train", s, 0, 0.0, state=np.zeros(3), action=np.zeros(1), td_target=0.0)
+        rec.record_vector("critic", s, 0, 0.0, np.zeros(program["dim"], np.float32))
+    rec.close()
+    out = tmp_path / "bad.analysis.rrd"
+    done = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "-o", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert str(path) in last and text in last
+    assert not out.exists()
+
+
+def test_a_layout_of_an_unknown_network_kind_is_refused(tmp_path):
+    path = tmp_path / "odd.mcap"
+    rec = Recorder(path)
+    rec.add_step_stream(
+        "train", [FieldSpec("state", (3,)), FieldSpec("action", (1,)), FieldSpec("td_target")]
+    )
+    rec.add_vector_stream("critic", 4, {"kind": "transformer"})
+    rec.start()
+    for s in range(3):
+        rec.record_step("train", s, 0, 0.0, state=np.zeros(3), action=np.zeros(1), td_target=0.0)
+        rec.record_vector("critic", s, 0, 0.0, np.zeros(4, np.float32))
+    rec.close()
+    with open_recording(path) as r, pytest.raises(AnalysisError, match="unknown kind of network") as err:
+        critic_landscape(r, GridOptions(resolution=5), samples=3)
+    assert str(path) in str(err.value)

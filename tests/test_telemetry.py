@@ -708,3 +708,24 @@ def test_missing_fields_are_refused(tmp_path):
     with pytest.raises(ValueError, match="missing"):
         rec.record_step("train", 0, 0, 0.0, x=1.0)
     rec.close()
+
+
+def test_attachments_declared_before_start_are_written_with_the_metadata(tmp_path):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "att.mcap"
+    rec = Recorder(path, config={"a": 1})
+    rec.add_step_stream("s", [FieldSpec("x")])
+    rec.add_attachment("program/actor.json", "application/json", b'{"ops": []}')
+    with pytest.raises(ValueError, match="taken"):
+        rec.add_attachment("config.json", "application/json", b"{}")
+    rec.start()
+    with pytest.raises(RuntimeError, match="before start"):
+        rec.add_attachment("late.json", "application/json", b"{}")
+    rec.record_step("s", 0, 0, 0.0, x=1.0)
+    rec.close()
+    with open_recording(path) as r:
+        assert r.attachment("program/actor.json") == b'{"ops": []}'
+    with open(path, "rb") as f:  # a third-party reader sees it too
+        names = {a.name: a.media_type for a in make_reader(f).iter_attachments()}
+    assert names == {"config.json": "application/json", "program/actor.json": "application/json"}
