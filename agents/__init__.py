@@ -1,5 +1,8 @@
-"""ADHDP agents: the paper's learner and its four variants (torch)."""
+"""Agents: the paper's ADHDP learner and its four variants (torch), and the ways in for other
+people's actor-critic agents - :class:`ActorCriticRecorder` for your own training loop, and
+``agents.sb3.LandscapeCallback`` for Stable-Baselines3 (optional extra ``rl-landscape[sb3]``)."""
 
 from agents.config import VARIANTS, ADHDPConfig
+from agents.recorder import ActorCriticRecorder, RecorderInputError
 
-__all__ = ["VARIANTS", "ADHDPConfig"]
+__all__ = ["VARIANTS", "ADHDPConfig", "ActorCriticRecorder", "RecorderInputError"]

@@ -1,0 +1,167 @@
+"""Record a Stable-Baselines3 off-policy run (TD3, DDPG, SAC) for rl-landscape, as a callback.
+
+    from stable_baselines3 import TD3
+    from agents.sb3 import LandscapeCallback
+
+    model = TD3("MlpPolicy", "Pendulum-v1")
+    model.learn(20_000, callback=LandscapeCallback("runs/td3-sb3.mcap"))
+    # then: landscape analyze runs/td3-sb3.mcap
+
+Needs the optional extra: ``pip install "rl-landscape[sb3]"``.
+
+What is recorded, per transition, through :class:`agents.recorder.ActorCriticRecorder`:
+
+* ``state`` the observation before the step and ``next_state`` the real next observation (the
+  terminal observation where the vector env auto-reset), ``action`` the action as SB3 stores it in
+  its replay buffer and feeds its critics: scaled to [-1, 1] (so the recorded action space is
+  ``Box(-1, 1)``), ``reward`` the env's reward (objective "reward").
+* ``td_target`` from the model's own target networks, without the noise the algorithm samples:
+  TD3/DDPG y = r + γ (1 − terminated) min_k Q̄_k(s', π̄(s')); SAC y = r + γ (1 − terminated)
+  (min_k Q̄_k(s', ã') − α log π(ã'|s')) with ã' drawn from the current policy and α the current
+  entropy coefficient. ``critic_value`` is the first online critic's Q_1(s, a).
+* Weights of the actor (SAC: its deterministic, mean-action form), the critic (all its Q-heads: the
+  landscapes show the first unless asked for another output) and their targets.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from agents.recorder import ActorCriticRecorder
+
+
+class _MeanAction(torch.nn.Module):
+    """A SAC actor as a deterministic policy: the tanh of the mean action (what the landscape of a
+    stochastic actor shows)."""
+
+    def __init__(self, actor: torch.nn.Module) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        # What ``actor(obs, deterministic=True)`` returns, without building the distribution (whose
+        # argument checks depend on the data, so it cannot be traced).
+        mean, _log_std, _ = self.actor.get_action_dist_params(obs)
+        return torch.tanh(mean)
+
+
+class LandscapeCallback(BaseCallback):
+    """Records every transition and the weights of an SB3 TD3, DDPG or SAC model while it learns.
+
+    Args:
+        path: the MCAP to write (a ``.rrd`` beside it unless ``rrd=False``).
+        weights_every: record the weights every this many transitions (and at every episode end).
+        rrd: also write the Rerun recording.
+        overwrite: replace existing files instead of refusing them.
+        config: more to archive in the recording (the model's hyperparameters are added).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        weights_every: int = 1000,
+        rrd: bool = True,
+        overwrite: bool = False,
+        config: dict | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        self.path, self.weights_every, self.rrd, self.overwrite = Path(path), weights_every, rrd, overwrite
+        self.extra_config = dict(config or {})
+        self.recorder: ActorCriticRecorder | None = None
+
+    # --- SB3 hooks ---------------------------------------------------------------------------------
+
+    def _on_training_start(self) -> None:
+        model, policy = self.model, self.model.policy
+        self._sac = hasattr(model, "ent_coef_optimizer")
+        if not hasattr(policy, "critic") or not isinstance(model.action_space, gym.spaces.Box):
+            raise TypeError(f"LandscapeCallback records TD3, DDPG and SAC models, not {type(model).__name__}")
+        actor = _MeanAction(policy.actor) if self._sac else policy.actor
+        targets = {} if self._sac else {"target_actor": policy.actor_target}
+        shape = model.action_space.shape
+        self.recorder = ActorCriticRecorder(
+            self.path,
+            actor=actor,
+            critic=policy.critic,
+            target_critic=policy.critic_target,
+            observation_space=model.observation_space,
+            action_space=gym.spaces.Box(-1.0, 1.0, shape, np.float32),  # SB3's scaled actions
+            objective="reward",
+            gamma=float(model.gamma),
+            config={
+                "algorithm": type(model).__name__,
+                "learning_rate": str(model.learning_rate),
+                "batch_size": model.batch_size,
+                "tau": model.tau,
+                "buffer_size": model.buffer_size,
+                **self.extra_config,
+            },
+            weights_every=self.weights_every,
+            rrd=self.rrd,
+            overwrite=self.overwrite,
+            **targets,
+        )
+
+    def _on_step(self) -> bool:
+        obs = np.asarray(self.model._last_obs, dtype=np.float32)  # before this step (SB3 updates it after)
+        new_obs = np.array(self.locals["new_obs"], dtype=np.float32)
+        dones, infos = np.asarray(self.locals["dones"], bool), self.locals["infos"]
+        truncated = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos])
+        for i in np.flatnonzero(dones):  # the vector env has already reset: the real s' is here
+            new_obs[i] = infos[i]["terminal_observation"]
+        actions = np.asarray(self.locals["buffer_actions"], dtype=np.float32)
+        rewards = np.asarray(self.locals["rewards"], dtype=np.float64)
+        terminated = dones & ~truncated
+        td_target, critic_value = self._targets(obs, actions, rewards, new_obs, terminated)
+        self.recorder.record(
+            obs,
+            actions,
+            rewards,
+            new_obs,
+            terminated,
+            truncated,
+            td_target=td_target,
+            critic_value=critic_value,
+        )
+        return True
+
+    def _on_training_end(self) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+
+    # --- the model's own TD target ------------------------------------------------------------------
+
+    @torch.no_grad()
+    def _targets(self, obs, actions, rewards, next_obs, terminated) -> tuple[np.ndarray, np.ndarray]:
+        policy, device = self.model.policy, self.model.device
+
+        def tensor(x: Any) -> torch.Tensor:
+            return torch.as_tensor(x, dtype=torch.float32, device=device)
+
+        s, a, s2 = tensor(obs), tensor(actions), tensor(next_obs)
+        if self._sac:
+            next_a, log_prob = policy.actor.action_log_prob(s2)
+            q_next = torch.cat(policy.critic_target(s2, next_a), dim=1).min(dim=1).values
+            q_next = q_next - self._entropy_coefficient() * log_prob.reshape(-1)
+        else:
+            q_next = torch.cat(policy.critic_target(s2, policy.actor_target(s2)), dim=1).min(dim=1).values
+        y = tensor(rewards) + float(self.model.gamma) * (1.0 - tensor(terminated)) * q_next
+        q1 = policy.critic(s, a)[0].reshape(-1)
+        return y.cpu().numpy().astype(np.float64), q1.cpu().numpy().astype(np.float64)
+
+    def _entropy_coefficient(self) -> float:
+        model = self.model
+        if getattr(model, "log_ent_coef", None) is not None:
+            return float(torch.exp(model.log_ent_coef.detach()).item())
+        return float(model.ent_coef_tensor.item())

@@ -1,0 +1,94 @@
+"""Stable-Baselines3 through ``agents.sb3.LandscapeCallback``: TD3 and SAC on Pendulum-v1, recorded
+while they learn, then analysed by ``landscape analyze`` unchanged."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sb3 = pytest.importorskip("stable_baselines3")
+
+from agents.sb3 import LandscapeCallback  # noqa: E402
+from telemetry import open_recording  # noqa: E402
+
+RERUN = [sys.executable, "-m", "rerun"]
+STEPS, LEARNING_STARTS = 1500, 500
+
+
+@pytest.fixture(scope="module", params=["TD3", "SAC"])
+def learned(request, tmp_path_factory):
+    algo = getattr(sb3, request.param)
+    path = tmp_path_factory.mktemp("sb3") / f"{request.param}.mcap"
+    model = algo(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=LEARNING_STARTS,
+        policy_kwargs={"net_arch": [64, 64]},
+        seed=0,
+        device="cpu",
+    )
+    model.learn(STEPS, callback=LandscapeCallback(path, weights_every=250))
+    return request.param, model, path
+
+
+def _load(module: torch.nn.Module, flat: np.ndarray) -> torch.nn.Module:
+    torch.nn.utils.vector_to_parameters(torch.as_tensor(flat), module.parameters())
+    return module
+
+
+def test_the_callback_records_every_transition_and_the_models_weights(learned):
+    import copy
+
+    name, model, path = learned
+    with open_recording(path) as rec:
+        train = rec.scalars("train")
+        steps, critics = rec.vectors("critic")
+        _, target_critics = rec.vectors("target_critic")
+        target_actors = rec.vectors("target_actor")[1] if name == "TD3" else None
+        assert rec.config["objective"] == "reward" and rec.config["user"]["algorithm"] == name
+    assert len(train["step"]) == STEPS and np.all(np.abs(train["action"]) <= 1.0)  # SB3's scaled actions
+    np.testing.assert_array_equal(train["step"], np.arange(STEPS))
+    assert np.isfinite(train["td_target"]).all() and np.isfinite(train["critic_value"]).all()
+    # checkpoints: the first transition, every 250, and every episode end (Pendulum: 200 steps)
+    expected = {0} | set(range(0, STEPS, 250)) | set(range(199, STEPS, 200))
+    assert steps.tolist() == sorted(expected)
+    # at each checkpoint, the recorded critic value is the model's first Q-head with the weights
+    # recorded at that step (the weights when the transition was recorded, before SB3's update)
+    critic, target_critic = copy.deepcopy(model.policy.critic), copy.deepcopy(model.policy.critic_target)
+    target_actor = copy.deepcopy(model.policy.actor_target) if target_actors is not None else None
+    gamma = model.gamma
+    for k in (1, len(steps) // 2, len(steps) - 1):
+        s = int(steps[k])
+        x = torch.as_tensor(train["state"][s : s + 1], dtype=torch.float32)
+        a = torch.as_tensor(train["action"][s : s + 1], dtype=torch.float32)
+        with torch.no_grad():
+            q1 = _load(critic, critics[k])(x, a)[0].item()
+        assert train["critic_value"][s] == pytest.approx(q1, rel=1e-5, abs=1e-5), s
+        if target_actor is not None:  # TD3: y = r + γ (1 − terminated) min_k Q̄_k(s', π̄(s'))
+            x2 = torch.as_tensor(train["next_state"][s : s + 1], dtype=torch.float32)
+            with torch.no_grad():
+                a2 = _load(target_actor, target_actors[k])(x2)
+                q_next = min(q.item() for q in _load(target_critic, target_critics[k])(x2, a2))
+            y = train["reward"][s] + gamma * (1 - float(train["terminal"][s])) * q_next
+            assert train["td_target"][s] == pytest.approx(y, rel=1e-5, abs=1e-4), s
+
+
+def test_landscape_analyze_works_on_an_sb3_recording(learned):
+    _, _, path = learned
+    out = path.with_suffix(".analysis.rrd")
+    done = subprocess.run(
+        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "--resolution", "9", "--samples", "256",
+         "--probes", "64"],
+        capture_output=True,
+        text=True,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    arrays = np.load(out.with_suffix(".npz"))
+    assert arrays["critic_values"].shape == (9, 9) and np.isfinite(arrays["critic_values"]).all()
+    assert arrays["actor_values"].shape == (9, 9) and np.isfinite(arrays["actor_values"]).all()
+    verify = subprocess.run([*RERUN, "rrd", "verify", str(out)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
