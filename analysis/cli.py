@@ -54,6 +54,17 @@ def add_analyze(sub: argparse._SubParsersAction):
     )
     p.add_argument("--device", default="cpu", choices=DEVICES, help="where grids are evaluated")
     p.add_argument(
+        "--critic",
+        default="critic",
+        help="which recorded critic to show and judge the actor by (default critic; critic2: a TD3/SAC twin)",
+    )
+    p.add_argument(
+        "--critic-output",
+        type=int,
+        default=0,
+        help="which output of a multi-output critic (default 0; 1: SB3's second Q-head)",
+    )
+    p.add_argument(
         "--trained-loss",
         action="store_true",
         help="also show the loss each network trains on (the critic's Huber or ½e², the actor's with its "
@@ -74,6 +85,8 @@ def run_analyze(args: argparse.Namespace) -> int:
         probes=args.probes,
         device=args.device,
         trained_loss=args.trained_loss,
+        critic=args.critic,
+        critic_output=args.critic_output,
     )
     t0 = time.perf_counter()
     result, out = analyse_file(args.run, args.output, options, force=args.force)

@@ -188,11 +188,13 @@ class _Recorded:
     stated_loss: dict | None
 
     @classmethod
-    def read(cls, recording: Recording, network: str, n: int, grid: GridOptions, loss: str) -> _Recorded:
+    def read(
+        cls, recording: Recording, network: str, n: int, grid: GridOptions, loss: str, output: int = 0
+    ) -> _Recorded:
         if loss not in LOSS_CHOICES:
             raise AnalysisError(f"loss must be 'paper' or 'trained', got {loss!r}")
         device = torch_device(grid.device)
-        ckpt = checkpoints(recording, network)
+        ckpt = checkpoints(recording, network, output)
         stated = training_loss(recording, network) if loss == "trained" else None
         train = train_steps(recording)
         return cls(recording, ckpt, train, spread(len(train["step"]), n), device, loss, stated)
@@ -210,21 +212,25 @@ def critic_landscape(
     samples: int = DEFAULT_SAMPLES,
     loss: LossChoice = "paper",
     plane: Plane | None = None,
+    critic: str = "critic",
+    output: int = 0,
 ) -> Landscape:
     """The critic's loss on the plane of its recorded weights, over ``samples`` recorded (state,
-    action, TD target) triples spread evenly over the whole run.
+    action, TD target) triples spread evenly over the whole run. ``critic``: which recorded critic
+    (e.g. ``critic2``, the twin of TD3 and SAC); ``output``: which output of a multi-output critic
+    (e.g. SB3's twin Q-heads in one module).
 
     ``loss="paper"``: the critic match loss L(α, β) = mean_t (J(x_t, u_t; w_r + αδ + βη) − y_t)²;
     ``"trained"``: the critic's training loss as its layout records it (Huber or ½e²). ``plane``:
     evaluate on this plane (e.g. another critic landscape's) instead of the trajectory's."""
     grid = grid or GridOptions()
-    data = _Recorded.read(recording, "critic", samples, grid, loss)
+    data = _Recorded.read(recording, critic, samples, grid, loss, output)
     spec, inputs, targets = data.ckpt.spec, data.tensor("state", "action"), data.tensor("td_target")[:, 0]
     if data.stated_loss is None:
         weight_loss = critic_match_loss(spec, inputs, targets)
     else:
         weight_loss = critic_training_loss(spec, inputs, targets, data.stated_loss)
-    return _landscape(data, weight_loss, grid=grid, plane=plane)
+    return _landscape(data, weight_loss, role="critic", grid=grid, plane=plane)
 
 
 def actor_landscape(
@@ -234,25 +240,30 @@ def actor_landscape(
     probes: int = DEFAULT_PROBES,
     loss: LossChoice = "paper",
     plane: Plane | None = None,
+    critic: str = "critic",
+    critic_output: int = 0,
 ) -> Landscape:
     """The actor's loss on the plane of its recorded weights, with the final recorded critic frozen,
-    over ``probes`` recorded states D spread evenly over the run.
+    over ``probes`` recorded states D spread evenly over the run (``critic``, ``critic_output``: which
+    critic judges, as in :func:`critic_landscape`).
 
     ``loss="paper"``: L(w_a) = mean_{x in D} Ĵ(x, π_{w_a}(x)); ``"trained"``: the actor's training
     loss as its layout records it (that plus ½ λ ‖w_a‖²). ``plane``: as in :func:`critic_landscape`."""
     grid = grid or GridOptions()
     data = _Recorded.read(recording, "actor", probes, grid, loss)
-    critic = checkpoints(recording, "critic")
-    frozen = torch.as_tensor(critic.weights[-1:], device=data.device)
-    value = (data.ckpt.spec, data.tensor("state"), critic.spec, frozen)
+    judge = checkpoints(recording, critic, critic_output)
+    frozen = torch.as_tensor(judge.weights[-1:], device=data.device)
+    value = (data.ckpt.spec, data.tensor("state"), judge.spec, frozen)
     if data.stated_loss is None:
         weight_loss = actor_loss(*value, objective=objective(recording))
     else:
         weight_loss = actor_training_loss(*value, data.stated_loss)
-    return _landscape(data, weight_loss, grid=grid, plane=plane)
+    return _landscape(data, weight_loss, role="actor", grid=grid, plane=plane)
 
 
-def _landscape(data: _Recorded, loss: WeightLoss, *, grid: GridOptions, plane: Plane | None) -> Landscape:
+def _landscape(
+    data: _Recorded, loss: WeightLoss, *, role: str, grid: GridOptions, plane: Plane | None
+) -> Landscape:
     """Evaluate ``loss`` on the grid of ``plane`` (default: the trajectory plane of the checkpoints),
     at the checkpoints and at their projections."""
     dev, ckpt = data.device, data.ckpt
@@ -277,7 +288,7 @@ def _landscape(data: _Recorded, loss: WeightLoss, *, grid: GridOptions, plane: P
     finite = np.isfinite(values)
     sample_steps = data.train["step"][data.rows]
     return Landscape(
-        name=LANDSCAPE_NAMES[ckpt.network, data.loss],
+        name=LANDSCAPE_NAMES[role, data.loss],
         loss=loss.description,
         alphas=alphas,
         betas=betas,
@@ -289,7 +300,9 @@ def _landscape(data: _Recorded, loss: WeightLoss, *, grid: GridOptions, plane: P
         checkpoint_plane_values=on_plane,
         sample_steps=sample_steps,
         info={
-            "network": ckpt.network,
+            "network": role,
+            "stream": ckpt.network,
+            "output": getattr(ckpt.spec, "output", 0),
             "moved": ckpt.moved,
             "samples": len(sample_steps),
             "margin": grid.margin,

@@ -55,8 +55,9 @@ class Checkpoints:
         return bool(np.any(self.weights != self.weights[-1]))
 
 
-def checkpoints(recording: Recording, network: str) -> Checkpoints:
-    """The ``network`` vector stream, with at least :data:`MIN_CHECKPOINTS` checkpoints."""
+def checkpoints(recording: Recording, network: str, output: int = 0) -> Checkpoints:
+    """The ``network`` vector stream, with at least :data:`MIN_CHECKPOINTS` checkpoints (``output``:
+    which output of a multi-output network the evaluator shows, see :func:`network_of`)."""
     if network not in recording.vector_streams:
         raise AnalysisError(
             f"{recording.path}: the recording has no {network!r} weight vectors "
@@ -67,7 +68,7 @@ def checkpoints(recording: Recording, network: str) -> Checkpoints:
         raise AnalysisError(
             f"{recording.path}: only {len(steps)} {network!r} checkpoints; need at least {MIN_CHECKPOINTS}"
         )
-    return Checkpoints(network, steps, weights, network_of(recording, network))
+    return Checkpoints(network, steps, weights, network_of(recording, network, output))
 
 
 #: The layout key naming the attachment that holds a network's program (recorded user agents).

@@ -50,6 +50,9 @@ class AnalysisOptions:
         device: "cpu" or "cuda", where the grids are evaluated.
         trained_loss: also show, on the same planes, the loss each network trains on (the critic's
             Huber or ½e², the actor's critic value plus its L2 term) beside the paper's.
+        critic: which recorded critic the landscapes show and the actor's surface is judged by
+            (``critic2``: the twin of a TD3 or SAC run recorded by ``agents.ActorCriticRecorder``).
+        critic_output: which output of a multi-output critic (e.g. 1: SB3's second Q-head).
     """
 
     resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
@@ -57,6 +60,8 @@ class AnalysisOptions:
     probes: int = DEFAULT_PROBES
     device: str = "cpu"
     trained_loss: bool = False
+    critic: str = "critic"
+    critic_output: int = 0
 
     def __post_init__(self) -> None:
         check_resolution(self.resolution)
@@ -113,15 +118,18 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
     if options.trained_loss:  # refuse before the long work if the recording does not state them
         for network in ("critic", "actor"):
             training_loss(recording, network)
-    critic = critic_landscape(recording, grid, samples=options.samples)
-    actor = actor_landscape(recording, grid, probes=options.probes)
+    judge = dict(critic=options.critic, critic_output=options.critic_output)
+    critic = critic_landscape(recording, grid, samples=options.samples, critic=options.critic,
+                              output=options.critic_output)  # fmt: skip
+    actor = actor_landscape(recording, grid, probes=options.probes, **judge)
     trained = {}
     if options.trained_loss:
         critic_trained = critic_landscape(
-            recording, grid, samples=options.samples, loss="trained", plane=critic.plane
-        )
+            recording, grid, samples=options.samples, loss="trained", plane=critic.plane,
+            critic=options.critic, output=options.critic_output,
+        )  # fmt: skip
         actor_trained = actor_landscape(
-            recording, grid, probes=options.probes, loss="trained", plane=actor.plane
+            recording, grid, probes=options.probes, loss="trained", plane=actor.plane, **judge
         )
         trained = dict(
             critic_trained=critic_trained,
@@ -241,6 +249,14 @@ def _saturation_rule(task: RecordedTask) -> str:
     return f" (|M| ≥ {task.saturation_threshold:.0%} of the {task.max_torque:g} N·m limit)"
 
 
+def _critic_shown(land: Landscape) -> str:
+    """Which recorded critic (and output) a critic surface shows, where it is not the first."""
+    stream, output = land.info.get("stream", "critic"), land.info.get("output", 0)
+    if land.info["network"] != "critic" or (stream == "critic" and output == 0):
+        return ""
+    return f" (critic {stream!r}" + (f", output {output})" if output else ")")
+
+
 def _span_text(land: Landscape) -> str:
     if len(land.plane.coords) and np.any(land.plane.coords):
         return "weight units; trajectory span"
@@ -259,7 +275,7 @@ def _surface_lines(key: str, land: Landscape, idx: dict) -> list[str]:
     return [
         f"## {_title(key)}",
         "",
-        f"- loss shown: {land.loss}",
+        f"- loss shown: {land.loss}{_critic_shown(land)}",
         f"- plane: {plane_text(land)}",
         f"- explained variance: {explained_variance_text(land)}",
         f"- grid {len(land.alphas)}×{len(land.betas)}, "

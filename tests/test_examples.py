@@ -71,3 +71,17 @@ def test_landscape_analyze_works_on_the_td3_recording(td3_run):
         assert f"/analysis/{name}/surface" in entities
         mesh = [c.to_record_batch() for c in store.stream().filter(content=f"/analysis/{name}/surface")]
         assert "vertex_positions" in " ".join(n for b in mesh for n in b.schema.names)
+
+
+def test_the_twin_critic_on_request(td3_run, tmp_path):
+    def analyze(out, *extra):
+        cmd = [sys.executable, "-m", "landscape_cli", "analyze", str(td3_run), "-o", str(out)]
+        cmd += ["--resolution", "5", "--samples", "64", "--probes", "32", *extra]
+        return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+
+    done = analyze(tmp_path / "twin.rrd", "--critic", "critic2")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "critic 'critic2'" in (tmp_path / "twin.md").read_text()
+    missing = analyze(tmp_path / "none.rrd", "--critic", "critic3")
+    assert missing.returncode == 2 and "critic3" in missing.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "none.rrd").exists()

@@ -92,3 +92,23 @@ def test_landscape_analyze_works_on_an_sb3_recording(learned):
     assert arrays["actor_values"].shape == (9, 9) and np.isfinite(arrays["actor_values"]).all()
     verify = subprocess.run([*RERUN, "rrd", "verify", str(out)], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
+
+
+def test_the_second_q_head_on_request_and_a_missing_one_refused(learned, tmp_path):
+    _, _, path = learned
+
+    def analyze(out, *extra):
+        cmd = [sys.executable, "-m", "landscape_cli", "analyze", str(path), "-o", str(out)]
+        cmd += ["--resolution", "9", "--samples", "256", "--probes", "64", *extra]
+        return subprocess.run(cmd, capture_output=True, text=True)
+
+    for out, extra in (("q1.rrd", ()), ("q2.rrd", ("--critic-output", "1"))):
+        done = analyze(tmp_path / out, *extra)
+        assert done.returncode == 0, done.stderr
+    q2, q1 = np.load(tmp_path / "q2.npz"), np.load(tmp_path / "q1.npz")
+    assert q2["critic_values"].shape == q1["critic_values"].shape
+    assert not np.allclose(q2["critic_values"], q1["critic_values"])  # another head, another surface
+    assert "output 1" in (tmp_path / "q2.md").read_text()
+    bad = analyze(tmp_path / "bad.rrd", "--critic-output", "2")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert "output" in bad.stderr.strip().splitlines()[-1] and not (tmp_path / "bad.rrd").exists()
