@@ -49,6 +49,7 @@ def run_inspect(args: argparse.Namespace) -> int:
             print(f"  fields: {fields}")
         for name, dim in rec.vector_streams.items():
             print(f"vector {name}: {counts.get('/vectors/' + name, 0)} records of {dim} float32")
+        print(f"attachments {', '.join(rec.attachment_names) or '-'}")
         events = rec.events()
         if events:
             print("events")

@@ -212,6 +212,11 @@ class Recording:
             read_chunk(self._file, chunk, self.path)
         return len(self._layout.chunks)
 
+    @property
+    def attachment_names(self) -> list[str]:
+        """The names of the file's attachments, in file order (``config.json``, programs, ...)."""
+        return [a.name for a in self._layout.attachments]
+
     def attachment(self, name: str) -> bytes:
         """The data of the attachment called ``name`` (e.g. ``config.json``)."""
         for attachment in self._layout.attachments:

@@ -334,3 +334,30 @@ def test_the_rrd_passes_rerun_verify(tmp_path):
             rec.record(s, a, r, s2, term, trunc)
     out = subprocess.run([*RERUN, "rrd", "verify", str(tmp_path / "r.rrd")], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_inspect_and_recover_work_on_a_user_recording_and_the_recovered_copy_analyses(tmp_path):
+    import shutil
+
+    path = tmp_path / "r.mcap"
+    with _recorder(path, _nets(), weights_every=3) as rec:
+        for s, a, r, s2, term, trunc in _transitions(40, seed=2):
+            rec.record(s, a, r, s2, term, trunc)
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
+
+    shown = cli("inspect", str(path))
+    assert shown.returncode == 0, shown.stderr
+    assert "/vectors/critic2" in shown.stdout and "program/critic2.json" in shown.stdout
+    # a writer killed mid-run: cut the file, recover it, and the programs travel with the copy
+    cut = tmp_path / "cut.mcap"
+    shutil.copy(path, cut)
+    with open(cut, "r+b") as f:
+        f.truncate(int(path.stat().st_size * 0.95))
+    fixed = tmp_path / "fixed.mcap"
+    assert cli("recover", str(cut), "-o", str(fixed)).returncode == 0
+    with open_recording(fixed) as r:
+        assert json.loads(r.attachment("program/critic.json")) == _program(r, "critic")
+    done = cli("analyze", str(fixed), "--resolution", "5", "--samples", "32", "--probes", "16")
+    assert done.returncode == 0, done.stderr
