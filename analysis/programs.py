@@ -862,9 +862,29 @@ def _direct_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None) -> 
     g = max(gx, gw, 1 if b is None else b.shape[0])
     m = sx * math.prod(px[:-1])
     xm = x.reshape(gx, m, inner).expand(g, m, inner)
-    wt = w.reshape(gw, out, inner).transpose(1, 2).expand(g, inner, out)
-    y = torch.bmm(xm, wt) if b is None else torch.baddbmm(b.expand(g, 1, out), xm, wt)
+    wm = w.reshape(gw, out, inner).expand(g, out, inner)
+    bias = None if b is None else b.expand(g, 1, out)
+    if out == 1:  # a batched GEMV runs faster as w (1, in) @ xᵀ (in, m) than as x @ wᵀ
+        wx = (
+            torch.bmm(wm, xm.transpose(1, 2)) if bias is None else torch.baddbmm(bias, wm, xm.transpose(1, 2))
+        )
+        return wx.reshape(g, sx, *px[:-1], 1)
+    if g > 1 and m * inner * out >= _LARGE_MATMUL:  # one GEMM per weight row: as fast as a plain loop
+        y = torch.empty(g, m, out, dtype=x.dtype, device=x.device)
+        for k in range(g):
+            if bias is None:
+                torch.mm(xm[k], wm[k].T, out=y[k])
+            else:
+                torch.addmm(bias[k, 0], xm[k], wm[k].T, out=y[k])
+        return y.view(g, sx, *px[:-1], out)
+    wt = wm.transpose(1, 2)
+    y = torch.bmm(xm, wt) if bias is None else torch.baddbmm(bias, xm, wt)
     return y.view(g, sx, *px[:-1], out)
+
+
+#: Multiply-adds of one weight row's linear layer above which rows are multiplied one at a time (a
+#: batched product of such large matrices is slower than separate GEMMs on the CPU).
+_LARGE_MATMUL = 2**20
 
 
 def _direct_op(op: str, fn, args: list, kwargs: dict):

@@ -9,12 +9,27 @@
    synthetic recording and prints the achieved fraction of the roofline (target >= 60 %).
 4. Times the whole ``landscape analyze`` of a recording shaped like a paper run (1,100 checkpoints
    of critic and actor, 500k steps) — target under a minute.
+5. Issue #12, the generic (program) path on the paper's critic: ``agents.networks.Critic(64, 0.5)``
+   exported with :func:`analysis.programs.export_program`, evaluated through
+   :class:`analysis.networks.ProgramNetwork` + ``critic_match_loss`` on the same plane, grid (51×51)
+   and 2048 samples as the MLP fast path of 3., interleaved with it (best of five each). Prints the
+   time ratio program / MLP (target: within 1.5×) and checks both give the same grid.
+6. Issue #12, CleanRL's TD3 critic (two inputs, 256-unit ReLU: Linear(obs+act, 256), ReLU,
+   Linear(256, 256), ReLU, Linear(256, 1), Pendulum sizes obs 3, act 1): the generic path's grid
+   against a Li-style per-point loop (for each grid point: ``vector_to_parameters`` into the module,
+   all samples in one batch under ``no_grad``, next point) on the same filter-normalised random
+   plane, grid points and synthetic Pendulum-like samples, interleaved (best of five each). Prints
+   both times and the ratio (target: the generic path is not slower). The grid is smaller than the
+   paper critic's (21×21 × 2048 by default, ``--td3-res``/``--td3-samples``) so the loop stays short.
 
-Run: python benchmarks/landscape_bench.py
+Run: python benchmarks/landscape_bench.py [--quick] [--repeat N] [--td3-res R] [--td3-samples S]
+(``--quick``: a 50k-step run, best of two, an 11×11 grid for 6.; for trying the script, not for figures)
 """
 
 from __future__ import annotations
 
+import argparse
+import copy
 import math
 import tempfile
 import time
@@ -22,9 +37,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
-from agents.networks import layout, num_params
+from agents.networks import Critic, layout, num_params
 from analysis import GridOptions, MLPSpec, critic_landscape, critic_match_loss, evaluate_plane, grid_chunk
+from analysis.grids import DEFAULT_MARGIN, grid_axes
+from analysis.networks import ProgramNetwork
+from analysis.planes import random_plane
+from analysis.programs import Program, export_program
 from analysis.recorded import spread
 from analysis.run import analyse_file
 from telemetry import FieldSpec, Recorder, open_recording
@@ -34,6 +54,8 @@ DT, MAX_TORQUE = 0.01, 0.5  # the paper's time step (s) and torque limit (N·m)
 EPISODE_STEPS = 5000  # steps per synthetic episode
 BLOCK = 5000  # steps recorded per call
 RUN_STEPS, RUN_CHECKPOINTS = 500_000, 1_100  # a paper-shaped run
+TD3_OBS, TD3_ACT, TD3_HIDDEN = 3, 1, 256  # CleanRL's TD3 critic at Pendulum-v1's sizes
+TD3_RES, TD3_SAMPLES = 21, 2048  # its grid: small enough that the per-point loop stays short
 
 
 def best(fn, repeat=5) -> float:
@@ -121,12 +143,123 @@ def synthetic_run(path: Path, steps: int, checkpoints: int) -> None:
     rec.close()
 
 
+class CleanRLQNetwork(nn.Module):
+    """CleanRL's TD3 critic (``td3_continuous_action.py``): Q(s, a) of the two inputs side by side."""
+
+    def __init__(self, obs_dim: int = TD3_OBS, act_dim: int = TD3_ACT) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(obs_dim + act_dim, TD3_HIDDEN)
+        self.fc2 = nn.Linear(TD3_HIDDEN, TD3_HIDDEN)
+        self.fc3 = nn.Linear(TD3_HIDDEN, 1)
+
+    def forward(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([x, a], 1)
+        x = torch.relu(self.fc1(x))
+        x = torch.relu(self.fc2(x))
+        return self.fc3(x)
+
+
+def program_network(module: nn.Module, example_inputs: tuple[torch.Tensor, ...], name: str) -> ProgramNetwork:
+    """``module`` as the analyzer sees a user's network: exported, through JSON, loaded back."""
+    return ProgramNetwork(Program.from_json(export_program(module, example_inputs, name=name), source=name))
+
+
+def pendulum_samples(n: int, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Synthetic Pendulum-v1 transitions: inputs (n, 4) = (cos θ, sin θ, θ̇, torque), TD targets (n,)."""
+    theta = rng.uniform(-np.pi, np.pi, n)
+    inputs = np.stack([np.cos(theta), np.sin(theta), rng.uniform(-8, 8, n), rng.uniform(-2, 2, n)], 1)
+    targets = rng.uniform(-16.3, 0.0, n)  # a Pendulum reward's range
+    return torch.as_tensor(inputs, dtype=torch.float32), torch.as_tensor(targets, dtype=torch.float32)
+
+
+def per_point_loop(module: nn.Module, plane, alphas, betas, obs, act, targets) -> np.ndarray:
+    """Li et al.'s loop: for each grid point, the point's weights into ``module`` (``vector_to_parameters``),
+    every sample in one batch under ``no_grad``, the loss, the next point. The points are built as
+    :func:`analysis.evaluate_plane` builds them (origin + α δ + β η in float64, then float32)."""
+    origin = torch.as_tensor(plane.origin, dtype=torch.float64)
+    dirs = torch.as_tensor(plane.directions, dtype=torch.float64)
+    values = np.empty((len(alphas), len(betas)))
+    with torch.no_grad():
+        for i, a in enumerate(alphas):
+            for j, b in enumerate(betas):
+                point = torch.addmm(origin[None], torch.tensor([[a, b]], dtype=torch.float64), dirs)[0]
+                torch.nn.utils.vector_to_parameters(point.float(), module.parameters())
+                q = module(obs, act).view(-1)
+                values[i, j] = (q - targets).square().mean().item()
+    return values
+
+
+def timed(fn) -> tuple[float, object]:
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+def relative_difference(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-30))
+
+
+def td3_critic_bench(res: int, samples: int, repeat: int) -> None:
+    """6.: CleanRL's 256-unit TD3 critic, the generic path's grid vs a Li-style per-point loop."""
+    torch.manual_seed(0)
+    qf = CleanRLQNetwork()
+    net = program_network(qf, (torch.zeros(1, TD3_OBS), torch.zeros(1, TD3_ACT)), "qf1")
+    reference = torch.nn.utils.parameters_to_vector(qf.parameters()).detach().numpy()
+    plane = random_plane(reference, net, seed=0)  # filter-normalised (Li et al.), origin = the critic
+    alphas, betas = grid_axes(np.zeros((0, 2)), res, DEFAULT_MARGIN)
+    inputs, targets = pendulum_samples(samples, np.random.default_rng(1))
+    obs, act = inputs[:, :TD3_OBS], inputs[:, TD3_OBS:]
+    loss = critic_match_loss(net, inputs, targets)
+    probe = copy.deepcopy(qf)  # the loop's module, whose parameters it overwrites
+
+    def generic():
+        return evaluate_plane(plane, alphas, betas, loss, device=torch.device("cpu"))
+
+    def loop():
+        return per_point_loop(probe, plane, alphas, betas, obs, act, targets)
+
+    small = grid_axes(np.zeros((0, 2)), 3, DEFAULT_MARGIN)
+    evaluate_plane(plane, *small, loss, device=torch.device("cpu"))  # warm-up
+    per_point_loop(probe, plane, *small, obs, act, targets)
+    generic_s = loop_s = math.inf
+    for _ in range(repeat):  # interleaved, best of each
+        t, grid_values = timed(generic)
+        generic_s = min(generic_s, t)
+        t, loop_values = timed(loop)
+        loop_s = min(loop_s, t)
+    diff = relative_difference(grid_values, loop_values)
+    assert diff < 1e-4, diff
+    points = res * res
+    print(
+        f"CleanRL TD3 critic (Linear({TD3_OBS}+{TD3_ACT}, {TD3_HIDDEN}), ReLU, Linear({TD3_HIDDEN}, "
+        f"{TD3_HIDDEN}), ReLU, Linear({TD3_HIDDEN}, 1); {net.num_params:,} weights), grid {res}x{res} x "
+        f"{samples} samples (smaller than the paper critic's so the per-point loop stays short), "
+        f"best of {repeat} interleaved:"
+    )
+    print(
+        f"  generic program path {generic_s:.2f} s ({generic_s / points * 1e3:.2f} ms/point, "
+        f"{grid_chunk(loss.point_bytes)} points per call), Li-style per-point loop {loop_s:.2f} s "
+        f"({loop_s / points * 1e3:.2f} ms/point): generic / loop = {generic_s / loop_s:.2f}x "
+        f"(target <= 1.00x); grids agree to {diff:.1e} (relative)"
+    )
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a small run to try the script (no figures)")
+    parser.add_argument("--repeat", type=int, default=None, help="interleaved rounds, best of (default 5)")
+    parser.add_argument("--td3-res", type=int, default=None, help=f"TD3 critic grid size (default {TD3_RES})")
+    parser.add_argument("--td3-samples", type=int, default=TD3_SAMPLES, help="TD3 critic samples")
+    args = parser.parse_args()
+    repeat = args.repeat or (2 if args.quick else 5)
+    td3_res = args.td3_res or (11 if args.quick else TD3_RES)
+    run_steps, run_checkpoints = (50_000, 110) if args.quick else (RUN_STEPS, RUN_CHECKPOINTS)
+    started = time.perf_counter()
     torch.set_num_threads(2)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         run = tmp / "paper-shaped.mcap"
-        synthetic_run(run, RUN_STEPS, RUN_CHECKPOINTS)
+        synthetic_run(run, run_steps, run_checkpoints)
         with open_recording(run) as rec:
             critic_landscape(rec, GridOptions(resolution=5), samples=64)  # warm-up
             land = critic_landscape(rec, GridOptions(resolution=RES), samples=SAMPLES)
@@ -138,16 +271,25 @@ def main() -> None:
             )
             targets = torch.as_tensor(train["td_target"][idx], dtype=torch.float32)
             loss = critic_match_loss(MLPSpec.from_layout(rec.layouts["critic"]), inputs, targets)
+            # the generic path on the same network: the paper's critic as a user's module, exported
+            paper_critic = Critic(HIDDEN, MAX_TORQUE)
+            net = program_network(paper_critic, (torch.zeros(1, 7), torch.zeros(1, 3)), "critic")
+            program_loss = critic_match_loss(net, inputs, targets)
 
-            def grid():
-                evaluate_plane(land.plane, land.alphas, land.betas, loss, device=torch.device("cpu"))
+            def grid(which=loss):
+                return evaluate_plane(land.plane, land.alphas, land.betas, which, device=torch.device("cpu"))
 
+            grid(program_loss)  # warm-up of the generic path
             # the same chunk of grid points per batched call as the analyzer (its default memory budget)
             chunk = grid_chunk(loss.point_bytes)
             # interleaved, best of each: this machine's speed drifts by tens of percent within a minute
-            grid_s, flops, tanhs = math.inf, 0.0, 0.0
-            for _ in range(5):
-                grid_s = min(grid_s, best(grid, repeat=1))
+            grid_s = program_s = math.inf
+            flops, tanhs = 0.0, 0.0
+            for _ in range(repeat):
+                t, mlp_values = timed(grid)
+                grid_s = min(grid_s, t)
+                t, program_values = timed(lambda: grid(program_loss))
+                program_s = min(program_s, t)
                 # the machine's best over chunk sizes, so a cache-friendlier chunk would not beat the roofline
                 for c in sorted({1, 4, 8, 16, chunk}):
                     f, t = machine_rates(c)
@@ -164,14 +306,25 @@ def main() -> None:
             f"({evals / grid_s / 1e6:.2f} M evals/s)"
         )
         print(f"roofline {roof:.2f} s -> achieved {roof / grid_s:.0%} of the roofline (target >= 60%)")
+        diff = relative_difference(program_values, mlp_values)
+        assert diff < 1e-4, diff
+        print(
+            f"generic program path on the paper's critic (Critic({HIDDEN}, {MAX_TORQUE}) exported, "
+            f"ProgramNetwork, {grid_chunk(program_loss.point_bytes)} points per call), same grid and "
+            f"samples, best of {repeat} interleaved: {program_s:.2f} s vs MLP fast path {grid_s:.2f} s: "
+            f"program / MLP = {program_s / grid_s:.2f}x (target <= 1.5x); "
+            f"grids agree to {diff:.1e} (relative)"
+        )
         assert np.isfinite(land.values).all()
+        td3_critic_bench(td3_res, args.td3_samples, repeat)
         t0 = time.perf_counter()
         analyse_file(run, tmp / "out.rrd")
         print(
-            f"landscape analyze of a paper-shaped run ({RUN_STEPS:,} steps, "
-            f"{RUN_CHECKPOINTS:,} checkpoints): "
+            f"landscape analyze of a paper-shaped run ({run_steps:,} steps, "
+            f"{run_checkpoints:,} checkpoints): "
             f"{time.perf_counter() - t0:.1f} s (target < 60 s)"
         )
+    print(f"whole benchmark: {time.perf_counter() - started:.0f} s")
 
 
 if __name__ == "__main__":

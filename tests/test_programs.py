@@ -282,3 +282,27 @@ def test_cuda_gives_the_cpu_values():
     for method in ("direct", "vmap"):
         gpu = program.forward(rows.cuda(), s.cuda(), a.cuda(), method=method)
         torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-4, atol=1e-5)
+
+
+def test_a_cleanrl_sized_critic_takes_the_one_gemm_per_row_path_and_stays_exact():
+    """256-unit layers on enough samples exceed the batched-product size, so each weight row's
+    hidden layer is its own GEMM (the speed path); the values must not change."""
+    from analysis import programs
+
+    torch.manual_seed(3)
+
+    class QNetwork(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.fc1, self.fc2, self.fc3 = nn.Linear(4, 256), nn.Linear(256, 256), nn.Linear(256, 1)
+
+        def forward(self, x, a):
+            return self.fc3(torch.relu(self.fc2(torch.relu(self.fc1(torch.cat([x, a], 1))))))
+
+    s, a = torch.randn(40, 3), torch.rand(40, 1) * 2 - 1
+    program = Program.from_json(export_program(QNetwork(), (s[:1], a[:1]), name="q"), source="q")
+    rows = plane_rows(QNetwork(), seed=2)[:5]
+    assert programs._LARGE_MATMUL <= 40 * 256 * 256  # the hidden layer takes the per-row path
+    got = program.forward(rows, s, a, method="direct")
+    torch.testing.assert_close(got, per_point(QNetwork, rows, s, a), rtol=RTOL, atol=ATOL)
+    torch.testing.assert_close(got, program.forward(rows, s, a, method="vmap"), rtol=RTOL, atol=ATOL)
