@@ -161,7 +161,8 @@ class ActorCriticRecorder:
             first transition and at every episode end.
         rrd: also write the Rerun ``.rrd`` beside the MCAP.
         overwrite: replace existing recordings instead of refusing them.
-        dt: simulated seconds per env step, for the ``sim_time`` timeline (1.0: sim_time counts steps).
+        dt: simulated seconds per env step, for the ``sim_time`` timeline; None (default): sim_time
+            counts steps (the config's ``task.time_unit`` says which).
         seed: the run's seed, stored in the run metadata.
 
     Every network is exported here (:func:`analysis.programs.export_program`, at batch size 1),
@@ -200,7 +201,7 @@ class ActorCriticRecorder:
         weights_every: int = 1000,
         rrd: bool = True,
         overwrite: bool = False,
-        dt: float = 1.0,
+        dt: float | None = None,
         seed: int | None = None,
     ) -> None:
         if objective not in OBJECTIVES:
@@ -209,6 +210,8 @@ class ActorCriticRecorder:
             raise RecorderInputError(f"gamma must be a number in [0, 1], got {gamma!r}")
         if isinstance(weights_every, bool) or int(weights_every) != weights_every or weights_every < 1:
             raise RecorderInputError(f"weights_every must be a positive integer, got {weights_every!r}")
+        self.time_unit = "steps" if dt is None else "s"
+        dt = 1.0 if dt is None else dt
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
             raise RecorderInputError(f"dt must be a positive number, got {dt!r}")
         self.obs_shape, self.obs_dim = _space_dims("observation_space", observation_space)
@@ -345,7 +348,7 @@ class ActorCriticRecorder:
         return {
             "objective": self.objective,
             "gamma": self.gamma,
-            "task": {"dt": self.dt},
+            "task": {"dt": self.dt, "time_unit": self.time_unit},
             "observation_space": _space_json(self._spaces[0], self.obs_shape),
             "action_space": _space_json(self._spaces[1], self.act_shape),
             "user": dict(config) if config is not None else {},

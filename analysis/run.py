@@ -237,6 +237,8 @@ def summary_lines(a: RunAnalysis) -> list[str]:
 
 
 def _task_line(task: RecordedTask) -> str:
+    if task.time_unit == "steps":  # a user's env recorded without a time step
+        return "- time in environment steps (no time step recorded)"
     dt = f"{task.dt:g} {task.time_unit}" if task.dt is not None else "not recorded"
     if task.max_torque is None:  # a user's environment: no torque limit to state
         return f"- time step {dt}"
@@ -332,7 +334,8 @@ def _last_episode_line(a: RunAnalysis, last_time: float) -> str:
     """The last episode's outcome: the spacecraft's attitude error and saturation, or a user agent's
     total reward (each only where recorded)."""
     td, ended = a.td_by_episode, "terminated" if a.td_by_episode["terminated"][-1] else "not terminated"
-    head = f"- last episode (episode {a.traces['episode']}, {last_time:.4g} {a.task.time_unit} simulated):"
+    length = f"{last_time:.4g} {a.task.time_unit}" + (" simulated" if a.task.time_unit == "s" else "")
+    head = f"- last episode (episode {a.traces['episode']}, {length}):"
     if "total_reward" in td:
         return f"{head} total {a.objective} {fmt(td['total_reward'][-1])}, {ended}"
     if not np.isfinite(td["final_attitude_error"][-1]):  # neither recorded: say what is known

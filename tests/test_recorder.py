@@ -283,7 +283,12 @@ def test_config_archives_spaces_user_config_and_rule(tmp_path):
     with open_recording(tmp_path / "c.mcap") as recording:
         config = json.loads(recording.attachment("config.json"))
         assert recording.seed == 7
-    assert config["user"] == {"lr": 3e-4} and config["gamma"] == GAMMA and config["task"] == {"dt": 0.05}
+    assert config["user"] == {"lr": 3e-4} and config["gamma"] == GAMMA
+    assert config["task"] == {"dt": 0.05, "time_unit": "s"}
+    with _recorder(tmp_path / "d.mcap", _nets()) as rec:  # no dt: sim_time counts steps, and says so
+        rec.record(np.zeros(3), np.zeros(1), 0.0, np.zeros(3), False, False)
+    with open_recording(tmp_path / "d.mcap") as recording:
+        assert recording.config["task"] == {"dt": 1.0, "time_unit": "steps"}
     assert config["observation_space"]["shape"] == [3] and config["observation_space"]["high"] == [1, 1, 8]
     assert config["action_space"]["low"] == [-2.0] and config["weights_every"] == 1000
     assert config["networks"] == list(_nets())
