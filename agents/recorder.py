@@ -49,6 +49,14 @@ for ``objective="reward"`` and the maximum for ``"cost"`` (the pessimistic one; 
 stops it). No target-policy smoothing noise and no entropy term: pass your own ``td_target`` (e.g.
 SAC's soft target) to record what your algorithm uses. ``critic_value``, when not given, is
 Q(s, a) with ``critic``.
+
+A stochastic actor (SAC) is recorded as its deterministic form ``actor`` (e.g. tanh of the mean
+action) and, optionally, as its distribution: ``policy_distribution`` is a module over the same
+parameters returning ``(mean, log_std)`` of the Gaussian before the tanh squash, and the action is
+tanh(u)·``action_scale`` + ``action_bias``. It is exported as a second program
+(``program/actor_distribution.json``, named in the actor's layout under ``distribution``), and each
+transition then also records ``entropy_coef``, the algorithm's α at that step, so that ``landscape
+analyze --entropy`` can show SAC's own actor loss, mean α log π(ã|s) − Q(s, ã).
 """
 
 from __future__ import annotations
@@ -72,6 +80,10 @@ NETWORKS = ("actor", "critic", "critic2", "target_actor", "target_critic", "targ
 OBJECTIVES = ("reward", "cost")
 PRODUCER = "agents.recorder"
 TIMING = "the weights as they were when record() was called for the recorded step"
+#: The program of a stochastic actor's distribution, beside the actor's (deterministic) one.
+DISTRIBUTION_PROGRAM = "program/actor_distribution.json"
+#: log π of a tanh-squashed Gaussian adds −Σ log(scale·(1 − tanh²u) + ε): SB3's and CleanRL's ε.
+SQUASH_EPSILON = 1e-6
 
 
 class RecorderInputError(ValueError):
@@ -164,6 +176,12 @@ class ActorCriticRecorder:
         dt: simulated seconds per env step, for the ``sim_time`` timeline; None (default): sim_time
             counts steps (the config's ``task.time_unit`` says which).
         seed: the run's seed, stored in the run metadata.
+        policy_distribution: for a stochastic actor (SAC), a module with the same parameters as
+            ``actor`` (the same modules, e.g. a wrapper of it) mapping (B, obs_dim) to ``(mean,
+            log_std)``, each (B, act_dim), of the Gaussian before the tanh squash. Then every
+            :meth:`record` call needs ``entropy_coef``.
+        action_scale, action_bias: the squashed action is tanh(u)·scale + bias (scalars or
+            (act_dim,); CleanRL's SAC buffers of the same names; SB3: 1 and 0).
 
     Every network is exported here (:func:`analysis.programs.export_program`, at batch size 1),
     before any file is created: a module that cannot be exported raises
@@ -203,6 +221,9 @@ class ActorCriticRecorder:
         overwrite: bool = False,
         dt: float | None = None,
         seed: int | None = None,
+        policy_distribution: torch.nn.Module | None = None,
+        action_scale: Any = 1.0,
+        action_bias: Any = 0.0,
     ) -> None:
         if objective not in OBJECTIVES:
             raise RecorderInputError(f"objective must be 'reward' or 'cost', got {objective!r}")
@@ -228,7 +249,7 @@ class ActorCriticRecorder:
         for name in ("actor", "critic"):
             if given[name] is None:
                 raise RecorderInputError(f"{name} is required")
-        for name, module in given.items():
+        for name, module in {**given, "policy_distribution": policy_distribution}.items():
             if module is not None and not isinstance(module, torch.nn.Module):
                 raise RecorderInputError(f"{name} must be a torch.nn.Module, got {type(module).__name__}")
         self.networks: dict[str, torch.nn.Module] = {n: given[n] for n in NETWORKS if given[n] is not None}
@@ -258,6 +279,11 @@ class ActorCriticRecorder:
             "q_bar": [_device(q) for q in self._q_bar],
             "critic": _device(critic),
         }
+        self.policy_distribution = policy_distribution
+        self._squash = {
+            "action_scale": self._squash_values("action_scale", action_scale),
+            "action_bias": self._squash_values("action_bias", action_bias),
+        }
         layouts = self._export_programs()  # raises ProgramError before any file exists
         archived = self._config(config, list(self.networks))
         self.recorder = Recorder(
@@ -284,6 +310,7 @@ class ActorCriticRecorder:
                 FieldSpec("critic_value"),
                 FieldSpec("td_error"),
                 FieldSpec("env", (), "int64"),
+                *([FieldSpec("entropy_coef")] if policy_distribution is not None else []),
             ],
         )
         self.recorder.add_step_stream(
@@ -301,6 +328,9 @@ class ActorCriticRecorder:
         for name, layout in layouts.items():
             data = json.dumps(self._programs[name], separators=(",", ":")).encode()
             self.recorder.add_attachment(layout["program"], "application/json", data)  # the one it names
+            if "distribution" in layout:
+                data = json.dumps(self._programs["actor_distribution"], separators=(",", ":")).encode()
+                self.recorder.add_attachment(DISTRIBUTION_PROGRAM, "application/json", data)
             self.recorder.add_vector_stream(name, layout["dim"], layout)
         self.recorder.start()
         self.steps = 0
@@ -338,7 +368,47 @@ class ActorCriticRecorder:
                 "timing": TIMING,
             }
             self._programs[name] = program
+        if self.policy_distribution is not None:
+            layouts["actor"]["distribution"] = self._export_distribution(state, layouts["actor"]["tensors"])
         return layouts
+
+    def _squash_values(self, what: str, value: Any) -> list[float]:
+        arr = _numpy(value).astype(np.float64).reshape(-1)
+        if arr.size not in (1, self.act_dim) or not np.all(np.isfinite(arr)):
+            raise RecorderInputError(f"{what} must be finite, a scalar or ({self.act_dim},), got {value!r}")
+        return [float(x) for x in np.broadcast_to(arr, (self.act_dim,))]
+
+    def _export_distribution(self, state: torch.Tensor, actor_tensors: list[dict]) -> dict:
+        """Export ``policy_distribution`` (checked to share the actor's parameters and to return
+        (mean, log_std) of the action's shape) and describe it for the actor's layout."""
+        from analysis.programs import export_program
+
+        module = self.policy_distribution
+        program = export_program(module, (state,), name="policy_distribution")
+        same = [id(p) for p in module.parameters()] == [id(p) for p in self.networks["actor"].parameters()]
+        if not same or program["tensors"] != actor_tensors:
+            raise RecorderInputError(
+                "policy_distribution must have the actor's parameters (the same tensors, in the same "
+                "order; e.g. a wrapper of the actor module)"
+            )
+        with torch.no_grad():
+            out = module(state.to(_device(module)))
+        shapes = [tuple(t.shape) for t in out] if isinstance(out, (tuple, list)) else [tuple(out.shape)]
+        if shapes != [(1, self.act_dim)] * 2:
+            raise RecorderInputError(
+                f"policy_distribution must return (mean, log_std), each (B, {self.act_dim}); "
+                f"got shapes {shapes}"
+            )
+        self._programs["actor_distribution"] = program
+        return {
+            "kind": "squashed_gaussian",
+            "program": DISTRIBUTION_PROGRAM,
+            "outputs": ["mean", "log_std"],
+            "action": "tanh(u) * action_scale + action_bias, u ~ N(mean, exp(log_std)^2)",
+            **self._squash,
+            "log_prob_epsilon": SQUASH_EPSILON,
+            "entropy_coef": f"the train stream's entropy_coef field ({TRAIN_STREAM}/entropy_coef)",
+        }
 
     def _config(self, config: Any, networks: list[str]) -> dict:
         if config is not None and dataclasses.is_dataclass(config) and not isinstance(config, type):
@@ -411,6 +481,7 @@ class ActorCriticRecorder:
         *,
         td_target: Any = None,
         critic_value: Any = None,
+        entropy_coef: Any = None,
     ) -> None:
         """Record one transition (s, a, r, s') or a batch of them from a vector env.
 
@@ -426,6 +497,8 @@ class ActorCriticRecorder:
             td_target: your algorithm's TD target of each transition, if it computes one; else it is
                 computed (see the module docstring).
             critic_value: Q(s, a) of each transition as your algorithm has it; else ``critic(s, a)``.
+            entropy_coef: SAC's entropy coefficient α now (a scalar or (num_envs,)); required with a
+                ``policy_distribution``, refused without one.
 
         The weights are recorded as they are now (call this before or after your update, and keep to
         it). A vector env must keep its number of envs for the whole run.
@@ -439,6 +512,17 @@ class ActorCriticRecorder:
         trunc = self._column("truncated", truncated, n, bool)
         y = None if td_target is None else self._column("td_target", td_target, n, np.float64)
         v = None if critic_value is None else self._column("critic_value", critic_value, n, np.float64)
+        if (entropy_coef is None) != (self.policy_distribution is None):
+            raise RecorderInputError(
+                "record(): entropy_coef is required with a policy_distribution"
+                if entropy_coef is None
+                else "record(): entropy_coef given, but the recorder has no policy_distribution"
+            )
+        alpha = None
+        if entropy_coef is not None:  # one α for the whole batch, or one per env
+            one = _numpy(entropy_coef).size == 1
+            alpha = np.full(n, float(_numpy(entropy_coef).reshape(-1)[0])) if one else self._column(
+                "entropy_coef", entropy_coef, n, np.float64)  # fmt: skip
         if self._num_envs is None:
             self._start_envs(n)
         if y is None or v is None:
@@ -463,6 +547,8 @@ class ActorCriticRecorder:
             td_error=td,
             env=self._envs,
         )
+        if alpha is not None:
+            values["entropy_coef"] = alpha
         if n == 1:
             rec.record_step(
                 TRAIN_STREAM,

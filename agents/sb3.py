@@ -21,6 +21,13 @@ What is recorded, per transition, through :class:`agents.recorder.ActorCriticRec
   entropy coefficient. ``critic_value`` is the first online critic's Q_1(s, a).
 * Weights of the actor (SAC: its deterministic, mean-action form), the critic (all its Q-heads: the
   landscapes show the first unless asked for another output) and their targets.
+* SAC (without gSDE) also records its policy distribution (mean and log std of the Gaussian before
+  the tanh, as ``get_action_dist_params`` gives them) and α at every step, for ``landscape analyze
+  --entropy``. With gSDE (``use_sde=True``) the noise is not a function of the state alone, so only
+  the mean action is recorded (the config says ``policy_distribution: none (gSDE)``).
+* With ``VecNormalize``, observations and rewards as the networks see them: normalised by the
+  running statistics of the moment (SB3 normalises the replay buffer's samples the same way); the
+  config says so under ``normalization``.
 """
 
 from __future__ import annotations
@@ -49,6 +56,19 @@ class _MeanAction(torch.nn.Module):
         # argument checks depend on the data, so it cannot be traced).
         mean, _log_std, _ = self.actor.get_action_dist_params(obs)
         return torch.tanh(mean)
+
+
+class _Distribution(torch.nn.Module):
+    """A SAC actor's Gaussian before the tanh squash: ``(mean, log_std)`` (log_std clamped as SB3
+    clamps it)."""
+
+    def __init__(self, actor: torch.nn.Module) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std, _ = self.actor.get_action_dist_params(obs)
+        return mean, log_std
 
 
 class LandscapeCallback(BaseCallback):
@@ -86,6 +106,15 @@ class LandscapeCallback(BaseCallback):
             raise TypeError(f"LandscapeCallback records TD3, DDPG and SAC models, not {type(model).__name__}")
         actor = _MeanAction(policy.actor) if self._sac else policy.actor
         targets = {} if self._sac else {"target_actor": policy.actor_target}
+        gsde = self._sac and bool(getattr(policy.actor, "use_sde", False))
+        if self._sac and not gsde:
+            targets["policy_distribution"] = _Distribution(policy.actor)
+        distribution = "none (gSDE)" if gsde else "squashed_gaussian" if self._sac else "none"
+        normalizer = model.get_vec_normalize_env()
+        normalization = "none" if normalizer is None else (
+            f"VecNormalize (obs: {bool(normalizer.norm_obs)}, reward: {bool(normalizer.norm_reward)}); "
+            "recorded as the networks see them, by the running statistics of each step"
+        )  # fmt: skip
         shape = model.action_space.shape
         self.recorder = ActorCriticRecorder(
             self.path,
@@ -102,6 +131,8 @@ class LandscapeCallback(BaseCallback):
                 "batch_size": model.batch_size,
                 "tau": model.tau,
                 "buffer_size": model.buffer_size,
+                "normalization": normalization,
+                "policy_distribution": distribution,
                 **self.extra_config,
             },
             weights_every=self.weights_every,
@@ -130,6 +161,7 @@ class LandscapeCallback(BaseCallback):
             truncated,
             td_target=td_target,
             critic_value=critic_value,
+            entropy_coef=None if self.recorder.policy_distribution is None else self._entropy_coefficient(),
         )
         return True
 

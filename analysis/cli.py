@@ -70,6 +70,12 @@ def add_analyze(sub: argparse._SubParsersAction):
         help="also show the loss each network trains on (the critic's Huber or ½e², the actor's with its "
         "L2 term) beside the paper's, on the same planes",
     )
+    p.add_argument(
+        "--entropy",
+        action="store_true",
+        help="the actor's surface with SAC's entropy term, mean α log π(ã|x) − Q(x, ã) (needs a stochastic "
+        "actor recorded with its distribution, as the SB3 callback records SAC); default: the mean action",
+    )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     return run_analyze
 
@@ -87,6 +93,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         trained_loss=args.trained_loss,
         critic=args.critic,
         critic_output=args.critic_output,
+        entropy=args.entropy,
     )
     t0 = time.perf_counter()
     result, out = analyse_file(args.run, args.output, options, force=args.force)

@@ -19,6 +19,7 @@ import torch
 from analysis.errors import AnalysisError
 from analysis.losses import (
     WeightLoss,
+    actor_entropy_loss,
     actor_loss,
     actor_training_loss,
     critic_match_loss,
@@ -26,7 +27,15 @@ from analysis.losses import (
 )
 from analysis.networks import check_device, torch_device
 from analysis.planes import Plane, PlaneKind, check_plane_kind, trajectory_plane
-from analysis.recorded import Checkpoints, checkpoints, objective, spread, train_steps, training_loss
+from analysis.recorded import (
+    Checkpoints,
+    checkpoints,
+    objective,
+    policy_distribution,
+    spread,
+    train_steps,
+    training_loss,
+)
 from telemetry import Recording
 
 # Activation bytes per chunk of grid points. With reused buffers (``Workspace``) larger chunks only cut
@@ -242,18 +251,37 @@ def actor_landscape(
     plane: Plane | None = None,
     critic: str = "critic",
     critic_output: int = 0,
+    entropy: bool = False,
 ) -> Landscape:
     """The actor's loss on the plane of its recorded weights, with the final recorded critic frozen,
     over ``probes`` recorded states D spread evenly over the run (``critic``, ``critic_output``: which
     critic judges, as in :func:`critic_landscape`).
 
     ``loss="paper"``: L(w_a) = mean_{x in D} Ĵ(x, π_{w_a}(x)); ``"trained"``: the actor's training
-    loss as its layout records it (that plus ½ λ ‖w_a‖²). ``plane``: as in :func:`critic_landscape`."""
+    loss as its layout records it (that plus ½ λ ‖w_a‖²). ``plane``: as in :func:`critic_landscape`.
+    ``entropy`` (a stochastic actor recorded with its distribution, e.g. SAC): the paper's loss with
+    SAC's entropy term, mean α log π(ã|x) − Q(x, ã) (:func:`analysis.losses.actor_entropy_loss`; α
+    the last recorded, one fixed noise draw per probe state from ``grid.seed``) on the same plane."""
     grid = grid or GridOptions()
+    if entropy and loss != "paper":
+        raise AnalysisError("the entropy term applies to the paper's actor loss only")
     data = _Recorded.read(recording, "actor", probes, grid, loss)
     judge = checkpoints(recording, critic, critic_output)
     frozen = torch.as_tensor(judge.weights[-1:], device=data.device)
     value = (data.ckpt.spec, data.tensor("state"), judge.spec, frozen)
+    if entropy:
+        dist = policy_distribution(recording)
+        states = data.tensor("state")
+        shape = (len(states), len(dist.squash["action_bias"]))
+        draw = np.random.default_rng(grid.seed).standard_normal(shape)
+        noise = torch.as_tensor(draw, dtype=torch.float32, device=data.device)
+        weight_loss = actor_entropy_loss(
+            dist.program, states, noise, judge.spec, frozen, dist.squash, dist.alpha,
+            objective=objective(recording),
+        )  # fmt: skip
+        land = _landscape(data, weight_loss, role="actor", grid=grid, plane=plane)
+        land.info["entropy_coef"] = dist.alpha
+        return land
     if data.stated_loss is None:
         weight_loss = actor_loss(*value, objective=objective(recording))
     else:

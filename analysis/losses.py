@@ -12,6 +12,7 @@ The paper's two surfaces (Section 2.2) and, beside them, the losses the networks
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -144,5 +145,54 @@ def actor_training_loss(
         loss,
         value.point_bytes,
         f"the actor's training loss, mean Ĵ(x, π(x)) + ½·{l2:g}·‖w‖² over the probe states, "
+        "final critic frozen",
+    )
+
+
+def actor_entropy_loss(
+    distribution,
+    states: torch.Tensor,
+    noise: torch.Tensor,
+    critic_spec: MLPSpec,
+    critic: torch.Tensor,
+    squash: dict,
+    alpha: float,
+    *,
+    objective: str = "reward",
+) -> WeightLoss:
+    """SAC's actor loss with its entropy term, L(w) = mean_x [α log π_w(ã|x) ∓ Q(x, ã)] (− for
+    rewards, + for costs), for each row w of a (G, D) actor-weight tensor.
+
+    ``distribution``: the actor's recorded :class:`analysis.programs.Program` returning (mean,
+    log_std) of u; ã = tanh(mean + exp(log_std)·ε)·scale + bias with the fixed standard-normal
+    ``noise`` ε (S, act) — one draw per probe state, the same at every grid point, so the surface is
+    smooth (common random numbers) — and log π(ã|x) = Σ_j [log N(ε_j) − log_std_j −
+    log(scale_j (1 − tanh² u_j) + ε₀)] (``squash``: the layout's action_scale, action_bias and
+    log_prob_epsilon ε₀, as SB3 and CleanRL compute it), under one frozen ``critic`` row (1, D_c)."""
+    sign = -1.0 if objective == "reward" else 1.0
+    workspace = Workspace()
+    scale = torch.as_tensor(squash["action_scale"], dtype=torch.float32, device=states.device)
+    bias = torch.as_tensor(squash["action_bias"], dtype=torch.float32, device=states.device)
+    eps0 = float(squash["log_prob_epsilon"])
+    gauss = (-0.5 * noise.square() - 0.5 * math.log(2 * math.pi)).sum(dim=1)  # (S,) log N(ε)
+
+    def loss(weights: torch.Tensor) -> torch.Tensor:
+        mean, log_std = distribution.forward(weights, states, output=None)  # (G, S, act) each
+        u = mean + log_std.exp() * noise
+        squashed = torch.tanh(u)
+        log_pi = gauss - log_std.sum(dim=2) - torch.log(scale * (1 - squashed.square()) + eps0).sum(dim=2)
+        actions = squashed * scale + bias
+        z = torch.cat([states.expand(len(weights), *states.shape), actions], dim=-1)
+        g, s = z.shape[:2]
+        q = critic_spec.forward(critic, z.reshape(1, g * s, -1), workspace)[0, :, 0].view(g, s)
+        return (alpha * log_pi + sign * q).mean(dim=1)
+
+    per_sample = 3 * distribution.activations + critic_spec.input_floats + critic_spec.activation_floats
+    q_words = "− Q(x, ã)" if sign < 0 else "+ Ĵ(x, ã)"
+    return WeightLoss(
+        loss,
+        _FLOAT32_BYTES * len(states) * per_sample,
+        f"SAC's actor loss with its entropy term, mean α log π(ã|x) {q_words} (α = {alpha:.4g}, "
+        "ã = the squashed Gaussian action at a fixed noise draw per probe state) over the probe states, "
         "final critic frozen",
     )

@@ -85,19 +85,74 @@ def network_of(recording: Recording, network: str, output: int = DEFAULT_OUTPUT)
     if "mlp" in layout:
         return MLPSpec.from_layout(layout)
     if layout.get("kind") == PROGRAM_KEY:
-        source = f"{recording.path}: {network!r} program"
-        try:
-            data = json.loads(recording.attachment(layout[PROGRAM_KEY]))
-        except (KeyError, StreamNotFoundError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise AnalysisError(f"{source} cannot be read ({exc})") from None
-        program = Program.from_json(data, source=source)
-        if program.dim != recording.vector_streams.get(network):
-            raise AnalysisError(f"{source} has {program.dim} parameters, its vectors do not")
-        return ProgramNetwork(program, output)
+        return ProgramNetwork(_program(recording, network, layout, f"{network!r} program"), output)
     raise AnalysisError(
         f"{recording.path}: the {network!r} layout describes an unknown kind of network "
         f"(neither an 'mlp' nor a {PROGRAM_KEY!r}: keys {sorted(layout)})"
     )
+
+
+def _program(recording: Recording, network: str, layout: dict, what: str) -> Program:
+    """The validated program the ``layout`` names (under ``program``) for the vectors of ``network``."""
+    source = f"{recording.path}: {what}"
+    try:
+        data = json.loads(recording.attachment(layout[PROGRAM_KEY]))
+    except (KeyError, TypeError, StreamNotFoundError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise AnalysisError(f"{source} cannot be read ({exc})") from None
+    program = Program.from_json(data, source=source)
+    if program.dim != recording.vector_streams.get(network):
+        raise AnalysisError(f"{source} has {program.dim} parameters, its vectors do not")
+    return program
+
+
+#: The actor layout's key describing a stochastic actor's distribution (SAC), and its one kind.
+DISTRIBUTION_KEY, SQUASHED_GAUSSIAN = "distribution", "squashed_gaussian"
+#: The train stream's field holding SAC's entropy coefficient α at each step.
+ENTROPY_FIELD = "entropy_coef"
+
+
+@dataclass(frozen=True)
+class PolicyDistribution:
+    """A stochastic actor's recorded distribution: ``program`` maps the actor's weights and states to
+    (mean, log_std) of u, the action is tanh(u)·scale + bias (``squash``: action_scale, action_bias,
+    log_prob_epsilon), and ``alpha`` is the entropy coefficient at the last recorded step."""
+
+    program: Program
+    squash: dict
+    alpha: float
+
+
+def policy_distribution(recording: Recording, network: str = "actor") -> PolicyDistribution:
+    """The distribution the ``network`` layout records (``agents.ActorCriticRecorder``'s
+    ``policy_distribution``, e.g. SAC's), or an :class:`AnalysisError` naming what is missing."""
+    layout = recording.layouts.get(network, {})
+    spec = layout.get(DISTRIBUTION_KEY)
+    if spec is None:
+        raise AnalysisError(
+            f"{recording.path}: the {network!r} layout records no policy distribution (the entropy term "
+            "needs a stochastic actor recorded with policy_distribution, e.g. SAC)"
+        )
+    try:
+        if spec["kind"] != SQUASHED_GAUSSIAN:
+            raise AnalysisError(f"{recording.path}: unknown policy distribution kind {spec['kind']!r}")
+        squash = {k: spec[k] for k in ("action_scale", "action_bias", "log_prob_epsilon")}
+        scale, bias = (np.asarray(squash[k], dtype=np.float64) for k in ("action_scale", "action_bias"))
+        eps = float(squash["log_prob_epsilon"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise AnalysisError(
+            f"{recording.path}: the {network!r} policy distribution is malformed ({exc})"
+        ) from None
+    program = _program(recording, network, spec, f"{network!r} policy distribution program")
+    act = program.output_shapes[0][-1] if program.num_outputs == 2 else None
+    if act is None or scale.shape != (act,) or bias.shape != (act,) or not eps > 0:
+        raise AnalysisError(
+            f"{recording.path}: the {network!r} policy distribution must give (mean, log_std) with one "
+            "action_scale and action_bias per action dimension"
+        )
+    train = train_steps(recording)
+    if ENTROPY_FIELD not in train or not len(train[ENTROPY_FIELD]):
+        raise AnalysisError(f"{recording.path}: the {TRAIN_STREAM!r} stream has no {ENTROPY_FIELD!r} field")
+    return PolicyDistribution(program, squash, float(train[ENTROPY_FIELD][-1]))
 
 
 #: What the recorded ``reward`` or cost means: minimised ("cost", the paper's ADHDP) or maximised.

@@ -23,7 +23,7 @@ from analysis.grids import (
 )
 from analysis.indices import BASIN_LEVEL, landscape_indices
 from analysis.networks import check_device
-from analysis.recorded import RecordedTask, objective, training_loss
+from analysis.recorded import RecordedTask, objective, policy_distribution, training_loss
 from analysis.trajectories import ActorTDTrajectory, StateTD
 from telemetry import Recording, open_recording
 from telemetry.files import refuse_existing, replaced_whole
@@ -53,6 +53,8 @@ class AnalysisOptions:
         critic: which recorded critic the landscapes show and the actor's surface is judged by
             (``critic2``: the twin of a TD3 or SAC run recorded by ``agents.ActorCriticRecorder``).
         critic_output: which output of a multi-output critic (e.g. 1: SB3's second Q-head).
+        entropy: the actor's surface with SAC's entropy term, mean α log π(ã|x) − Q(x, ã) (a
+            stochastic actor recorded with its distribution); the deterministic mean action otherwise.
     """
 
     resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
@@ -62,6 +64,7 @@ class AnalysisOptions:
     trained_loss: bool = False
     critic: str = "critic"
     critic_output: int = 0
+    entropy: bool = False
 
     def __post_init__(self) -> None:
         check_resolution(self.resolution)
@@ -118,10 +121,12 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
     if options.trained_loss:  # refuse before the long work if the recording does not state them
         for network in ("critic", "actor"):
             training_loss(recording, network)
+    if options.entropy:  # likewise if the actor has no recorded distribution
+        policy_distribution(recording)
     judge = dict(critic=options.critic, critic_output=options.critic_output)
     critic = critic_landscape(recording, grid, samples=options.samples, critic=options.critic,
                               output=options.critic_output)  # fmt: skip
-    actor = actor_landscape(recording, grid, probes=options.probes, **judge)
+    actor = actor_landscape(recording, grid, probes=options.probes, entropy=options.entropy, **judge)
     trained = {}
     if options.trained_loss:
         critic_trained = critic_landscape(

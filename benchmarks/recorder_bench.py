@@ -37,8 +37,6 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-import torch.nn.functional as F
-from torch import optim
 
 from agents.recorder import ActorCriticRecorder
 
@@ -55,10 +53,11 @@ def load_example():
 
 
 class TD3:
-    """The example's agent, env and buffer, and its loop body as :meth:`step`."""
+    """The example's agent, env and buffer, and its loop body as :meth:`step` (the example's own
+    ``make_agent``, ``act``, ``real_next_observations`` and ``td3_update``)."""
 
     def __init__(self, ex, seed: int = 1) -> None:
-        self.args = args = ex.Args(seed=seed)
+        self.ex, self.args = ex, (args := ex.Args(seed=seed))
         random.seed(seed)
         np.random.seed(seed)  # noqa: NPY002 (CleanRL's seeding, as the example)
         torch.manual_seed(seed)
@@ -66,34 +65,24 @@ class TD3:
         self.envs = envs = gym.vector.SyncVectorEnv(
             [ex.make_env(args.env_id, seed)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
         )
-        self.actor, self.target_actor = ex.Actor(envs), ex.Actor(envs)
-        self.qf1, self.qf2 = ex.QNetwork(envs), ex.QNetwork(envs)
-        self.qf1_target, self.qf2_target = ex.QNetwork(envs), ex.QNetwork(envs)
-        self.target_actor.load_state_dict(self.actor.state_dict())
-        self.qf1_target.load_state_dict(self.qf1.state_dict())
-        self.qf2_target.load_state_dict(self.qf2.state_dict())
-        self.q_optimizer = optim.Adam(
-            list(self.qf1.parameters()) + list(self.qf2.parameters()), lr=args.learning_rate
-        )
-        self.actor_optimizer = optim.Adam(list(self.actor.parameters()), lr=args.learning_rate)
+        self.agent = ex.make_agent(envs, args)
         obs_dim = int(np.prod(envs.single_observation_space.shape))
         act_dim = int(np.prod(envs.single_action_space.shape))
         self.rb = ex.ReplayBuffer(args.buffer_size, obs_dim, act_dim, seed)
-        self.low, self.high = envs.single_action_space.low, envs.single_action_space.high
         self.obs, _ = envs.reset(seed=seed)
         self.global_step = 0
 
     def recorder(self, path: Path) -> ActorCriticRecorder:
         """The example's recorder call, at default granularity (weights_every=1000, .rrd on)."""
-        envs = self.envs
+        envs, agent = self.envs, self.agent
         return ActorCriticRecorder(
             path,
-            actor=self.actor,
-            critic=self.qf1,
-            critic2=self.qf2,
-            target_actor=self.target_actor,
-            target_critic=self.qf1_target,
-            target_critic2=self.qf2_target,
+            actor=agent.actor,
+            critic=agent.qf1,
+            critic2=agent.qf2,
+            target_actor=agent.target_actor,
+            target_critic=agent.qf1_target,
+            target_critic2=agent.qf2_target,
             objective="reward",
             gamma=self.args.gamma,
             observation_space=envs.single_observation_space,
@@ -104,59 +93,17 @@ class TD3:
 
     def step(self, rec: ActorCriticRecorder | None) -> None:
         """One iteration of the example's loop (random actions until ``learning_starts``)."""
-        args, envs, global_step = self.args, self.envs, self.global_step
-        if global_step < args.learning_starts:
-            actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
-        else:
-            with torch.no_grad():
-                actions = self.actor(torch.Tensor(self.obs))
-                actions += torch.normal(0, self.actor.action_scale * args.exploration_noise)
-                actions = actions.numpy().clip(self.low, self.high)
+        ex, args, envs, global_step = self.ex, self.args, self.envs, self.global_step
+        actions = ex.act(self.agent, self.obs, envs, args, global_step)
         next_obs, rewards, terminations, truncations, infos = envs.step(actions)
-        real_next_obs = next_obs.copy()
-        if "_final_obs" in infos:
-            for idx in np.flatnonzero(infos["_final_obs"]):
-                real_next_obs[idx] = infos["final_obs"][idx]
+        real_next_obs = ex.real_next_observations(next_obs, infos)
         if rec is not None:
             rec.record(self.obs, actions, rewards, real_next_obs, terminations, truncations)
         self.rb.add(self.obs, real_next_obs, actions, rewards, terminations)
         self.obs = next_obs
         if global_step > args.learning_starts:
-            self.update()
+            ex.td3_update(self.agent, self.rb, envs, args, global_step)
         self.global_step += 1
-
-    def update(self) -> None:
-        """The example's TD3 update, verbatim but for ``self.``."""
-        args, low, high = self.args, self.low, self.high
-        target_actor, qf1_target, qf2_target = self.target_actor, self.qf1_target, self.qf2_target
-        actor, qf1, qf2 = self.actor, self.qf1, self.qf2
-        b_obs, b_next_obs, b_actions, b_rewards, b_dones = self.rb.sample(args.batch_size)
-        with torch.no_grad():
-            clipped_noise = (torch.randn_like(b_actions) * args.policy_noise).clamp(
-                -args.noise_clip, args.noise_clip
-            ) * target_actor.action_scale
-            next_state_actions = (target_actor(b_next_obs) + clipped_noise).clamp(
-                float(low[0]), float(high[0])
-            )
-            qf1_next_target = qf1_target(b_next_obs, next_state_actions)
-            qf2_next_target = qf2_target(b_next_obs, next_state_actions)
-            min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
-            next_q_value = b_rewards + (1 - b_dones) * args.gamma * min_qf_next_target.view(-1)
-        qf1_a_values = qf1(b_obs, b_actions).view(-1)
-        qf2_a_values = qf2(b_obs, b_actions).view(-1)
-        qf_loss = F.mse_loss(qf1_a_values, next_q_value) + F.mse_loss(qf2_a_values, next_q_value)
-        self.q_optimizer.zero_grad()
-        qf_loss.backward()
-        self.q_optimizer.step()
-        if self.global_step % args.policy_frequency == 0:
-            actor_loss = -qf1(b_obs, actor(b_obs)).mean()
-            self.actor_optimizer.zero_grad()
-            actor_loss.backward()
-            self.actor_optimizer.step()
-            with torch.no_grad():
-                for net, target in ((actor, target_actor), (qf1, qf1_target), (qf2, qf2_target)):
-                    for param, target_param in zip(net.parameters(), target.parameters()):
-                        target_param.lerp_(param, args.tau)
 
 
 def block(agent: TD3, steps: int, rec: ActorCriticRecorder | None) -> tuple[float, float]:

@@ -167,6 +167,93 @@ class ReplayBuffer:
         )
 
 
+@dataclass
+class TD3Agent:
+    """TD3's networks and optimisers."""
+
+    actor: Actor
+    qf1: QNetwork
+    qf2: QNetwork
+    target_actor: Actor
+    qf1_target: QNetwork
+    qf2_target: QNetwork
+    q_optimizer: optim.Optimizer
+    actor_optimizer: optim.Optimizer
+
+
+def make_agent(envs, args: Args) -> TD3Agent:
+    actor = Actor(envs)
+    qf1 = QNetwork(envs)
+    qf2 = QNetwork(envs)
+    qf1_target = QNetwork(envs)
+    qf2_target = QNetwork(envs)
+    target_actor = Actor(envs)
+    target_actor.load_state_dict(actor.state_dict())
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate)
+    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
+    return TD3Agent(actor, qf1, qf2, target_actor, qf1_target, qf2_target, q_optimizer, actor_optimizer)
+
+
+def act(agent: TD3Agent, obs, envs, args: Args, global_step: int) -> np.ndarray:
+    """Random actions until ``learning_starts``, then the actor's with Gaussian exploration noise."""
+    if global_step < args.learning_starts:
+        return np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
+    with torch.no_grad():
+        actions = agent.actor(torch.Tensor(obs))
+        actions += torch.normal(0, agent.actor.action_scale * args.exploration_noise)
+        return actions.numpy().clip(envs.single_action_space.low, envs.single_action_space.high)
+
+
+def td3_update(agent: TD3Agent, rb: ReplayBuffer, envs, args: Args, global_step: int) -> None:
+    """One TD3 update: twin critics on a batch, and every ``policy_frequency`` steps the actor and
+    the Polyak update of the targets."""
+    actor, qf1, qf2, target_actor = agent.actor, agent.qf1, agent.qf2, agent.target_actor
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    b_obs, b_next_obs, b_actions, b_rewards, b_dones = rb.sample(args.batch_size)
+    with torch.no_grad():
+        clipped_noise = (torch.randn_like(b_actions) * args.policy_noise).clamp(
+            -args.noise_clip, args.noise_clip
+        ) * target_actor.action_scale
+        next_state_actions = (target_actor(b_next_obs) + clipped_noise).clamp(float(low[0]), float(high[0]))
+        qf1_next_target = agent.qf1_target(b_next_obs, next_state_actions)
+        qf2_next_target = agent.qf2_target(b_next_obs, next_state_actions)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
+        next_q_value = b_rewards + (1 - b_dones) * args.gamma * min_qf_next_target.view(-1)
+
+    qf1_a_values = qf1(b_obs, b_actions).view(-1)
+    qf2_a_values = qf2(b_obs, b_actions).view(-1)
+    qf_loss = F.mse_loss(qf1_a_values, next_q_value) + F.mse_loss(qf2_a_values, next_q_value)
+
+    # optimize the model
+    agent.q_optimizer.zero_grad()
+    qf_loss.backward()
+    agent.q_optimizer.step()
+
+    if global_step % args.policy_frequency == 0:
+        actor_loss = -qf1(b_obs, actor(b_obs)).mean()
+        agent.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        agent.actor_optimizer.step()
+
+        # update the target network
+        with torch.no_grad():
+            for net, target in ((actor, target_actor), (qf1, agent.qf1_target), (qf2, agent.qf2_target)):
+                for param, target_param in zip(net.parameters(), target.parameters()):
+                    target_param.lerp_(param, args.tau)
+
+
+def real_next_observations(next_obs: np.ndarray, infos: dict) -> np.ndarray:
+    """``next_obs`` with the final observation of each episode that just ended (SAME_STEP autoreset
+    put the reset one in ``next_obs``)."""
+    real_next_obs = next_obs.copy()
+    if "_final_obs" in infos:
+        for idx in np.flatnonzero(infos["_final_obs"]):
+            real_next_obs[idx] = infos["final_obs"][idx]
+    return real_next_obs
+
+
 def main(args: Args) -> list[float]:
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
 
@@ -184,51 +271,30 @@ def main(args: Args) -> list[float]:
     )
     assert isinstance(envs.single_action_space, gym.spaces.Box), "only continuous action space is supported"
 
-    actor = Actor(envs)
-    qf1 = QNetwork(envs)
-    qf2 = QNetwork(envs)
-    qf1_target = QNetwork(envs)
-    qf2_target = QNetwork(envs)
-    target_actor = Actor(envs)
-    target_actor.load_state_dict(actor.state_dict())
-    qf1_target.load_state_dict(qf1.state_dict())
-    qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.learning_rate)
-    actor_optimizer = optim.Adam(list(actor.parameters()), lr=args.learning_rate)
+    agent = make_agent(envs, args)
 
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, args.seed)
-    low, high = envs.single_action_space.low, envs.single_action_space.high
     episodic_returns, running = [], np.zeros(args.num_envs)
     start_time = time.time()
 
     # TRY NOT TO MODIFY: start the game
     obs, _ = envs.reset(seed=args.seed)
     with ActorCriticRecorder(  # rl-landscape
-        args.out or f"runs/{run_name}.mcap", actor=actor, critic=qf1, critic2=qf2, target_actor=target_actor,
-        target_critic=qf1_target, target_critic2=qf2_target, objective="reward", gamma=args.gamma,
+        args.out or f"runs/{run_name}.mcap", actor=agent.actor, critic=agent.qf1, critic2=agent.qf2,
+        target_actor=agent.target_actor, target_critic=agent.qf1_target, target_critic2=agent.qf2_target,
+        objective="reward", gamma=args.gamma,
         observation_space=envs.single_observation_space, action_space=envs.single_action_space,
         config=args, seed=args.seed,
     ) as rec:  # fmt: skip
         for global_step in range(args.total_timesteps):
             # ALGO LOGIC: put action logic here
-            if global_step < args.learning_starts:
-                actions = np.array([envs.single_action_space.sample() for _ in range(envs.num_envs)])
-            else:
-                with torch.no_grad():
-                    actions = actor(torch.Tensor(obs))
-                    actions += torch.normal(0, actor.action_scale * args.exploration_noise)
-                    actions = actions.numpy().clip(low, high)
+            actions = act(agent, obs, envs, args, global_step)
 
             # TRY NOT TO MODIFY: execute the game and log data.
             next_obs, rewards, terminations, truncations, infos = envs.step(actions)
-
-            # TRY NOT TO MODIFY: handle `final_obs` (the real next observation of a finished episode)
-            real_next_obs = next_obs.copy()
-            if "_final_obs" in infos:
-                for idx in np.flatnonzero(infos["_final_obs"]):
-                    real_next_obs[idx] = infos["final_obs"][idx]
+            real_next_obs = real_next_observations(next_obs, infos)  # the real s' of a finished episode
             rec.record(obs, actions, rewards, real_next_obs, terminations, truncations)  # rl-landscape
             rb.add(obs, real_next_obs, actions, rewards, terminations)
 
@@ -243,39 +309,7 @@ def main(args: Args) -> list[float]:
 
             # ALGO LOGIC: training.
             if global_step > args.learning_starts:
-                b_obs, b_next_obs, b_actions, b_rewards, b_dones = rb.sample(args.batch_size)
-                with torch.no_grad():
-                    clipped_noise = (torch.randn_like(b_actions) * args.policy_noise).clamp(
-                        -args.noise_clip, args.noise_clip
-                    ) * target_actor.action_scale
-                    next_state_actions = (target_actor(b_next_obs) + clipped_noise).clamp(
-                        float(low[0]), float(high[0])
-                    )
-                    qf1_next_target = qf1_target(b_next_obs, next_state_actions)
-                    qf2_next_target = qf2_target(b_next_obs, next_state_actions)
-                    min_qf_next_target = torch.min(qf1_next_target, qf2_next_target)
-                    next_q_value = b_rewards + (1 - b_dones) * args.gamma * min_qf_next_target.view(-1)
-
-                qf1_a_values = qf1(b_obs, b_actions).view(-1)
-                qf2_a_values = qf2(b_obs, b_actions).view(-1)
-                qf_loss = F.mse_loss(qf1_a_values, next_q_value) + F.mse_loss(qf2_a_values, next_q_value)
-
-                # optimize the model
-                q_optimizer.zero_grad()
-                qf_loss.backward()
-                q_optimizer.step()
-
-                if global_step % args.policy_frequency == 0:
-                    actor_loss = -qf1(b_obs, actor(b_obs)).mean()
-                    actor_optimizer.zero_grad()
-                    actor_loss.backward()
-                    actor_optimizer.step()
-
-                    # update the target network
-                    with torch.no_grad():
-                        for net, target in ((actor, target_actor), (qf1, qf1_target), (qf2, qf2_target)):
-                            for param, target_param in zip(net.parameters(), target.parameters()):
-                                target_param.lerp_(param, args.tau)
+                td3_update(agent, rb, envs, args, global_step)
 
             if (global_step + 1) % args.print_every == 0:
                 recent = episodic_returns[-5:]

@@ -366,3 +366,45 @@ def test_inspect_and_recover_work_on_a_user_recording_and_the_recovered_copy_ana
         assert json.loads(r.attachment("program/critic.json")) == _program(r, "critic")
     done = cli("analyze", str(fixed), "--resolution", "5", "--samples", "32", "--probes", "16")
     assert done.returncode == 0, done.stderr
+
+
+def test_a_policy_distribution_needs_the_actors_parameters_and_alpha_each_step(tmp_path):
+    class Gaussian(nn.Module):  # SAC's (mean, log_std) from one body
+        def __init__(self, body: nn.Module) -> None:
+            super().__init__()
+            self.body = body
+
+        def forward(self, x):
+            out = self.body(x)
+            return out[:, :1], out[:, 1:].clamp(-5, 2)
+
+    class Mean(nn.Module):
+        def __init__(self, body: nn.Module) -> None:
+            super().__init__()
+            self.body = body
+
+        def forward(self, x):
+            return torch.tanh(self.body(x)[:, :1])
+
+    body = nn.Linear(3, 2)
+    common = dict(critic=QNetwork(), observation_space=OBS, action_space=ACT, objective="reward", gamma=GAMMA)
+    with pytest.raises(RecorderInputError, match="actor's parameters"):
+        other = Gaussian(nn.Linear(3, 2))  # the same shapes, other tensors
+        ActorCriticRecorder(tmp_path / "a.mcap", actor=Mean(body), policy_distribution=other, **common)
+    assert not (tmp_path / "a.mcap").exists()
+    with pytest.raises(RecorderInputError, match="action_scale"):
+        ActorCriticRecorder(tmp_path / "b.mcap", actor=Mean(body), policy_distribution=Gaussian(body),
+                            action_scale=[1.0, 2.0], **common)  # fmt: skip
+    path = tmp_path / "c.mcap"
+    with ActorCriticRecorder(path, actor=Mean(body), policy_distribution=Gaussian(body), action_scale=2.0,
+                             rrd=False, **common) as rec:  # fmt: skip
+        s, a = np.zeros(3, np.float32), np.zeros(1, np.float32)
+        with pytest.raises(RecorderInputError, match="entropy_coef is required"):
+            rec.record(s, a, 0.0, s, False, False)
+        rec.record(s, a, 0.0, s, False, False, entropy_coef=0.2)
+        rec.record(s, a, 0.0, s, True, False, entropy_coef=torch.tensor(0.1, dtype=torch.float64))
+    with open_recording(path) as recording:
+        np.testing.assert_array_equal(recording.scalars("train")["entropy_coef"], [0.2, 0.1])
+        dist = recording.layouts["actor"]["distribution"]
+        assert dist["action_scale"] == [2.0] and dist["action_bias"] == [0.0]
+        assert dist["program"] in recording.attachment_names

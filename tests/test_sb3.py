@@ -112,3 +112,48 @@ def test_the_second_q_head_on_request_and_a_missing_one_refused(learned, tmp_pat
     bad = analyze(tmp_path / "bad.rrd", "--critic-output", "2")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert "output" in bad.stderr.strip().splitlines()[-1] and not (tmp_path / "bad.rrd").exists()
+    if learned[0] == "TD3":  # a deterministic actor has no entropy term
+        bad = analyze(tmp_path / "bad.rrd", "--entropy")
+        assert bad.returncode == 2 and "Traceback" not in bad.stderr and not (tmp_path / "bad.rrd").exists()
+        assert "no policy distribution" in bad.stderr.strip().splitlines()[-1]
+
+
+def test_sac_entropy_surface_equals_sacs_own_actor_loss_by_hand(learned):
+    """--entropy: every grid point equals SAC's actor loss mean α log π(ã|x) − Q1(x, ã) computed
+    with SB3's own actor and critic classes (the grid point's weights loaded into a copy), torch's
+    Normal log-density and the tanh correction, at the same noise draw."""
+    import copy
+
+    from analysis import GridOptions, actor_landscape
+    from analysis.errors import AnalysisError
+
+    name, model, path = learned
+    grid = GridOptions(resolution=(5, 3), seed=3)
+    with open_recording(path) as rec:
+        if name != "SAC":
+            with pytest.raises(AnalysisError, match="no policy distribution"):
+                actor_landscape(rec, grid, probes=32, entropy=True)
+            return
+        land = actor_landscape(rec, grid, probes=32, entropy=True)
+        plain = actor_landscape(rec, grid, probes=32)
+        train = rec.scalars("train")
+        critic_final = rec.vectors("critic")[1][-1]
+        assert rec.config["user"]["policy_distribution"] == "squashed_gaussian"
+    alpha = float(train["entropy_coef"][-1])
+    assert land.info["entropy_coef"] == alpha and 0 < alpha < 1
+    assert np.all(np.diff(train["entropy_coef"][LEARNING_STARTS + 1 :]) != 0)  # α learns as SAC runs
+    states = torch.as_tensor(train["state"][land.sample_steps], dtype=torch.float32)
+    eps = torch.as_tensor(np.random.default_rng(3).standard_normal((len(states), 1)), dtype=torch.float32)
+    actor, critic = copy.deepcopy(model.policy.actor), _load(copy.deepcopy(model.policy.critic), critic_final)
+    for i, j in ((0, 0), (2, 1), (4, 2), (1, 2)):
+        w = land.plane.points(np.array([land.alphas[i]]), np.array([land.betas[j]]))[0]
+        _load(actor, w.astype(np.float32))
+        with torch.no_grad():
+            mean, log_std, _ = actor.get_action_dist_params(states)
+            u = mean + log_std.exp() * eps
+            log_pi = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(1)
+            log_pi -= torch.log(1 - torch.tanh(u) ** 2 + 1e-6).sum(1)
+            q1 = critic(states, torch.tanh(u))[0][:, 0]
+            expected = float((alpha * log_pi - q1).mean())
+        assert land.values[i, j] == pytest.approx(expected, rel=1e-4, abs=1e-4), (i, j)
+    assert not np.allclose(land.values, plain.values)  # the entropy term and the noise change the surface
