@@ -19,6 +19,7 @@ _SUBCOMMANDS = [
     ("study.cli", "add_study"),
     ("agents.cli", "add_train"),
     ("analysis.cli", "add_analyze"),
+    ("analysis.compare", "add_compare"),
     ("telemetry.cli", "add_inspect"),
     ("telemetry.cli", "add_recover"),
     ("dynamics.cli", "add_simulate"),

@@ -25,6 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
+import fast_tanh
 from dynamics import ACTION_DIM, STATE_DIM
 
 _FAST = {"reassoc", "contract"}
@@ -50,23 +51,7 @@ BETA1, BETA2, EPS = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
 ) = range(12)
 
 
-@njit(inline="always", **_JIT)
-def _tanh(x):
-    """float32 tanh as Eigen (and XLA on CPU) computes it: a [13/6] rational function, within 6.5 ulp
-    of the exact value, and branch-free so that a layer's activations vectorise (libm's ``tanhf``
-    would be half of the whole update)."""
-    x = min(max(x, np.float32(-7.90531110763549805)), np.float32(7.90531110763549805))
-    x2 = x * x
-    p = x2 * np.float32(-2.76076847742355e-16) + np.float32(2.00018790482477e-13)
-    p = x2 * p + np.float32(-8.60467152213735e-11)
-    p = x2 * p + np.float32(5.12229709037114e-08)
-    p = x2 * p + np.float32(1.48572235717979e-05)
-    p = x2 * p + np.float32(6.37261928875436e-04)
-    p = x2 * p + np.float32(4.89352455891786e-03)
-    q = x2 * np.float32(1.19825839466702e-06) + np.float32(1.18534705686654e-04)
-    q = x2 * q + np.float32(2.26843463243900e-03)
-    q = x2 * q + np.float32(4.89352518554385e-03)
-    return x * p / q
+_tanh = fast_tanh.tanh32  # within 6.5 ulp; branch-free, so a layer's activations vectorise
 
 
 @njit(inline="always", **_JIT)

@@ -71,6 +71,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from agents.views import actor_critic_views
 from telemetry import FieldSpec, Recorder
 
 #: The step stream of transitions and of ended episodes.
@@ -294,6 +295,7 @@ class ActorCriticRecorder:
             weights_every=self.weights_every,
             extra_metadata={"producer": PRODUCER},
             overwrite=overwrite,
+            views=actor_critic_views(list(self.networks), action_space, objective),
         )
         act_field = (self.act_dim,)
         obs_field = (self.obs_dim,)

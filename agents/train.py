@@ -29,6 +29,7 @@ import torch
 from agents.config import ADHDPConfig
 from agents.networks import layout
 from agents.stacked import StackedADHDP, compile_kernels
+from agents.views import adhdp_views
 from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
 from telemetry import DEFAULT_WEIGHTS_EVERY, FieldSpec, Recorder, RecorderGroup
 from telemetry.files import refuse_existing
@@ -157,6 +158,7 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
         "record_semantics": "train[t]: transition x_t -> x_{t+1}; critic_value/td_error use the critic "
         "before the update of step t; vectors at step t are the weights after the update of step t",
     }
+    networks = ["actor", "critic"] + (["target_critic"] if c.target_network else [])
     rec = Recorder(
         agent.path,
         rrd_path=agent.path.with_suffix(".rrd") if options.rrd else None,
@@ -166,10 +168,11 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
         overwrite=options.force,
         extra_metadata={"variant": c.name, "producer": "agents.train"},
         live_url=options.live_url,
+        views=adhdp_views(c.max_torque, networks),
     )
     rec.add_step_stream("train", TRAIN_FIELDS)
     rec.add_step_stream("episodes", EPISODE_FIELDS)
-    for name in ["actor", "critic"] + (["target_critic"] if c.target_network else []):
+    for name in networks:
         kind_layout = layout(name, c.hidden, c.max_torque)
         kind_layout["timing"] = "after the update of the recorded step"
         kind_layout["training_loss"] = training_loss(c, name)

@@ -4,8 +4,11 @@ Reads recordings through ``telemetry.open_recording``; never needs a live traine
 ``recorded`` (what is read from a training recording), ``networks`` (MLPs rebuilt from recorded
 layouts), ``planes`` (PCA and random planes), ``losses`` (batched losses over weight rows),
 ``grids`` (loss landscapes on a plane), ``indices`` (sharpness, curvature, basin),
-``trajectories`` (TD and weight trajectories), ``run`` (one run end to end: ``analyse``,
-``analyse_file``, the report; not imported here, as it loads Rerun), ``rerun_log`` (Rerun views).
+``trajectories`` (TD and weight trajectories), ``fastgrid`` (the critic grid with the plane's
+algebra), ``hessian`` (Hessian spectra, trace and plane), ``timeline`` (landscapes along training),
+``interpolation`` and ``compare`` (1-D interpolation, several runs on one plane), ``run`` (one run
+end to end: ``analyse``, ``analyse_file``, the report; not imported here, as it loads Rerun),
+``rerun_log`` (Rerun views).
 """
 
 from analysis.errors import AnalysisError
@@ -21,6 +24,7 @@ from analysis.grids import (
     grid_axes,
     grid_chunk,
 )
+from analysis.hessian import HessianSpectrum, hessian_plane, hessian_spectrum
 from analysis.indices import landscape_indices, sharpness
 from analysis.losses import (
     WeightLoss,
@@ -32,6 +36,7 @@ from analysis.losses import (
 from analysis.networks import MLPSpec, Workspace, torch_device
 from analysis.planes import Plane, pca_plane, random_plane, streaming_pca_plane, trajectory_plane
 from analysis.recorded import Checkpoints, RecordedTask, checkpoints, training_loss
+from analysis.timeline import Timeline, timeline
 from analysis.trajectories import (
     ActorTDTrajectory,
     StateTD,
@@ -47,11 +52,13 @@ __all__ = [
     "AnalysisError",
     "Checkpoints",
     "GridOptions",
+    "HessianSpectrum",
     "Landscape",
     "MLPSpec",
     "Plane",
     "RecordedTask",
     "StateTD",
+    "Timeline",
     "WeightLoss",
     "Workspace",
     "actor_landscape",
@@ -67,6 +74,8 @@ __all__ = [
     "evaluate_rows",
     "grid_axes",
     "grid_chunk",
+    "hessian_plane",
+    "hessian_spectrum",
     "landscape_indices",
     "last_episode_traces",
     "pca_plane",
@@ -75,6 +84,7 @@ __all__ = [
     "state_td",
     "streaming_pca_plane",
     "td_by_episode",
+    "timeline",
     "torch_device",
     "training_loss",
     "trajectory_plane",

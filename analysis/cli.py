@@ -25,15 +25,9 @@ def resolution_arg(text: str) -> int:
     return value
 
 
-def add_analyze(sub: argparse._SubParsersAction):
-    p = sub.add_parser(
-        "analyze",
-        help="loss landscapes and TD trajectories of a recorded run, as an .rrd",
-        description="Compute the paper's four indices for RUN.mcap and write OUT.rrd (it opens "
-        "together with the training run's .rrd), OUT.npz and OUT.md.",
-    )
-    p.add_argument("run", type=Path, help="a recording written by `landscape train`")
-    p.add_argument("-o", "--output", type=Path, default=None, help="output .rrd (default RUN.analysis.rrd)")
+def add_grid_options(p: argparse.ArgumentParser, each: str = "") -> None:
+    """``--resolution``, ``--samples``, ``--probes`` and ``--device``: how the landscapes are sampled
+    and evaluated (``each``: e.g. " per run")."""
     p.add_argument(
         "--resolution",
         type=resolution_arg,
@@ -44,15 +38,33 @@ def add_analyze(sub: argparse._SubParsersAction):
         "--samples",
         type=positive_int,
         default=DEFAULT_SAMPLES,
-        help=f"critic reference samples (default {DEFAULT_SAMPLES})",
+        help=f"critic reference samples{each} (default {DEFAULT_SAMPLES})",
     )
     p.add_argument(
         "--probes",
         type=positive_int,
         default=DEFAULT_PROBES,
-        help=f"actor probe states (default {DEFAULT_PROBES})",
+        help=f"actor probe states{each} (default {DEFAULT_PROBES})",
     )
-    p.add_argument("--device", default="cpu", choices=DEVICES, help="where grids are evaluated")
+    p.add_argument("--device", default="cpu", choices=DEVICES, help="where the losses are evaluated")
+
+
+def add_output_options(p: argparse.ArgumentParser) -> None:
+    """``--no-progress`` and ``--force``."""
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+
+
+def add_analyze(sub: argparse._SubParsersAction):
+    p = sub.add_parser(
+        "analyze",
+        help="loss landscapes and TD trajectories of a recorded run, as an .rrd",
+        description="Compute the paper's four indices for RUN.mcap and write OUT.rrd (it opens "
+        "together with the training run's .rrd), OUT.npz and OUT.md.",
+    )
+    p.add_argument("run", type=Path, help="a recording written by `landscape train`")
+    p.add_argument("-o", "--output", type=Path, default=None, help="output .rrd (default RUN.analysis.rrd)")
+    add_grid_options(p)
     p.add_argument(
         "--critic",
         default="critic",
@@ -76,7 +88,28 @@ def add_analyze(sub: argparse._SubParsersAction):
         help="the actor's surface with SAC's entropy term, mean α log π(ã|x) − Q(x, ã) (needs a stochastic "
         "actor recorded with its distribution, as the SB3 callback records SAC); default: the mean action",
     )
-    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument(
+        "--timeline",
+        type=positive_int,
+        default=0,
+        metavar="K",
+        help="also K landscapes of each network along training, at evenly spaced checkpoints, each on the "
+        "samples of its own part of the run, on the run's planes (scrub the step timeline to animate them)",
+    )
+    p.add_argument(
+        "--directions",
+        default="pca",
+        choices=("pca", "random", "hessian"),
+        help="the planes: the trajectory's PCA (default), filter-normalised random directions, or the top "
+        "two Hessian eigenvectors at the final checkpoint",
+    )
+    p.add_argument(
+        "--hessian",
+        action="store_true",
+        help="the Hessian's λ_max, λ_min, λ_min/λ_max and trace (Lanczos, Hutchinson) at the final "
+        "checkpoints, and with --timeline at each of its checkpoints",
+    )
+    add_output_options(p)
     return run_analyze
 
 
@@ -94,6 +127,10 @@ def run_analyze(args: argparse.Namespace) -> int:
         critic=args.critic,
         critic_output=args.critic_output,
         entropy=args.entropy,
+        timeline=args.timeline,
+        directions=args.directions,
+        hessian=args.hessian,
+        progress=not args.no_progress,
     )
     t0 = time.perf_counter()
     result, out = analyse_file(args.run, args.output, options, force=args.force)

@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from analysis import fastgrid
 from analysis.errors import AnalysisError
 from analysis.losses import (
     WeightLoss,
@@ -161,9 +162,22 @@ def evaluate_plane(
     *,
     device: torch.device,
     memory_budget: int = GRID_MEMORY_BUDGET,
+    reference: bool = False,
 ) -> np.ndarray:
-    """``loss`` on every (α, β) of the grid, in chunks whose activations fit ``memory_budget``."""
+    """``loss`` on every (α, β) of the grid, in chunks whose activations fit ``memory_budget``.
+
+    A critic loss of a tanh MLP on the CPU takes the fast path (:mod:`analysis.fastgrid`, the plane's
+    algebra in the first layer); ``reference=True`` evaluates every grid point's weights as they are
+    instead (the reference the fast path is tested against)."""
     aa, bb = np.meshgrid(alphas, betas, indexing="ij")
+    if fastgrid.applies(loss) and not reference:
+        r = loss.residual
+        chunk = grid_chunk(loss.point_bytes, memory_budget)
+        values = fastgrid.critic_plane_losses(
+            r.spec, plane.origin, plane.directions, aa.ravel(), bb.ravel(), r.inputs, r.targets,
+            r.training_loss, chunk,
+        )  # fmt: skip
+        return values.reshape(aa.shape)
     coords = torch.as_tensor(np.stack([aa.ravel(), bb.ravel()], axis=1), dtype=torch.float64, device=device)
     origin = torch.as_tensor(plane.origin, dtype=torch.float64, device=device)
     dirs = torch.as_tensor(plane.directions, dtype=torch.float64, device=device)
@@ -184,9 +198,10 @@ LANDSCAPE_NAMES = {
 
 
 @dataclass
-class _Recorded:
-    """What one landscape reads from a recording: the network's checkpoints, the recorded rows that
-    supply its samples, and (for ``loss="trained"``) the training loss its layout states."""
+class LossData:
+    """What one loss reads from a recording: the network's checkpoints, the recorded rows that supply
+    its samples (``rows``: replace them for another selection, e.g. a window of the run), and (for
+    ``loss="trained"``) the training loss its layout states."""
 
     recording: Recording
     ckpt: Checkpoints
@@ -199,7 +214,7 @@ class _Recorded:
     @classmethod
     def read(
         cls, recording: Recording, network: str, n: int, grid: GridOptions, loss: str, output: int = 0
-    ) -> _Recorded:
+    ) -> LossData:
         if loss not in LOSS_CHOICES:
             raise AnalysisError(f"loss must be 'paper' or 'trained', got {loss!r}")
         device = torch_device(grid.device)
@@ -233,13 +248,16 @@ def critic_landscape(
     ``"trained"``: the critic's training loss as its layout records it (Huber or ½e²). ``plane``:
     evaluate on this plane (e.g. another critic landscape's) instead of the trajectory's."""
     grid = grid or GridOptions()
-    data = _Recorded.read(recording, critic, samples, grid, loss, output)
+    data = LossData.read(recording, critic, samples, grid, loss, output)
+    return landscape_on_plane(data, critic_weight_loss(data), role="critic", grid=grid, plane=plane)
+
+
+def critic_weight_loss(data: LossData) -> WeightLoss:
+    """The critic loss ``data`` asks for, on its sample rows (state, action → TD target)."""
     spec, inputs, targets = data.ckpt.spec, data.tensor("state", "action"), data.tensor("td_target")[:, 0]
     if data.stated_loss is None:
-        weight_loss = critic_match_loss(spec, inputs, targets)
-    else:
-        weight_loss = critic_training_loss(spec, inputs, targets, data.stated_loss)
-    return _landscape(data, weight_loss, role="critic", grid=grid, plane=plane)
+        return critic_match_loss(spec, inputs, targets)
+    return critic_training_loss(spec, inputs, targets, data.stated_loss)
 
 
 def actor_landscape(
@@ -265,48 +283,63 @@ def actor_landscape(
     grid = grid or GridOptions()
     if entropy and loss != "paper":
         raise AnalysisError("the entropy term applies to the paper's actor loss only")
-    data = _Recorded.read(recording, "actor", probes, grid, loss)
+    data = LossData.read(recording, "actor", probes, grid, loss)
     judge = checkpoints(recording, critic, critic_output)
-    frozen = torch.as_tensor(judge.weights[-1:], device=data.device)
-    value = (data.ckpt.spec, data.tensor("state"), judge.spec, frozen)
+    weight_loss = actor_weight_loss(data, judge, len(judge.steps) - 1, entropy=entropy, seed=grid.seed)
+    land = landscape_on_plane(data, weight_loss, role="actor", grid=grid, plane=plane)
+    if entropy:
+        land.info["entropy_coef"] = policy_distribution(recording).alpha
+    return land
+
+
+def actor_weight_loss(
+    data: LossData, judge: Checkpoints, judge_row: int, *, entropy: bool = False, seed: int = 0
+) -> WeightLoss:
+    """The actor loss ``data`` asks for, on its probe states, under the critic checkpoint
+    ``judge.weights[judge_row]`` frozen (with ``entropy``: SAC's loss, noise drawn from ``seed``)."""
+    recording = data.recording
+    frozen = torch.as_tensor(judge.weights[judge_row : judge_row + 1], device=data.device)
+    states = data.tensor("state")
     if entropy:
         dist = policy_distribution(recording)
-        states = data.tensor("state")
         shape = (len(states), len(dist.squash["action_bias"]))
-        draw = np.random.default_rng(grid.seed).standard_normal(shape)
-        noise = torch.as_tensor(draw, dtype=torch.float32, device=data.device)
-        weight_loss = actor_entropy_loss(
+        noise = torch.as_tensor(np.random.default_rng(seed).standard_normal(shape), dtype=torch.float32,
+                                device=data.device)  # fmt: skip
+        return actor_entropy_loss(
             dist.program, states, noise, judge.spec, frozen, dist.squash, dist.alpha,
             objective=objective(recording),
         )  # fmt: skip
-        land = _landscape(data, weight_loss, role="actor", grid=grid, plane=plane)
-        land.info["entropy_coef"] = dist.alpha
-        return land
+    value = (data.ckpt.spec, states, judge.spec, frozen)
     if data.stated_loss is None:
-        weight_loss = actor_loss(*value, objective=objective(recording))
-    else:
-        weight_loss = actor_training_loss(*value, data.stated_loss)
-    return _landscape(data, weight_loss, role="actor", grid=grid, plane=plane)
+        return actor_loss(*value, objective=objective(recording))
+    return actor_training_loss(*value, data.stated_loss)
 
 
-def _landscape(
-    data: _Recorded, loss: WeightLoss, *, role: str, grid: GridOptions, plane: Plane | None
+def landscape_on_plane(
+    data: LossData,
+    loss: WeightLoss,
+    *,
+    role: str,
+    grid: GridOptions,
+    plane: Plane | None,
+    at: np.ndarray | None = None,
 ) -> Landscape:
     """Evaluate ``loss`` on the grid of ``plane`` (default: the trajectory plane of the checkpoints),
-    at the checkpoints and at their projections."""
+    at the checkpoints and at their projections (``at``: only at these checkpoint indices)."""
     dev, ckpt = data.device, data.ckpt
     if plane is None:
         plane = trajectory_plane(ckpt, directions=grid.directions, seed=grid.seed)
     alphas, betas = grid_axes(plane.coords, grid.resolution, grid.margin)
     values = evaluate_plane(plane, alphas, betas, loss, device=dev, memory_budget=grid.memory_budget)
-    matrix = ckpt.weights
+    at = np.arange(len(ckpt.steps)) if at is None else np.asarray(at)
+    matrix, coords = ckpt.weights[at], plane.coords[at]
     true = evaluate_rows(
         lambda a, b: torch.as_tensor(matrix[a:b], device=dev),
         len(matrix),
         loss,
         memory_budget=grid.memory_budget,
     )
-    projected = plane.points(plane.coords[:, 0], plane.coords[:, 1])
+    projected = plane.points(coords[:, 0], coords[:, 1])
     on_plane = evaluate_rows(
         lambda a, b: torch.as_tensor(projected[a:b], dtype=torch.float32, device=dev),
         len(projected),
@@ -323,7 +356,7 @@ def _landscape(
         values=np.where(finite, values, np.nan),
         finite=finite,
         plane=plane,
-        checkpoint_steps=ckpt.steps,
+        checkpoint_steps=ckpt.steps[at],
         checkpoint_values=true,
         checkpoint_plane_values=on_plane,
         sample_steps=sample_steps,

@@ -26,14 +26,28 @@ from analysis.networks import MLPSpec, Workspace
 _FLOAT32_BYTES = 4
 
 
+@dataclass(frozen=True)
+class CriticResidual:
+    """What a critic residual loss is made of, so that a grid can use its structure
+    (:mod:`analysis.fastgrid`): the network, the (S, in) inputs, the (S,) TD targets and the recorded
+    training loss (None: the paper's squared residual)."""
+
+    spec: object  # MLPSpec or ProgramNetwork
+    inputs: torch.Tensor
+    targets: torch.Tensor
+    training_loss: dict | None
+
+
 @dataclass
 class WeightLoss:
     """A loss over rows of a (G, D) float32 weight tensor, returning (G,), the activation bytes one
-    row costs to evaluate (what chunking to a memory budget needs to know), and what it is, in words."""
+    row costs to evaluate (what chunking to a memory budget needs to know), what it is, in words, and
+    (for the critic's losses) what it is made of."""
 
     fn: Callable[[torch.Tensor], torch.Tensor]
     point_bytes: int
     description: str = ""
+    residual: CriticResidual | None = None
 
     def __call__(self, weights: torch.Tensor) -> torch.Tensor:
         return self.fn(weights)
@@ -45,6 +59,7 @@ def _critic_residual_loss(
     targets: torch.Tensor,
     per_sample: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
     description: str,
+    training_loss: dict | None = None,
 ) -> WeightLoss:
     """mean_t per_sample(J(x_t, u_t; w), y_t) for each row w, on ``inputs`` (S, 10), ``targets`` (S,)."""
     workspace = Workspace()
@@ -53,7 +68,12 @@ def _critic_residual_loss(
         values = spec.forward(weights, inputs, workspace)[..., 0]  # (G, S)
         return per_sample(values, targets.expand_as(values)).mean(dim=1)
 
-    return WeightLoss(loss, _FLOAT32_BYTES * len(inputs) * spec.activation_floats, description)
+    return WeightLoss(
+        loss,
+        _FLOAT32_BYTES * len(inputs) * spec.activation_floats,
+        description,
+        CriticResidual(spec, inputs, targets, training_loss),
+    )
 
 
 def critic_match_loss(spec: MLPSpec, inputs: torch.Tensor, targets: torch.Tensor) -> WeightLoss:
@@ -82,6 +102,7 @@ def critic_training_loss(
             targets,
             lambda values, y: F.huber_loss(values, y, delta=kappa, reduction="none"),
             f"the critic's training loss, mean Huber(J(x, u) − y; κ = {kappa:g}) over the recorded samples",
+            training_loss,
         )
     if kind == "half_squared":
         return _critic_residual_loss(
@@ -90,6 +111,7 @@ def critic_training_loss(
             targets,
             lambda values, y: (values - y).square_().mul_(0.5),
             "the critic's training loss, mean ½(J(x, u) − y)² over the recorded samples",
+            training_loss,
         )
     raise AnalysisError(f"unknown critic training loss {training_loss!r} (huber or half_squared)")
 

@@ -86,29 +86,35 @@ class MLPSpec:
         """Outputs (G, S, out) of G networks (rows of ``flat``) on S inputs (S, in) or (G, S, in).
 
         With a ``workspace`` the hidden activations land in its reused buffers, so the result is
-        only valid until the next call with the same workspace."""
-        ws = workspace if workspace is not None else Workspace()
+        only valid until the next call with the same workspace. Where autograd records (grad mode
+        on and ``flat`` or ``inputs`` requiring grad) the workspace is not used: the same operations
+        then write fresh tensors (autograd cannot record into ``out=``), so the result is
+        differentiable, twice too (Hessian-vector products), with the same values."""
+        recording = torch.is_grad_enabled() and (flat.requires_grad or inputs.requires_grad)
+        ws = None if recording else workspace if workspace is not None else Workspace()
         g = flat.shape[0]
         h = inputs * torch.as_tensor(self.input_scale, dtype=inputs.dtype, device=inputs.device)
         layers = self.layers(flat)
+
+        def buffer(n: int, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor | None:
+            return None if ws is None else ws.take((id(self), n), shape, like)
+
         for n, (w, b) in enumerate(layers):
-            key, width = (id(self), n), w.shape[1]
+            width = w.shape[1]
             if h.dim() == 2:  # shared inputs: one broadcast matmul over [h, 1] that adds the bias too
                 h = torch.cat([h, h.new_ones(len(h), 1)], dim=1)
                 h = torch.matmul(
                     h,
                     torch.cat([w, b.transpose(1, 2)], dim=2).transpose(1, 2),
-                    out=ws.take(key, (g, len(h), width), h),
+                    out=buffer(n, (g, len(h), width), h),
                 )
             elif width == 1:  # a batched GEMV runs ~2.5x faster as w (1, in) @ hᵀ (in, S)
                 s = h.shape[1]
-                h = torch.baddbmm(b, w, h.expand(g, s, -1).transpose(1, 2), out=ws.take(key, (g, 1, s), h))
+                h = torch.baddbmm(b, w, h.expand(g, s, -1).transpose(1, 2), out=buffer(n, (g, 1, s), h))
                 h = h.transpose(1, 2)
             else:
                 s = h.shape[1]
-                h = torch.baddbmm(
-                    b, h.expand(g, s, -1), w.transpose(1, 2), out=ws.take(key, (g, s, width), h)
-                )
+                h = torch.baddbmm(b, h.expand(g, s, -1), w.transpose(1, 2), out=buffer(n, (g, s, width), h))
             if n < len(layers) - 1:
                 h.tanh_()
         if self.output_activation == "tanh":

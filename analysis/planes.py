@@ -21,7 +21,7 @@ from analysis.networks import MLPSpec
 from analysis.recorded import MIN_CHECKPOINTS, Checkpoints
 
 #: How a plane's directions are chosen.
-PlaneKind = Literal["pca", "random"]
+PlaneKind = Literal["pca", "random", "hessian"]  # "hessian": analysis.hessian.hessian_plane
 PLANE_KINDS: tuple[str, ...] = ("pca", "random")
 #: Guards the filter normalisation of a random direction against an all-zero row.
 _NORM_FLOOR = 1e-10

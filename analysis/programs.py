@@ -476,7 +476,7 @@ class Program:
         self._nodes: list[tuple[str, Any, list, dict]] = []  # name, fn (None: skipped), args, kwargs
         self._outputs: list[str] = []
         self._ops: list[tuple[str, str]] = []  # node, op name
-        self._device_consts: dict[torch.device, dict[str, torch.Tensor]] = {}
+        self._device_consts: dict[tuple[torch.device, torch.dtype], dict[str, torch.Tensor]] = {}
 
     @classmethod
     def from_json(cls, data: dict, *, source: str) -> Program:
@@ -611,22 +611,42 @@ class Program:
 
     # evaluation --------------------------------------------------------------------------------
 
-    def _run(self, row: torch.Tensor, samples, consts: dict, outputs: list[str]) -> list[torch.Tensor]:
+    def _run(
+        self, row: torch.Tensor, samples, consts: dict, outputs: list[str], nodes: list | None = None
+    ) -> list[torch.Tensor]:
         """The graph on one weight row (D,) and one sample per input (each without the batch dim),
-        evaluating only what ``outputs`` need; the outputs without their batch dim of 1."""
+        evaluating only what ``outputs`` need; the outputs without their batch dim of 1. ``nodes``:
+        the graph's nodes with their arguments as :meth:`_nodes_in` gives them (default: as recorded)."""
         env: dict[str, Any] = dict(consts)
         for node, offset, size, shape in self._params:
             env[node] = row[offset : offset + size].view(shape)
         for (node, _), x in zip(self._inputs, samples):
             env[node] = x.unsqueeze(0)
         device, needed = row.device, self._needed(tuple(outputs))
-        for name, fn, args, kwargs in self._nodes:
+        for name, fn, args, kwargs in self._nodes if nodes is None else nodes:
             if fn is not None and name in needed:
                 env[name] = fn(
                     *_values(args, env, device),
                     **dict(zip(kwargs, _values(list(kwargs.values()), env, device))),
                 )
         return [env[o][0] for o in outputs]
+
+    def _nodes_in(self, dtype: torch.dtype) -> list:
+        """The nodes, for evaluating the graph in ``dtype``: float32 dtype arguments (e.g. a module's
+        ``x.float()``) name the working precision, so they become ``dtype``."""
+        cache = self.__dict__.setdefault("_nodes_cache", {torch.float32: self._nodes})
+        if dtype not in cache:
+
+            def retyped(a: Any) -> Any:
+                if isinstance(a, list):
+                    return [retyped(v) for v in a]
+                return dtype if a is torch.float32 else a
+
+            cache[dtype] = [
+                (name, fn, retyped(args), {k: retyped(v) for k, v in kwargs.items()})
+                for name, fn, args, kwargs in self._nodes
+            ]
+        return cache[dtype]
 
     def _needed(self, outputs: tuple[str, ...]) -> set[str]:
         cache = self.__dict__.setdefault("_needed_cache", {})
@@ -739,11 +759,20 @@ class Program:
         leading dims of every value (linear layers as batched matrix products with the bias fused),
         for graphs made only of the operations it knows (:data:`DIRECT_OPS`); "vmap" evaluates it
         per (weight row, sample) under ``torch.func.vmap`` (any supported graph); "auto" (default)
-        is "direct" where it applies, else "vmap". Both give the same values."""
+        is "direct" where it applies, else "vmap". Both give the same values.
+
+        Exact and differentiable evaluation: float64 ``weights`` evaluate the whole graph in float64
+        (floating inputs, buffers, constants and float32 dtype arguments converted), and where
+        autograd records (grad mode on and the weights or an input requiring grad) the result is
+        differentiable, twice too (Hessian-vector products). Both take the "vmap" path (its
+        operations are pure; the direct evaluator writes in place and into ``out=`` buffers) and
+        refuse ``method="direct"``."""
         if weights.dim() != 2 or weights.shape[1] != self.dim:
             raise ProgramError(f"{self.name}: weights must be (G, {self.dim}), got {tuple(weights.shape)}")
-        if weights.dtype != torch.float32:
-            raise ProgramError(f"{self.name}: weights must be float32, got {weights.dtype}")
+        if weights.dtype not in (torch.float32, torch.float64):
+            raise ProgramError(f"{self.name}: weights must be float32 or float64, got {weights.dtype}")
+        work = weights.dtype  # float64: the whole graph in float64
+        wide = work == torch.float64
         if len(inputs) != self.num_inputs:
             raise ProgramError(f"{self.name}: {self.num_inputs} inputs needed, got {len(inputs)}")
         device = weights.device
@@ -753,7 +782,7 @@ class Program:
                 raise ProgramError(
                     f"{self.name}: input {i} must be (S, {', '.join(map(str, shape))}), got {tuple(x.shape)}"
                 )
-            samples.append(x.to(device=device, dtype=dtype))
+            samples.append(x.to(device=device, dtype=work if wide and dtype.is_floating_point else dtype))
         if len({len(x) for x in samples}) != 1:
             raise ProgramError(f"{self.name}: the inputs hold different numbers of samples")
         if output is None:
@@ -762,28 +791,46 @@ class Program:
             names = [self._outputs[output]]
         else:
             raise ProgramError(f"{self.name}: output {output!r} is not one of 0..{self.num_outputs - 1}")
-        consts = self._device_consts.get(device)
+        consts = self._device_consts.get((device, work))
         if consts is None:
-            consts = self._device_consts[device] = {k: v.to(device) for k, v in self._consts.items()}
+            consts = self._device_consts[device, work] = {
+                k: v.to(device, work) if wide and v.is_floating_point() else v.to(device)
+                for k, v in self._consts.items()
+            }
 
         if method not in ("auto", "direct", "vmap"):
             raise ProgramError(f"{self.name}: method {method!r} is not 'auto', 'direct' or 'vmap'")
+        # float64 and autograd take the vmap path: pure operations whose dtype arguments can be
+        # retyped, where the direct evaluator writes in place and into out= (autograd cannot record that)
+        pure = wide or (
+            torch.is_grad_enabled() and (weights.requires_grad or any(x.requires_grad for x in samples))
+        )
+        if pure and method == "direct":
+            raise ProgramError(f"{self.name}: the direct evaluation is for float32 values without gradients")
+
+        def vmapped() -> tuple[torch.Tensor, ...]:
+            nodes = self._nodes_in(work)
+
+            def point(row, *sample):
+                return tuple(self._run(row, sample, consts, names, nodes))
+
+            per_sample = torch.func.vmap(point, in_dims=(None,) + (0,) * len(samples))
+            batched = torch.func.vmap(per_sample, in_dims=(0,) + (None,) * len(samples))
+            return batched(weights, *samples)
+
         result = None
-        with torch.no_grad():
-            if method != "vmap":
-                try:
-                    result = self._run_direct(weights, samples, consts, names)
-                except _NeedVmap as exc:
-                    if method == "direct":
-                        raise ProgramError(f"{self.name}: no direct evaluation: {exc}") from None
-            if result is None:
-
-                def point(row, *sample):
-                    return tuple(self._run(row, sample, consts, names))
-
-                per_sample = torch.func.vmap(point, in_dims=(None,) + (0,) * len(samples))
-                batched = torch.func.vmap(per_sample, in_dims=(0,) + (None,) * len(samples))
-                result = batched(weights, *samples)
+        if pure:
+            result = vmapped()
+        else:
+            with torch.no_grad():
+                if method != "vmap":
+                    try:
+                        result = self._run_direct(weights, samples, consts, names)
+                    except _NeedVmap as exc:
+                        if method == "direct":
+                            raise ProgramError(f"{self.name}: no direct evaluation: {exc}") from None
+                if result is None:
+                    result = vmapped()
         if output is not None or self.returns == "tensor":
             return result[0]
         return result

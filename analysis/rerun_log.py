@@ -8,6 +8,8 @@ variant). All arrays handed to Rerun are fresh copies (Rerun does not copy numpy
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -45,6 +47,23 @@ ACTOR_TD = ("time_td_actor_pc1", "Actor weight with time and TD")
 STATE_TD = ("state_td", "State with TD")
 #: The report's entity.
 REPORT = "report"
+#: Landscapes along training (``--timeline``): the entity, and (network, view title) of each.
+TIMELINE = "timeline"
+TIMELINE_NETWORKS = (("critic", "Critic match loss"), ("actor", "Actor loss"))
+#: Short titles of the indices along training (:func:`timeline_series`'s keys), and plots per row.
+INDEX_TITLES = {
+    "sharpness": "sharpness",
+    "anisotropy": "anisotropy",
+    "basin": "basin share",
+    "loss_at_checkpoint": "loss at ckpt",
+    "lambda_max": "λ_max",
+    "lambda_min": "λ_min",
+    "ratio": "λ_min/λ_max",
+    "trace": "trace",
+}
+_INDEX_COLUMNS = 4
+#: The first → last checkpoint interpolation of each network.
+INTERPOLATION = "interpolation"
 
 # --- colours and sizes -------------------------------------------------------------------------------
 
@@ -68,12 +87,11 @@ _TRAJECTORY_RED = [255, 80, 80]
 _TD_BLUE = [80, 160, 255]
 _FAINT = 90  # alpha of secondary lines
 #: Surface height as a fraction of its width (weights and losses differ in units).
-_SURFACE_ASPECT = 0.5
+SURFACE_ASPECT = 0.5
 #: Line and point radii as fractions of the surface width (or of the unit cube / data spread).
 _LINE_RADIUS = 0.004
 _CHECKPOINT_RADIUS = 0.01
 _TD_CHECKPOINT_RADIUS = 0.008
-_STATE_TD_RADIUS = 0.002
 #: Height of the static TD-by-episode plot per episode (in episode units, so the plot is 2:1).
 _TD_PLOT_HEIGHT_PER_EPISODE = 0.5
 #: Heights go logarithmic when the finite values span more than this (ratio, or magnitude if signed).
@@ -119,39 +137,16 @@ def _width(land: Landscape) -> float:
     return float(max(land.alphas[-1] - land.alphas[0], land.betas[-1] - land.betas[0]))
 
 
-def _surface_scale(land: Landscape, heights: np.ndarray) -> tuple[float, float]:
-    """Scale heights so the surface is :data:`_SURFACE_ASPECT` of its width tall."""
-    finite = heights[np.isfinite(heights)]
-    lo, hi = (finite.min(), finite.max()) if finite.size else (0.0, 1.0)
-    return lo, (_SURFACE_ASPECT * _width(land) / (hi - lo)) if hi > lo else 1.0
-
-
 def log_landscape(rec: rr.RecordingStream, path: str, land: Landscape) -> None:
     """Surface mesh, raw grid tensor, trajectory on the surface and checkpoints of one landscape."""
-    heights, rule = height_transform(land.values)
-    lo, scale = _surface_scale(land, heights)
-    aa, bb = np.meshgrid(land.alphas, land.betas, indexing="ij")
-    any_finite = np.isfinite(heights).any()
-    z = (np.nan_to_num(heights, nan=np.nanmin(heights) if any_finite else 0.0) - lo) * scale
-    vertices = np.stack([aa.ravel(), bb.ravel(), z.ravel()], axis=1).astype(np.float32)
-    na, nb = aa.shape
-    idx = np.arange(na * nb).reshape(na, nb)
-    quads = np.stack(
-        [idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1
-    )
-    triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]).astype(np.uint32)
-    span = np.nanmax(heights) - np.nanmin(heights) if any_finite else 1.0
-    colours = colormap((heights - np.nanmin(heights)) / (span if span > 0 else 1.0)).reshape(-1, 3)
-    rec.log(
-        f"{path}/surface",
-        rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles, vertex_colors=colours),
-        static=True,
-    )
+    scale = SurfaceScale.of(land.values, _width(land))
+    rec.log(f"{path}/surface", surface_mesh(land.alphas, land.betas, land.values, scale), static=True)
     rec.log(f"{path}/grid", rr.Tensor(land.values.copy(), dim_names=["alpha", "beta"]), static=True)
     # The trajectory lies on the surface: the plane's loss at each checkpoint's projection.
     coords = land.plane.coords
-    zc = (np.nan_to_num(apply_height_rule(rule, land.checkpoint_plane_values), nan=lo) - lo) * scale
-    points = np.stack([coords[:, 0], coords[:, 1], zc], axis=1).astype(np.float32)
+    points = np.stack([coords[:, 0], coords[:, 1], scale.z(land.checkpoint_plane_values)], axis=1).astype(
+        np.float32
+    )
     rec.log(
         f"{path}/trajectory",
         rr.LineStrips3D([points.copy()], colors=[_TRAJECTORY_RED], radii=[_LINE_RADIUS * _width(land)]),
@@ -185,18 +180,166 @@ def log_actor_td(rec: rr.RecordingStream, path: str, traj: ActorTDTrajectory) ->
     )
 
 
+# --- 2-D plots: a frame with named, ticked axes -----------------------------------------------------
+
+#: A 2-D plot's data are drawn into a frame [0, width] x [0, PLOT_HEIGHT] of view units (y up; the 2-D
+#: view's y points down, hence the sign flips), so that the view's bounds are known without the data.
+#: Text is drawn at a fixed pixel size, centred on its anchor: offsets are fractions of the height.
+PLOT_HEIGHT = 1.0
+#: Frame width of an ordinary plot (2:1) and of a full-width one.
+PLOT_WIDTH, WIDE_PLOT_WIDTH = 2.0, 3.6
+_AXIS_GREY = [150, 150, 150]
+_TEXT_GREY = [220, 220, 220]
+_TICKS = 5
+_TICK_LABEL_BELOW, _TICK_LABEL_LEFT = 0.09, 0.17  # x tick labels below the axis, y tick labels left
+_X_NAME_BELOW, _Y_NAME_ABOVE = 0.23, 0.13  # the x axis name under the ticks, the y name over the axis
+_LEGEND_ABOVE = 0.13  # legend entries in one line above the frame, over its right half
+
+
+@dataclass(frozen=True)
+class Axes2D:
+    """The axes of a 2-D plot: the data ranges shown, their names, whether y is log10, the frame
+    width and, for categories (bars), explicit x ticks as (position, label)."""
+
+    x_range: tuple[float, float]
+    y_range: tuple[float, float]  # in log10 units when log_y
+    x_name: str
+    y_name: str
+    log_y: bool = False
+    width: float = PLOT_WIDTH
+    x_ticks: tuple[tuple[float, str], ...] | None = None
+    x_integer: bool = False  # x counts something (episodes): whole-number ticks
+
+    def to_view(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(N, 2) float32 view positions of data points (y already log10 when ``log_y``)."""
+        (x0, x1), (y0, y1) = self.x_range, self.y_range
+        vx = (np.asarray(x, float) - x0) / ((x1 - x0) or 1.0) * self.width
+        vy = -(np.asarray(y, float) - y0) / ((y1 - y0) or 1.0) * PLOT_HEIGHT
+        return np.stack([vx, vy], axis=1).astype(np.float32)
+
+
+def nice_ticks(lo: float, hi: float, count: int = _TICKS, integer: bool = False) -> np.ndarray:
+    """About ``count`` round values within [lo, hi]: steps of 1, 2 or 5 x 10^k (at least 1 if
+    ``integer``)."""
+    if not (np.isfinite(lo) and np.isfinite(hi)) or hi <= lo:
+        return np.array([lo]) if np.isfinite(lo) else np.zeros(0)
+    raw = max((hi - lo) / max(count - 1, 1), 1.0 if integer else 0.0)
+    mag = 10.0 ** np.floor(np.log10(raw))
+    step = mag * next(m for m in (1, 2, 5, 10) if m * mag >= raw)
+    ticks = np.arange(np.ceil(lo / step) * step, hi + step * 1e-9, step)
+    return np.where(np.abs(ticks) < step * 1e-9, 0.0, ticks)
+
+
+def _tick_text(value: float, log_y: bool = False) -> str:
+    if log_y:
+        k = round(value)
+        return f"{10.0**k:g}" if -3 <= k <= 3 else f"1e{k}"
+    return f"{value:.3g}"
+
+
+def data_range(values: np.ndarray, pad: float = 0.04) -> tuple[float, float]:
+    """The finite range of ``values`` padded by ``pad`` of its span ((-1, 1) if none is finite)."""
+    finite = np.asarray(values, float)
+    finite = finite[np.isfinite(finite)]
+    if not finite.size:
+        return (-1.0, 1.0)
+    lo, hi = float(finite.min()), float(finite.max())
+    span = hi - lo if hi > lo else max(abs(lo), 1.0)
+    return (lo - pad * span, hi + pad * span)
+
+
+def log10_floor(values: np.ndarray) -> float:
+    """log10 of the largest power of ten at or below the smallest positive value (0 if none)."""
+    v = np.asarray(values, float)
+    positive = v[np.isfinite(v) & (v > 0)]
+    return float(np.floor(np.log10(positive.min()))) if positive.size else 0.0
+
+
+def log_text(rec: rr.RecordingStream, path: str, points, labels: list[str], colours) -> None:
+    """Text centred on each point (the points themselves are not drawn)."""
+    positions = np.asarray(points, np.float32).reshape(-1, 2)
+    text = rr.Points2D(positions, labels=labels, colors=colours, radii=0.0, show_labels=True)
+    rec.log(path, text, static=True)
+
+
+def axis_ticks(axes: Axes2D) -> tuple[list[tuple[float, str]], list[tuple[float, str]]]:
+    """(data value, label) of the x and the y ticks: round values, decades on a log axis, or the
+    explicit x ticks (categories)."""
+    x_ticks = axes.x_ticks
+    if x_ticks is None:
+        x_ticks = tuple((float(t), _tick_text(t)) for t in nice_ticks(*axes.x_range, integer=axes.x_integer))
+    y_values = nice_ticks(*axes.y_range)
+    if axes.log_y:  # decades only
+        y_values = np.arange(np.ceil(axes.y_range[0]), np.floor(axes.y_range[1]) + 1)
+    return list(x_ticks), [(float(t), _tick_text(t, axes.log_y)) for t in y_values]
+
+
+def log_axes(
+    rec: rr.RecordingStream, path: str, axes: Axes2D, legend: Sequence[tuple[str, Sequence[int]]] = ()
+) -> None:
+    """The frame's axes under ``path/axes``: the two axis lines with tick marks (``lines``), the
+    tick labels (``x_ticks``, ``y_ticks``), the axis names (``names``) and ``legend`` entries (name,
+    colour) as coloured text in a line above the frame (``legend``)."""
+    h, w, tick = PLOT_HEIGHT, axes.width, 0.025 * PLOT_HEIGHT
+    x_ticks, y_ticks = axis_ticks(axes)
+    xs = axes.to_view(np.array([p for p, _ in x_ticks]), np.full(len(x_ticks), axes.y_range[0]))[:, 0]
+    ys = axes.to_view(np.full(len(y_ticks), axes.x_range[0]), np.array([p for p, _ in y_ticks]))[:, 1]
+    strips = [np.array([[0, -h], [0, 0], [w, 0]], np.float32)]
+    strips += [np.array([[x, 0], [x, tick]], np.float32) for x in xs]
+    strips += [np.array([[-tick, y], [0, y]], np.float32) for y in ys]
+    thin = rr.components.Radius.ui_points(0.5)
+    rec.log(f"{path}/axes/lines", rr.LineStrips2D(strips, colors=[_AXIS_GREY], radii=thin), static=True)
+    x_at = [[x, _TICK_LABEL_BELOW * h] for x in xs]
+    log_text(rec, f"{path}/axes/x_ticks", x_at, [t for _, t in x_ticks], [_TEXT_GREY])
+    log_text(
+        rec,
+        f"{path}/axes/y_ticks",
+        [[-_TICK_LABEL_LEFT * h, y] for y in ys],
+        [t for _, t in y_ticks],
+        [_TEXT_GREY],
+    )
+    names = [(axes.x_name, [w / 2, _X_NAME_BELOW * h]), (axes.y_name, [0.0, -(1 + _Y_NAME_ABOVE) * h])]
+    names = [(n, at) for n, at in names if n]  # bars name their categories themselves
+    log_text(rec, f"{path}/axes/names", [at for _, at in names], [n for n, _ in names], [_TEXT_GREY])
+    if legend:
+        k = len(legend)
+        at = [[w * (0.5 + 0.5 * (i + 0.5) / k), -(1 + _LEGEND_ABOVE) * h] for i in range(k)]
+        log_text(rec, f"{path}/axes/legend", at, [n for n, _ in legend], [c for _, c in legend])
+
+
+def plot_bounds(width: float = PLOT_WIDTH) -> rrb.VisualBounds2D:
+    """What a 2-D plot's view shows: the frame and its axes' text, with a margin."""
+    h = PLOT_HEIGHT
+    return rrb.VisualBounds2D(x_range=(-0.45 * h, width + 0.08 * h), y_range=(-1.25 * h, 0.4 * h))
+
+
+def plot_strips(axes: Axes2D, x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
+    """A data line as view polylines, broken where a value is not finite (or not positive on a log
+    axis, where it is drawn at the bottom edge)."""
+    y = np.asarray(y, float)
+    if axes.log_y:
+        y = np.log10(np.where(y > 0, y, 10.0 ** axes.y_range[0]))
+    ok = np.isfinite(y) & np.isfinite(np.asarray(x, float))
+    points = axes.to_view(x, y)
+    runs = np.split(np.arange(len(y)), np.flatnonzero(np.diff(ok.astype(int))) + 1)
+    return [points[r] for r in runs if len(r) and ok[r[0]]]
+
+
 def log_state_td(rec: rr.RecordingStream, path: str, st: StateTD) -> None:
-    """State PC1 (x) against TD error (y) as a 2-D scatter, coloured by training time."""
-    td = np.nan_to_num(st.td_error)
-    scale_y = np.ptp(st.pc1) / np.ptp(td) if np.ptp(td) > 0 else 1.0
-    pts = np.stack([st.pc1, -td * scale_y], axis=1).astype(np.float32)  # y down in 2-D views
+    """State PC1 (x) against TD error (y) as a 2-D scatter with named axes, coloured by training time."""
+    td = np.asarray(st.td_error, float)
+    share = st.explained_variance
+    x_name = f"state PC1 ({share:.0%} of the state variance)" if np.isfinite(share) else "state PC1"
+    axes = Axes2D(data_range(st.pc1), data_range(td), x_name, "TD error")
+    ok = np.isfinite(td) & np.isfinite(st.pc1)
+    time = colormap(np.linspace(0, 1, len(td)))[ok]
     rec.log(
         path,
-        rr.Points2D(
-            pts, colors=colormap(np.linspace(0, 1, len(pts))), radii=_STATE_TD_RADIUS * np.ptp(st.pc1)
-        ),
+        rr.Points2D(axes.to_view(st.pc1[ok], td[ok]), colors=time, radii=rr.components.Radius.ui_points(1.5)),
         static=True,
     )
+    legend = [("early in training", colormap(np.array([0.55]))[0]), ("late", colormap(np.array([1.0]))[0])]
+    log_axes(rec, path, axes, legend)
 
 
 def td_plot_strips(episodes: np.ndarray, series: list[np.ndarray], height: float) -> tuple[list, float]:
@@ -224,18 +367,22 @@ def td_plot_height(n_episodes: int) -> float:
 
 
 def log_td_by_episode(rec: rr.RecordingStream, path: str, td: dict) -> None:
+    """Mean TD error per episode ± one standard deviation: a static 2-D plot with named axes at
+    ``path/plot``, and the same series as scalars on the ``episode`` timeline. The plot is static
+    because a viewer shows one timeline at a time and the run's other views use ``sim_time``."""
     episodes = np.asarray(td["episode"], dtype=np.int64)
     mean, std = np.asarray(td["mean_td"], float), np.asarray(td["std_td"], float)
-    strips, _ = td_plot_strips(episodes, [mean, mean + std, mean - std], td_plot_height(len(episodes)))
-    rec.log(
-        f"{path}/plot",
-        rr.LineStrips2D(
-            strips,
-            colors=[_TD_BLUE, [*_TD_BLUE, _FAINT], [*_TD_BLUE, _FAINT]],
-            labels=["mean TD", "mean + std", "mean − std"],
-        ),
-        static=True,
-    )
+    lines = [mean, mean + std, mean - std]
+    y_range = data_range(np.concatenate(lines))
+    axes = Axes2D(data_range(episodes), y_range, "episode", "TD error", x_integer=True)
+    faint = [*_TD_BLUE, _FAINT]
+    strips, colours = [], []
+    for values, colour in zip(lines, [_TD_BLUE, faint, faint]):
+        pieces = plot_strips(axes, episodes, values)
+        strips += pieces
+        colours += [colour] * len(pieces)
+    rec.log(f"{path}/plot", rr.LineStrips2D(strips, colors=colours), static=True)
+    log_axes(rec, f"{path}/plot", axes, [("mean TD", _TD_BLUE), ("mean ± std", [120, 150, 190])])
     times = [rr.TimeColumn("episode", sequence=episodes)]
     for name, values in (
         ("mean", mean),
@@ -258,8 +405,11 @@ def trace_views(traces: dict | None = None) -> tuple[tuple[str, str, list[str]],
 
 
 def log_traces(rec: rr.RecordingStream, path: str, traces: dict) -> None:
-    """The last episode's traces (:func:`trace_views`) against sim time (timeline ``sim_time``)."""
+    """The last episode's traces (:func:`trace_views`) against sim time (timeline ``sim_time``), and
+    on ``step`` too (where recorded), so that they show whichever of the two the viewer is on."""
     times = [rr.TimeColumn("sim_time", duration=np.asarray(traces["sim_time"], dtype=np.float64))]
+    if "step" in traces:
+        times.append(rr.TimeColumn("step", sequence=np.asarray(traces["step"], dtype=np.int64)))
     for name, _title, labels in trace_views(traces):
         values = np.asarray(traces[name], dtype=np.float64)
         rec.log(f"{path}/{name}", rr.SeriesLines(names=labels), static=True)
@@ -285,6 +435,11 @@ class RunRows(NamedTuple):
     traces: rrb.Horizontal  # Quaternions, Angular velocity, Control torque (last episode)
     surfaces: rrb.Horizontal  # Critic match loss landscape, Actor loss landscape (+ training losses)
     td: rrb.Horizontal  # TD by episode, Actor weight with time and TD, State with TD
+
+
+def plot_view(origin: str, name: str, width: float = PLOT_WIDTH) -> rrb.Spatial2DView:
+    """A 2-D view of a plot drawn with :func:`log_axes`, framed on its axes."""
+    return rrb.Spatial2DView(origin=origin, name=name, visual_bounds=plot_bounds(width))
 
 
 def surface_keys(trained_loss: bool = False) -> tuple[str, ...]:
@@ -317,30 +472,98 @@ def run_rows(
         surfaces=row("Loss surfaces", *surfaces),
         td=row(
             "TD",
-            rrb.Spatial2DView(origin=f"{root}/{TD_BY_EPISODE[0]}/plot", name=TD_BY_EPISODE[1]),
+            plot_view(f"{root}/{TD_BY_EPISODE[0]}/plot", TD_BY_EPISODE[1]),
             rrb.Spatial3DView(origin=f"{root}/{ACTOR_TD[0]}", name=ACTOR_TD[1]),
-            rrb.Spatial2DView(origin=f"{root}/{STATE_TD[0]}", name=STATE_TD[1]),
+            plot_view(f"{root}/{STATE_TD[0]}", STATE_TD[1]),
         ),
     )
 
 
 def run_views(
-    root: str, name: str, *, trained_loss: bool = False, traces: dict | None = None
-) -> list[rrb.Horizontal]:
-    """The rows of :func:`run_rows` as tabs named after the run: surfaces, TD, last episode."""
+    root: str,
+    name: str,
+    *,
+    trained_loss: bool = False,
+    traces: dict | None = None,
+    timeline: Sequence[str] = (),
+) -> list[rrb.Container]:
+    """The rows of :func:`run_rows` as tabs named after the run: surfaces, TD, last episode, and with
+    ``timeline`` (the indices of a timeline, :func:`timeline_series`'s keys) the landscapes along
+    training and their indices."""
     rows = run_rows(root, label=name, trained_loss=trained_loss, traces=traces)
-    return [rows.surfaces, rows.td, rows.traces]
+    views = [rows.surfaces, rows.td, rows.traces, interpolation_views(root, name)]
+    return views + (timeline_views(root, name, timeline) if timeline else [])
+
+
+def interpolation_views(root: str, name: str) -> rrb.Horizontal:
+    """The tab of the first → last checkpoint interpolations, one plot per network."""
+    return rrb.Horizontal(
+        *(plot_view(f"{root}/{INTERPOLATION}/{network}", f"{title}, first → last checkpoint")
+          for network, title in TIMELINE_NETWORKS),
+        name=f"{name}: First → last",
+    )  # fmt: skip
+
+
+def log_interpolation(rec: rr.RecordingStream, path: str, line) -> None:
+    """An :class:`analysis.interpolation.Interpolation` as a static 2-D plot of L(t), t = 0 (the
+    first checkpoint) and t = 1 (the last) marked."""
+    axes = Axes2D(data_range(line.t), data_range(line.values), "t (0: first checkpoint, 1: last)", "loss")
+    rec.log(
+        f"{path}/line",
+        rr.LineStrips2D(plot_strips(axes, line.t, line.values), colors=[_TD_BLUE]),
+        static=True,
+    )
+    ends = axes.to_view(np.array([0.0, 1.0]), np.array([line.loss_a, line.loss_b]))
+    rec.log(
+        f"{path}/ends",
+        rr.Points2D(ends, colors=[_TRAJECTORY_RED], radii=rr.components.Radius.ui_points(4.0),
+                    labels=[f"step {line.steps[0]}", f"step {line.steps[1]}"]),
+        static=True,
+    )  # fmt: skip
+    log_axes(rec, path, axes)
+
+
+def timeline_views(root: str, name: str, indices: Sequence[str]) -> list[rrb.Container]:
+    """Two tabs: the critic's and the actor's surface along training (scrub ``step``), and one plot
+    per index and network over training."""
+    surfaces = rrb.Horizontal(
+        *(
+            rrb.Spatial3DView(origin=f"{root}/{TIMELINE}/{network}", name=f"{title} along training")
+            for network, title in TIMELINE_NETWORKS
+        ),
+        name=f"{name}: Along training",
+    )
+    plots = rrb.Grid(
+        *(
+            rrb.TimeSeriesView(
+                origin=f"{root}/{TIMELINE}/{network}/indices/{index}",
+                name=f"{network}: {INDEX_TITLES.get(index, index)}",
+            )
+            for network, _ in TIMELINE_NETWORKS
+            for index in indices
+        ),
+        grid_columns=_INDEX_COLUMNS,
+        name=f"{name}: Indices along training",
+    )
+    return [surfaces, plots]
 
 
 def blueprint(
-    root: str = "analysis", name: str = "run", *, trained_loss: bool = False, traces: dict | None = None
+    root: str = "analysis",
+    name: str = "run",
+    *,
+    trained_loss: bool = False,
+    traces: dict | None = None,
+    timeline: Sequence[str] = (),
 ) -> rrb.Blueprint:
-    """The layout of one analysed run: the tabs of :func:`run_views` and the report."""
+    """The layout of one analysed run: the tabs of :func:`run_views` and the report. With a timeline
+    the viewer opens on the ``step`` timeline, along which its surfaces are logged."""
     return rrb.Blueprint(
         rrb.Tabs(
-            *run_views(root, name, trained_loss=trained_loss, traces=traces),
+            *run_views(root, name, trained_loss=trained_loss, traces=traces, timeline=timeline),
             rrb.TextDocumentView(origin=f"{root}/{REPORT}", name="Report"),
         ),
+        *([rrb.TimePanel(timeline="step", state="collapsed")] if timeline else []),
         collapse_panels=True,
     )
 
@@ -356,3 +579,109 @@ def log_run(rec: rr.RecordingStream, root: str, a: RunAnalysis) -> None:
     log_state_td(rec, f"{root}/{STATE_TD[0]}", a.state_td)
     log_td_by_episode(rec, f"{root}/{TD_BY_EPISODE[0]}", a.td_by_episode)
     log_traces(rec, f"{root}/{LAST_EPISODE}", a.traces)
+    for tl in a.timelines():
+        log_timeline(rec, f"{root}/{TIMELINE}/{tl.network}", tl)
+    for network, line in (a.interpolations or {}).items():
+        log_interpolation(rec, f"{root}/{INTERPOLATION}/{network}", line)
+
+
+# --- landscapes along training (``--timeline``) ---------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SurfaceScale:
+    """How losses become a surface's heights and colours: the height rule of :func:`height_transform`,
+    the lowest height, the factor that makes the surface :data:`SURFACE_ASPECT` of its width tall
+    (weights and losses differ in units), and the colour range. Made from one surface's values, or
+    from several at once (a timeline's K surfaces), so that they share axes and colours."""
+
+    rule: str
+    lo: float
+    factor: float
+    colour_span: float
+
+    @classmethod
+    def of(cls, values: np.ndarray, width: float) -> SurfaceScale:
+        """The scale of ``values`` (one surface (A, B), or several stacked (K, A, B)) of grid width
+        ``width`` (the larger side, in weight units)."""
+        heights, rule = height_transform(np.asarray(values, float))
+        finite = heights[np.isfinite(heights)]
+        lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+        span = hi - lo if hi > lo else 0.0
+        return cls(rule, lo, SURFACE_ASPECT * width / span if span else 1.0, span or 1.0)
+
+    def z(self, values: np.ndarray) -> np.ndarray:
+        """Display heights of loss values (a non-finite one at the bottom)."""
+        heights = apply_height_rule(self.rule, np.asarray(values, float))
+        return (np.nan_to_num(heights, nan=self.lo) - self.lo) * self.factor
+
+    def colours(self, values: np.ndarray) -> np.ndarray:
+        """Viridis colours of loss values over the scale's range (grey where not finite)."""
+        return colormap(
+            (apply_height_rule(self.rule, np.asarray(values, float)) - self.lo) / self.colour_span
+        )
+
+
+def surface_mesh(alphas: np.ndarray, betas: np.ndarray, values: np.ndarray, scale: SurfaceScale) -> rr.Mesh3D:
+    """The surface ``values[i, j]`` at (``alphas[i]``, ``betas[j]``) as a mesh, in ``scale``'s
+    heights and colours."""
+    aa, bb = np.meshgrid(alphas, betas, indexing="ij")
+    vertices = np.stack([aa.ravel(), bb.ravel(), scale.z(values).ravel()], axis=1).astype(np.float32)
+    idx = np.arange(aa.size).reshape(aa.shape)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], axis=-1).reshape(-1, 4)
+    triangles = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]).astype(np.uint32)
+    colours = scale.colours(values).reshape(-1, 3)
+    return rr.Mesh3D(vertex_positions=vertices, triangle_indices=triangles, vertex_colors=colours)
+
+
+def log_timeline(rec: rr.RecordingStream, path: str, tl) -> SurfaceScale:
+    """An :class:`analysis.timeline.Timeline`: each surface and its checkpoint's marker logged at the
+    checkpoint's ``step`` (scrub the timeline to animate them), the marker's path through training
+    (static), and the surfaces' indices as time series on ``step``."""
+    first = tl.surfaces[0]
+    scale = SurfaceScale.of(tl.values(), _width(first))
+    coords = tl.coords
+    marks = np.array([land.checkpoint_plane_values[0] for land in tl.surfaces])
+    points = np.stack([coords[:, 0], coords[:, 1], scale.z(marks)], axis=1).astype(np.float32)
+    width = _width(first)
+    for k, land in enumerate(tl.surfaces):
+        rec.set_time("step", sequence=int(tl.steps[k]))
+        rec.log(f"{path}/surface", surface_mesh(land.alphas, land.betas, land.values, scale))
+        marker = rr.Points3D(
+            points[k : k + 1].copy(),
+            colors=[_TRAJECTORY_RED],
+            radii=2 * _CHECKPOINT_RADIUS * width,
+            labels=[f"step {int(tl.steps[k])}"],
+        )
+        rec.log(f"{path}/checkpoint", marker)
+    rec.log(
+        f"{path}/path",
+        rr.LineStrips3D([points.copy()], colors=[_TRAJECTORY_RED], radii=[_LINE_RADIUS * width]),
+        static=True,
+    )
+    steps = rr.TimeColumn("step", sequence=np.asarray(tl.steps, np.int64))
+    for name, series in timeline_series(tl).items():
+        rec.send_columns(
+            f"{path}/indices/{name}", indexes=[steps], columns=rr.Scalars.columns(scalars=series)
+        )
+    return scale
+
+
+def timeline_series(tl) -> dict[str, np.ndarray]:
+    """The time series of a timeline's indices (fresh float64 arrays, NaN where an index is absent)."""
+
+    def column(key: str) -> np.ndarray:
+        return np.array([np.nan if idx[key] is None else float(idx[key]) for idx in tl.indices])
+
+    out = {
+        "sharpness": column("sharpness"),
+        "anisotropy": column("anisotropy"),
+        "basin": column("basin_fraction"),
+    }
+    out["loss_at_checkpoint"] = np.array(
+        [land.checkpoint_values[0] for land in tl.surfaces], dtype=np.float64
+    )
+    for name, values in tl.hessian.items():
+        if name != "trace_stderr":  # in the report and the .npz; a plot of its own would say little
+            out[name] = np.asarray(values, dtype=np.float64).copy()
+    return out

@@ -21,9 +21,20 @@ from analysis.grids import (
     check_resolution,
     critic_landscape,
 )
+from analysis.hessian import HessianSpectrum, hessian_plane, hessian_spectrum
 from analysis.indices import BASIN_LEVEL, landscape_indices
+from analysis.interpolation import Interpolation, first_to_last, interpolation_t, paper_loss
 from analysis.networks import check_device
 from analysis.recorded import RecordedTask, objective, policy_distribution, training_loss
+from analysis.timeline import (
+    HESSIAN_K,
+    HESSIAN_SAMPLES,
+    HESSIAN_TOL,
+    HESSIAN_TRACE_PROBES,
+    MIN_TIMELINE,
+    Timeline,
+    timeline,
+)
 from analysis.trajectories import ActorTDTrajectory, StateTD
 from telemetry import Recording, open_recording
 from telemetry.files import refuse_existing, replaced_whole
@@ -55,6 +66,14 @@ class AnalysisOptions:
         critic_output: which output of a multi-output critic (e.g. 1: SB3's second Q-head).
         entropy: the actor's surface with SAC's entropy term, mean α log π(ã|x) − Q(x, ã) (a
             stochastic actor recorded with its distribution); the deterministic mean action otherwise.
+        timeline: also K landscapes of each network along training (:mod:`analysis.timeline`), on
+            the run's planes; 0: none.
+        directions: the planes of the landscapes: "pca" (the trajectory's), "random"
+            (filter-normalised) or "hessian" (the top two Hessian eigenvectors at the final
+            checkpoint, :func:`analysis.hessian.hessian_plane`).
+        hessian: the Hessian's λ_max, λ_min, ratio and trace at the final checkpoint of each network
+            (and with ``timeline``, at each of its checkpoints).
+        progress: a progress bar (stderr) for the timeline's surfaces.
     """
 
     resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
@@ -65,17 +84,26 @@ class AnalysisOptions:
     critic: str = "critic"
     critic_output: int = 0
     entropy: bool = False
+    timeline: int = 0
+    directions: str = "pca"
+    hessian: bool = False
+    progress: bool = False
 
     def __post_init__(self) -> None:
         check_resolution(self.resolution)
         check_device(self.device)
+        if self.directions not in DIRECTIONS:
+            raise AnalysisError(f"directions must be one of {', '.join(DIRECTIONS)}, got {self.directions!r}")
+        if self.timeline and self.timeline < MIN_TIMELINE:
+            raise AnalysisError(f"--timeline needs at least {MIN_TIMELINE} landscapes, got {self.timeline}")
         for name in ("samples", "probes"):
             if getattr(self, name) < 1:
                 raise AnalysisError(f"{name} must be positive, got {getattr(self, name)}")
 
     @property
     def grid(self) -> GridOptions:
-        return GridOptions(resolution=self.resolution, device=self.device)
+        planes = "pca" if self.directions == "hessian" else self.directions  # a Hessian plane is passed in
+        return GridOptions(resolution=self.resolution, device=self.device, directions=planes)
 
 
 @dataclass
@@ -102,6 +130,16 @@ class RunAnalysis:
     actor_trained: Landscape | None = None
     critic_trained_indices: dict | None = None
     actor_trained_indices: dict | None = None
+    # with options.timeline: K surfaces of each network along training, on the planes above
+    critic_timeline: Timeline | None = None
+    actor_timeline: Timeline | None = None
+    # with options.hessian: the curvature at each network's final checkpoint
+    curvature: dict[str, HessianSpectrum] | None = None
+    # the paper's loss along the straight line from each network's first checkpoint to its last
+    interpolations: dict[str, Interpolation] | None = None
+
+    def timelines(self) -> list[Timeline]:
+        return [t for t in (self.critic_timeline, self.actor_timeline) if t is not None]
 
     def surfaces(self) -> list[tuple[str, Landscape, dict]]:
         """(key, landscape, indices) of every surface computed, the paper's first; the keys are those
@@ -124,10 +162,29 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
     if options.entropy:  # likewise if the actor has no recorded distribution
         policy_distribution(recording)
     judge = dict(critic=options.critic, critic_output=options.critic_output)
+    planes = dict.fromkeys(("critic", "actor"))
+    if options.directions == "hessian":
+        planes = {
+            network: hessian_plane(recording, network, **_HESSIAN_AT_FINAL, **judge) for network in planes
+        }
     critic = critic_landscape(recording, grid, samples=options.samples, critic=options.critic,
-                              output=options.critic_output)  # fmt: skip
-    actor = actor_landscape(recording, grid, probes=options.probes, entropy=options.entropy, **judge)
+                              output=options.critic_output, plane=planes["critic"])  # fmt: skip
+    actor = actor_landscape(
+        recording, grid, probes=options.probes, entropy=options.entropy, plane=planes["actor"], **judge
+    )
     trained = {}
+    if options.hessian:
+        trained["curvature"] = {
+            network: hessian_spectrum(
+                recording,
+                network,
+                k=HESSIAN_K,
+                trace_probes=HESSIAN_TRACE_PROBES,
+                **_HESSIAN_AT_FINAL,
+                **judge,
+            )
+            for network in ("critic", "actor")
+        }
     if options.trained_loss:
         critic_trained = critic_landscape(
             recording, grid, samples=options.samples, loss="trained", plane=critic.plane,
@@ -142,9 +199,14 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
             critic_trained_indices=landscape_indices(critic_trained),
             actor_trained_indices=landscape_indices(actor_trained),
         )
-    label = recording.metadata.get("variant", "") or recording.run_id[:_SHORT_RUN_ID]
-    if recording.seed is not None:
-        label = f"{label}-seed{recording.seed}"
+    if options.timeline:
+        trained.update(_timelines(recording, options, grid, critic, actor))
+    sizes = dict(samples=options.samples, probes=options.probes, device=options.device)
+    trained["interpolations"] = {
+        network: first_to_last(paper_loss(recording, network, **sizes, **judge), interpolation_t())
+        for network in ("critic", "actor")
+    }
+    label = run_label(recording)
     return RunAnalysis(
         recording_path=recording.path,
         run_id=recording.run_id,
@@ -164,6 +226,38 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
         objective=objective(recording),
         **trained,
     )
+
+
+#: The Hessian at the final checkpoint (``--hessian``, ``--directions hessian``): as along training.
+_HESSIAN_AT_FINAL = dict(samples=HESSIAN_SAMPLES, probes=HESSIAN_SAMPLES, tol=HESSIAN_TOL)
+#: The planes ``--directions`` offers.
+DIRECTIONS = ("pca", "random", "hessian")
+
+
+def run_label(recording: Recording) -> str:
+    """A run's label: its variant (or the start of its run id) and seed, e.g. ``target-seed0``."""
+    label = recording.metadata.get("variant", "") or recording.run_id[:_SHORT_RUN_ID]
+    return f"{label}-seed{recording.seed}" if recording.seed is not None else label
+
+
+def _timelines(
+    recording: Recording, options: AnalysisOptions, grid: GridOptions, critic: Landscape, actor: Landscape
+) -> dict:
+    """The critic's and the actor's timelines, on the planes of their landscapes, with one progress
+    bar for all their surfaces."""
+    from tqdm import tqdm
+
+    count = sum(min(options.timeline, len(land.checkpoint_steps)) for land in (critic, actor))
+    judge = dict(critic=options.critic, critic_output=options.critic_output)
+    with tqdm(total=count, desc="timeline surfaces", unit="surface", disable=not options.progress) as bar:
+        return {
+            "critic_timeline": timeline(recording, "critic", options.timeline, grid, plane=critic.plane,
+                                        samples=options.samples, progress=bar.update, hessian=options.hessian,
+                                        **judge),
+            "actor_timeline": timeline(recording, "actor", options.timeline, grid, plane=actor.plane,
+                                       samples=options.probes, progress=bar.update, hessian=options.hessian,
+                                       **judge),
+        }  # fmt: skip
 
 
 # --- words for numbers (never "nan" or "inf") ----------------------------------------------------------
@@ -192,8 +286,8 @@ def anisotropy_text(indices: dict) -> str:
 
 def _plane_kind_text(land: Landscape) -> str:
     """Which kind of plane, and for a random one, why."""
-    if land.plane.kind == "pca":
-        return "PCA plane"
+    if land.plane.kind in ("pca", "hessian"):
+        return f"{'PCA' if land.plane.kind == 'pca' else 'Hessian'} plane"
     return "random plane" if land.info["moved"] else f"random plane: the {land.info['network']} never moved"
 
 
@@ -202,6 +296,11 @@ def plane_text(land: Landscape) -> str:
     n, steps = len(land.checkpoint_steps), land.checkpoint_steps
     if land.plane.kind == "pca":
         return f"trajectory PCA of {n} checkpoints (steps {steps[0]}–{steps[-1]}), origin = final checkpoint"
+    if land.plane.kind == "hessian":
+        return (
+            "the top two Hessian eigenvectors of the paper's loss at the final checkpoint (the origin), "
+            f"{n} checkpoints (steps {steps[0]}–{steps[-1]}) projected"
+        )
     if not land.info["moved"]:
         return (
             f"{_plane_kind_text(land)} ({n} identical checkpoints), so PCA has no plane; "
@@ -211,9 +310,11 @@ def plane_text(land: Landscape) -> str:
 
 
 def explained_variance_text(land: Landscape) -> str:
+    ratio = land.plane.explained_variance_ratio
     if land.plane.kind == "pca":
-        ratio = land.plane.explained_variance_ratio
         return f"PC1 {ratio[0]:.1%}, PC2 {ratio[1]:.1%}"
+    if land.plane.kind == "hessian" and np.all(np.isfinite(ratio)):
+        return f"of the trajectory's variance, direction 1 {ratio[0]:.1%}, direction 2 {ratio[1]:.1%}"
     return f"none ({_plane_kind_text(land)})"
 
 
@@ -275,7 +376,7 @@ def _surface_lines(key: str, land: Landscape, idx: dict) -> list[str]:
     critic = land.info["network"] == "critic"
     residuals = (
         f"median {np.median(p.residuals):.3f}, max {np.max(p.residuals):.3f}"
-        if p.kind == "pca"
+        if p.kind in ("pca", "hessian")
         else "none (a random plane is not fitted to the checkpoints)"
     )
     shown = REPORTED_CHECKPOINTS
@@ -307,6 +408,61 @@ def _surface_lines(key: str, land: Landscape, idx: dict) -> list[str]:
     ]
 
 
+def _interpolation_lines(lines_by_network: dict[str, Interpolation]) -> list[str]:
+    """The paper's loss on the straight line from the first checkpoint to the last (Goodfellow et al.)."""
+    lines = ["## From the first checkpoint to the last, in a straight line", ""]
+    for network, line in lines_by_network.items():
+        barrier = "none (never above the worse end)" if line.barrier == 0 else fmt(line.barrier)
+        lines.append(
+            f"- {network} (steps {line.steps[0]} → {line.steps[1]}, ‖Δw‖ {fmt(line.distance)}): L(0) "
+            f"{fmt(line.loss_a)}, L(1) {fmt(line.loss_b)}, max over t ∈ [{line.t[0]:g}, {line.t[-1]:g}] "
+            f"{fmt(np.nanmax(line.values))}; "
+            f"barrier max L(t) − max(L(0), L(1)) on [0, 1]: {barrier}"
+        )
+    return [*lines, ""]
+
+
+def _curvature_lines(spectra: dict[str, HessianSpectrum]) -> list[str]:
+    """The Hessian at each network's final checkpoint, in words."""
+    lines = ["## Curvature at the final checkpoints (Hessian)", ""]
+    for network, h in spectra.items():
+        lines += [
+            f"- {network} (step {h.step}): λ_max {fmt(h.lambda_max)}, λ_min {fmt(h.lambda_min)}, "
+            f"λ_min/λ_max {fmt(h.ratio)}, trace {fmt(h.trace)} ± {fmt(h.trace_stderr)} (Hutchinson, "
+            f"{HESSIAN_TRACE_PROBES} probes); top {len(h.eigenvalues)}: "
+            + ", ".join(fmt(v) for v in h.eigenvalues),
+            f"  - of {h.description}; Lanczos to {HESSIAN_TOL:g} relative",
+        ]
+    return [*lines, ""]
+
+
+def _timeline_lines(tl: Timeline) -> list[str]:
+    """A table of one network's landscapes along training: step, sample window and indices."""
+    first, judged = tl.surfaces[0], tl.judge_steps is not None
+    header = "| step | samples from steps | loss at the checkpoint | sharpness | anisotropy | basin |"
+    if tl.hessian:
+        header += " λ_max | λ_min | λ_min/λ_max | trace |"
+    lines = [
+        f"## {tl.network.capitalize()} landscapes along training ({len(tl.steps)} checkpoints)",
+        "",
+        f"- loss: {first.loss}, each surface on the samples of its own window of the run (the steps nearer "
+        "to its checkpoint than to any other); all on the plane above, so they are comparable",
+        "",
+        header + (" judged by the critic of step |" if judged else ""),
+        "|---" * (header.count("|") - 1 + judged) + "|",
+    ]
+    for k, (land, idx) in enumerate(zip(tl.surfaces, tl.indices)):
+        row = (
+            f"| {tl.steps[k]} | {tl.windows[k][0]}–{tl.windows[k][1]} | {fmt(land.checkpoint_values[0])} | "
+            f"{fmt(idx['sharpness'])} | {anisotropy_text(idx)} | {idx['basin_fraction']:.1%} |"
+        )
+        if tl.hessian:
+            h = {name: tl.hessian[name][k] for name in ("lambda_max", "lambda_min", "ratio", "trace")}
+            row += " " + " | ".join(fmt(v) for v in h.values()) + " |"
+        lines.append(row + (f" {tl.judge_steps[k]} |" if judged else ""))
+    return [*lines, ""]
+
+
 def report_markdown(a: RunAnalysis) -> str:
     """The run's report: the task, then per surface the loss it shows, its plane, explained
     variance, span, grid range, residuals and indices, then the trajectories."""
@@ -320,6 +476,12 @@ def report_markdown(a: RunAnalysis) -> str:
     ]
     for key, land, idx in a.surfaces():
         lines += _surface_lines(key, land, idx)
+    if a.interpolations:
+        lines += _interpolation_lines(a.interpolations)
+    if a.curvature:
+        lines += _curvature_lines(a.curvature)
+    for tl in a.timelines():
+        lines += _timeline_lines(tl)
     td = a.td_by_episode
     last_time = a.traces["sim_time"][-1] if len(a.traces["sim_time"]) else 0.0
     lines += [
@@ -351,6 +513,14 @@ def _last_episode_line(a: RunAnalysis, last_time: float) -> str:
     )
 
 
+#: The indices of each timeline surface saved as (K,) arrays (NaN where an index does not exist).
+TIMELINE_INDICES = ("sharpness", "anisotropy", "basin_fraction", "min", "max", "loss_at_origin")
+
+
+def _number(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
 def save_arrays(a: RunAnalysis, path: Path) -> None:
     """The results as ``.npz`` for scripts: per surface (prefix ``critic``, ``actor``, and with the
     trained loss ``critic_trained``, ``actor_trained``) its grid, plane (``_plane_kind`` "pca" or
@@ -377,6 +547,33 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
                 f"{prefix}_sample_steps": land.sample_steps,
             }
         )
+    for tl in a.timelines():
+        prefix = f"timeline_{tl.network}"
+        arrays[f"{prefix}_steps"], arrays[f"{prefix}_windows"] = tl.steps, tl.windows
+        arrays[f"{prefix}_values"], arrays[f"{prefix}_coords"] = tl.values(), tl.coords
+        for name in ("checkpoint_values", "checkpoint_plane_values"):
+            arrays[f"{prefix}_{name}"] = np.array([getattr(land, name)[0] for land in tl.surfaces])
+        for name in TIMELINE_INDICES:
+            arrays[f"{prefix}_{name}"] = np.array([_number(idx[name]) for idx in tl.indices])
+        if tl.judge_steps is not None:
+            arrays[f"{prefix}_judge_steps"] = tl.judge_steps
+        for name, series in tl.hessian.items():
+            arrays[f"{prefix}_{name}"] = series
+    for network, line in (a.interpolations or {}).items():
+        for name in ("t", "values", "steps", "distance", "barrier"):
+            arrays[f"interpolation_{network}_{name}"] = np.asarray(getattr(line, name))
+    for network, h in (a.curvature or {}).items():
+        for name in (
+            "step",
+            "eigenvalues",
+            "lambda_max",
+            "lambda_min",
+            "trace",
+            "trace_stderr",
+            "sample_steps",
+        ):
+            arrays[f"hessian_{network}_{name}"] = np.asarray(getattr(h, name))
+        arrays[f"hessian_{network}_ratio"] = np.asarray(_number(h.ratio))
     arrays.update({f"actor_td_{k}": np.asarray(v) for k, v in vars(a.actor_td).items()})
     arrays.update({f"state_td_{k}": np.asarray(v) for k, v in vars(a.state_td).items()})
     arrays.update({f"td_by_episode_{k}": np.asarray(v) for k, v in a.td_by_episode.items()})
@@ -403,8 +600,13 @@ def analyse_file(
         result = analyse(recording, options)
     rec = rr.RecordingStream(result.application_id, recording_id=result.run_id)
     with replaced_whole(out) as tmp:  # an interrupted analysis leaves no half file
+        timeline = tuple(rerun_log.timeline_series(result.critic_timeline)) if result.critic_timeline else ()
         blueprint = rerun_log.blueprint(
-            ANALYSIS_ROOT, result.label, trained_loss=options.trained_loss, traces=result.traces
+            ANALYSIS_ROOT,
+            result.label,
+            trained_loss=options.trained_loss,
+            traces=result.traces,
+            timeline=timeline,
         )
         rec.save(str(tmp), default_blueprint=blueprint)
         rerun_log.log_run(rec, ANALYSIS_ROOT, result)

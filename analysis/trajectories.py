@@ -147,13 +147,17 @@ def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
 
 
 def last_episode_traces(recording: Recording) -> dict[str, np.ndarray]:
-    """The last episode's states and actions against sim time: for the spacecraft its quaternion,
-    angular velocity and applied torque; for a user's agent ``state`` and ``action`` (of the first
-    environment, where a vector env recorded several)."""
+    """The last episode's states and actions against sim time (and their ``step``): for the
+    spacecraft its quaternion, angular velocity and applied torque; for a user's agent ``state`` and
+    ``action`` (of the first environment, where a vector env recorded several)."""
     train = train_steps(recording)
     rows = train["env"] == 0 if "env" in train else np.ones(len(train["step"]), bool)
     last = rows & (train["episode"] == train["episode"][rows].max())
-    out = {"episode": int(train["episode"][rows].max()), "sim_time": train["sim_time"][last]}
+    out = {
+        "episode": int(train["episode"][rows].max()),
+        "sim_time": train["sim_time"][last],
+        "step": train["step"][last],
+    }
     if is_spacecraft(recording):
         out.update(
             quaternion=train["state"][last, STATE_QUATERNION],

@@ -46,7 +46,7 @@ from analysis.networks import ProgramNetwork
 from analysis.planes import random_plane
 from analysis.programs import Program, export_program
 from analysis.recorded import spread
-from analysis.run import analyse_file
+from analysis.run import AnalysisOptions, analyse_file
 from telemetry import FieldSpec, Recorder, open_recording
 
 HIDDEN, INPUTS, SAMPLES, RES = 64, 10, 2048, 51
@@ -56,6 +56,7 @@ BLOCK = 5000  # steps recorded per call
 RUN_STEPS, RUN_CHECKPOINTS = 500_000, 1_100  # a paper-shaped run
 TD3_OBS, TD3_ACT, TD3_HIDDEN = 3, 1, 256  # CleanRL's TD3 critic at Pendulum-v1's sizes
 TD3_RES, TD3_SAMPLES = 21, 2048  # its grid: small enough that the per-point loop stays short
+TIMELINE = 20  # landscapes along training in the long analyze (issue #13)
 
 
 def best(fn, repeat=5) -> float:
@@ -282,12 +283,27 @@ def main() -> None:
             grid(program_loss)  # warm-up of the generic path
             # the same chunk of grid points per batched call as the analyzer (its default memory budget)
             chunk = grid_chunk(loss.point_bytes)
+            # Li et al.'s loop on the paper's critic as a module, with the recorded critic's layout
+            module = Critic(HIDDEN, MAX_TORQUE)
+            obs, act = inputs[:, :7], inputs[:, 7:]
+
+            def loop():
+                return per_point_loop(module, land.plane, land.alphas, land.betas, obs, act, targets)
+
+            def reference():  # the batched grid without the plane's algebra
+                return evaluate_plane(land.plane, land.alphas, land.betas, loss, device=torch.device("cpu"),
+                                      reference=True)  # fmt: skip
+
             # interleaved, best of each: this machine's speed drifts by tens of percent within a minute
-            grid_s = program_s = math.inf
+            grid_s = program_s = loop_s = reference_s = math.inf
             flops, tanhs = 0.0, 0.0
             for _ in range(repeat):
                 t, mlp_values = timed(grid)
                 grid_s = min(grid_s, t)
+                t, loop_values = timed(loop)
+                loop_s = min(loop_s, t)
+                t, reference_values = timed(reference)
+                reference_s = min(reference_s, t)
                 t, program_values = timed(lambda: grid(program_loss))
                 program_s = min(program_s, t)
                 # the machine's best over chunk sizes, so a cache-friendlier chunk would not beat the roofline
@@ -295,17 +311,35 @@ def main() -> None:
                     f, t = machine_rates(c)
                     flops, tanhs = max(flops, f), max(tanhs, t)
         evals = RES * RES * SAMPLES
-        matmul_flops = 2 * (INPUTS * HIDDEN + HIDDEN * HIDDEN + HIDDEN)
-        roof = evals * matmul_flops / flops + evals * 2 * HIDDEN / tanhs
+        # per (grid point, sample) after the plane's algebra: the first layer is two multiply-adds per
+        # unit (P0 + α Pδ + β Pη), the second a 64x64 matrix product, the output a dot product; 2·64 tanh
+        algebra_flops = 2 * 2 * HIDDEN + 2 * (HIDDEN * HIDDEN + HIDDEN)
+        plain_flops = 2 * (INPUTS * HIDDEN + HIDDEN * HIDDEN + HIDDEN)
+        roof = evals * algebra_flops / flops + evals * 2 * HIDDEN / tanhs
+        plain_roof = evals * plain_flops / flops + evals * 2 * HIDDEN / tanhs
         print(
             f"machine, best at the grid's layer shapes (1-{chunk} grid points x {SAMPLES} samples per call, "
             f"2 threads): batched matmul {flops / 1e9:.1f} GFLOP/s, tanh {tanhs / 1e6:.0f} M/s"
         )
         print(
-            f"grid {RES}x{RES} x {SAMPLES} samples = {evals / 1e6:.1f} M critic evaluations: {grid_s:.2f} s "
-            f"({evals / grid_s / 1e6:.2f} M evals/s)"
+            f"grid {RES}x{RES} x {SAMPLES} samples = {evals / 1e6:.1f} M critic evaluations, best of "
+            f"{repeat} interleaved: analyzer {grid_s:.2f} s ({evals / grid_s / 1e6:.2f} M evals/s); "
+            f"without the algebra {reference_s:.2f} s ({evals / reference_s / 1e6:.2f} M/s); Li-style "
+            f"per-point loop {loop_s:.2f} s ({evals / loop_s / 1e6:.2f} M/s)"
         )
-        print(f"roofline {roof:.2f} s -> achieved {roof / grid_s:.0%} of the roofline (target >= 60%)")
+        print(
+            f"  analyzer vs the per-point loop: {loop_s / grid_s:.2f}x faster (issue #13's target >= 4x); "
+            f"vs the batched grid without the algebra: {reference_s / grid_s:.2f}x"
+        )
+        print(
+            f"  roofline after the algebra ({algebra_flops:,} FLOP + {2 * HIDDEN} tanh per evaluation) "
+            f"{roof:.2f} s -> achieved {roof / grid_s:.0%} of it (target >= 60%); the roofline itself is "
+            f"{loop_s / roof:.2f}x the per-point loop (without the algebra: {plain_roof:.2f} s)"
+        )
+        for name, values in (("per-point loop", loop_values), ("grid without the algebra", reference_values)):
+            diff = relative_difference(mlp_values, values)
+            assert diff < 1e-4, (name, diff)
+            print(f"  the analyzer's grid agrees with the {name} to {diff:.1e} (relative)")
         diff = relative_difference(program_values, mlp_values)
         assert diff < 1e-4, diff
         print(
@@ -323,6 +357,12 @@ def main() -> None:
             f"landscape analyze of a paper-shaped run ({run_steps:,} steps, "
             f"{run_checkpoints:,} checkpoints): "
             f"{time.perf_counter() - t0:.1f} s (target < 60 s)"
+        )
+        t0 = time.perf_counter()
+        analyse_file(run, tmp / "timeline.rrd", AnalysisOptions(timeline=TIMELINE, hessian=True))
+        print(
+            f"  the same with --timeline {TIMELINE} --hessian: {time.perf_counter() - t0:.1f} s "
+            "(target < 60 s)"
         )
     print(f"whole benchmark: {time.perf_counter() - started:.0f} s")
 

@@ -25,6 +25,7 @@ import numpy as np
 from telemetry.errors import RecorderError
 from telemetry.files import refuse_existing
 from telemetry.format import APPLICATION_ID, CONFIG_ATTACHMENT, STEP_CHUNK_ROWS, VECTOR_CHUNK_BYTES
+from telemetry.layout import RunViews, check_views
 from telemetry.provenance import run_metadata
 from telemetry.rerun_sink import RerunSink
 from telemetry.sinks import Batch, McapSink, RunSpec, Sink, StepBlock, VectorBlock
@@ -77,6 +78,9 @@ class Recorder:
             this much is lost if the process is killed.
         live_url: a Rerun gRPC URL (e.g. ``rerun+http://127.0.0.1:9876/proxy``) to stream the .rrd
             data to a live viewer as well.
+        views: how the .rrd presents the run (:class:`telemetry.layout.RunViews`: grouped plots,
+            constant lines, series names); checked against the declared streams at :meth:`start`.
+            Default: one row of plots per step stream.
 
     Attributes:
         producer_wait_s: seconds the training thread spent waiting on full writer queues.
@@ -99,6 +103,7 @@ class Recorder:
         queue_blocks: int = 8,
         flush_interval: float = 1.0,
         live_url: str | None = None,
+        views: RunViews | None = None,
     ) -> None:
         if int(weights_every) != weights_every or weights_every < 1:
             raise ValueError(f"weights_every must be a positive integer, got {weights_every!r}")
@@ -115,6 +120,7 @@ class Recorder:
         self.queue_blocks = queue_blocks
         self.flush_interval = flush_interval
         self.live_url = live_url
+        self.views = views
         self.step_codecs: dict[str, StepCodec] = {}
         self.vector_dims: dict[str, int] = {}
         self.vector_layouts: dict[str, dict] = {}
@@ -184,6 +190,7 @@ class Recorder:
             vector_layouts=dict(self.vector_layouts),
             metadata=metadata,
             attachments=dict(self.attachments),
+            views=self.views,
         )
 
     def start(self) -> Recorder:
@@ -196,6 +203,8 @@ class Recorder:
             if path is not None:
                 refuse_existing(path, self.overwrite)
         run = self._run_spec()
+        if run.views is not None:
+            check_views(run, run.views)  # a bad layout is refused before any file exists
         options = dict(overwrite=self.overwrite, queue_size=self.queue_blocks)
         self._sinks.append(McapSink(self.path, run, **options))
         if self.rrd_path is not None:

@@ -32,6 +32,7 @@ from telemetry.format import (
     step_topic,
     vector_topic,
 )
+from telemetry.layout import RunViews
 from telemetry.mcap_writer import ChunkedMcapWriter, message_dtype
 from telemetry.provenance import package_versions
 from telemetry.wire import (
@@ -59,6 +60,9 @@ class RunSpec:
         vector_dims: per vector stream, in declaration order, its number of float32 values.
         vector_layouts: per vector stream, what the flat vector holds.
         metadata: the ``rl_landscape.run`` metadata record (see :func:`telemetry.provenance.run_metadata`).
+        attachments: files for the MCAP, name -> (media type, data).
+        views: how the ``.rrd`` presents the run (:class:`telemetry.layout.RunViews`), or None for
+            the generic default.
     """
 
     run_id: str
@@ -70,6 +74,7 @@ class RunSpec:
     vector_layouts: Mapping[str, Mapping[str, Any]]
     metadata: Mapping[str, str]
     attachments: Mapping[str, tuple[str, bytes]] = field(default_factory=dict)  # name -> (media type, data)
+    views: RunViews | None = None
 
 
 @dataclass

@@ -503,7 +503,9 @@ def test_run_views_are_the_papers_figures():
     assert all(view.origin.startswith("v/seed0/") for row in rows for view in row.contents)
     assert len(run_rows("r").surfaces.contents) == 2
     tabs = [t.name for t in run_views("r", "basic-seed0")]
-    assert tabs == [f"basic-seed0: {row}" for row in ("Loss surfaces", "TD", "Last episode")]
+    assert tabs == [f"basic-seed0: {row}" for row in ("Loss surfaces", "TD", "Last episode", "First → last")]
+    with_timeline = [t.name for t in run_views("r", "b", timeline=("sharpness", "lambda_max"))]
+    assert with_timeline[-2:] == ["b: Along training", "b: Indices along training"]
 
 
 # --- a user's own networks (recorded as programs) ---------------------------------------------------------
@@ -683,3 +685,64 @@ def test_a_layout_of_an_unknown_network_kind_is_refused(tmp_path):
     with open_recording(path) as r, pytest.raises(AnalysisError, match="unknown kind of network") as err:
         critic_landscape(r, GridOptions(resolution=5), samples=3)
     assert str(path) in str(err.value)
+
+
+# --- the fast grid (the plane's algebra) --------------------------------------------------------------
+
+
+def _plain_mlp_loss(spec, flat, x, y, kind, kappa):
+    """A plain re-implementation: one network at a time, nn.Linear's convention, float32."""
+    h, offset = x * torch.as_tensor(spec.input_scale), 0
+    sizes = spec.sizes
+    for n, (i, o) in enumerate(zip(sizes[:-1], sizes[1:])):
+        w = flat[offset : offset + o * i].reshape(o, i)
+        b = flat[offset + o * i : offset + o * i + o]
+        offset += o * i + o
+        h = h @ w.T + b
+        if n < len(sizes) - 2:
+            h = torch.tanh(h)
+    if spec.output_activation == "tanh":
+        h = torch.tanh(h)
+    e = (h[:, 0] * spec.output_scale).double() - y.double()
+    if kind == "squared":
+        return float((e**2).mean())
+    if kind == "half":
+        return float((0.5 * e**2).mean())
+    return float(torch.where(e.abs() <= kappa, 0.5 * e**2, kappa * (e.abs() - 0.5 * kappa)).mean())
+
+
+@pytest.mark.parametrize(
+    ("sizes", "output_activation", "output_scale"),
+    [([10, 64, 64, 1], "identity", 1.0), ([5, 16, 1], "tanh", 2.0), ([4, 8, 12, 6, 1], "identity", 0.5)],
+)
+def test_the_fast_grid_equals_a_per_point_evaluation_with_and_without_the_algebra(
+    sizes, output_activation, output_scale
+):
+    from analysis import critic_match_loss, critic_training_loss, evaluate_plane
+    from analysis.fastgrid import applies
+
+    rng = np.random.default_rng(3)
+    spec = MLPSpec(sizes, output_activation, output_scale, rng.uniform(0.5, 2, sizes[0]).astype(np.float32))
+    dim = spec.num_params
+    plane = Plane(rng.standard_normal(dim) * 0.3, rng.standard_normal((2, dim)) * 0.05, np.full(2, np.nan),
+                  np.zeros((0, 2)), np.zeros(0))  # fmt: skip
+    x, y = torch.randn(300, sizes[0]), torch.randn(300)
+    alphas, betas = np.linspace(-2, 2, 7), np.linspace(-1, 3, 5)  # non-square, asymmetric
+    losses = [
+        ("squared", 0.0, critic_match_loss(spec, x, y)),
+        ("huber", 0.3, critic_training_loss(spec, x, y, {"kind": "huber", "kappa": 0.3})),
+        ("half", 0.0, critic_training_loss(spec, x, y, {"kind": "half_squared"})),
+    ]
+    for kind, kappa, loss in losses:
+        assert applies(loss)
+        # 3 grid points per chunk, the last chunk partial: buffers reused across chunks
+        budget = 3 * loss.point_bytes
+        fast = evaluate_plane(plane, alphas, betas, loss, device=torch.device("cpu"), memory_budget=budget)
+        plain = evaluate_plane(plane, alphas, betas, loss, device=torch.device("cpu"), reference=True)
+        assert fast.shape == plain.shape == (7, 5)
+        for i, j in [(0, 0), (6, 4), (3, 1), (1, 3), (5, 0), (2, 4)]:
+            point = plane.origin + alphas[i] * plane.directions[0] + betas[j] * plane.directions[1]
+            w = torch.as_tensor(point.astype(np.float32))
+            expected = _plain_mlp_loss(spec, w, x, y, kind, kappa)
+            assert fast[i, j] == pytest.approx(expected, rel=2e-5), (kind, i, j)
+            assert plain[i, j] == pytest.approx(expected, rel=2e-5), (kind, i, j)

@@ -157,3 +157,24 @@ def test_sac_entropy_surface_equals_sacs_own_actor_loss_by_hand(learned):
             expected = float((alpha * log_pi - q1).mean())
         assert land.values[i, j] == pytest.approx(expected, rel=1e-4, abs=1e-4), (i, j)
     assert not np.allclose(land.values, plain.values)  # the entropy term and the noise change the surface
+
+
+def test_sac_with_gsde_records_its_mean_action_and_no_distribution(tmp_path):
+    """gSDE's noise is not a function of the state alone: the callback records the mean action only,
+    says so in the config, and --entropy is refused in one line."""
+    path = tmp_path / "gsde.mcap"
+    model = sb3.SAC("MlpPolicy", "Pendulum-v1", use_sde=True, learning_starts=100, seed=0, device="cpu",
+                    policy_kwargs={"net_arch": [16, 16]})  # fmt: skip
+    model.learn(400, callback=LandscapeCallback(path, weights_every=100, rrd=False))
+    with open_recording(path) as rec:
+        assert rec.config["user"]["policy_distribution"] == "none (gSDE)"
+        assert "entropy_coef" not in rec.scalars("train") and "distribution" not in rec.layouts["actor"]
+    base = [sys.executable, "-m", "landscape_cli", "analyze", str(path), "--resolution", "5",
+            "--samples", "64", "--probes", "16", "--no-progress"]  # fmt: skip
+    done = subprocess.run([*base, "-o", str(tmp_path / "ok.rrd")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    bad = subprocess.run(
+        [*base, "-o", str(tmp_path / "bad.rrd"), "--entropy"], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "no policy distribution" in bad.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "bad.rrd").exists()

@@ -55,6 +55,92 @@ def test_tiny_study_writes_a_verified_recording_with_every_surface(study):
     assert not list(study.parent.glob("study.partial-*"))
 
 
+VARIANTS = ["basic", "target", "stabilized-tps", "stabilized"]
+
+
+def _static(rrd, entity: str, column: str) -> list:
+    """The values of a static component column of ``entity`` in a .rrd."""
+    import rerun as rr
+
+    chunks = rr.chunk.RrdReader(str(rrd)).store().stream().filter(content=entity, is_static=True)
+    return [v for c in chunks for row in c.to_record_batch().column(column).to_pylist() for v in row]
+
+
+def _view_names(rrd) -> set[str]:
+    """The view names of the blueprint embedded in a .rrd."""
+    import rerun as rr
+
+    reader = rr.chunk.RrdReader(str(rrd))
+    column = "ViewBlueprint:display_name"
+    batches = [c.to_record_batch() for c in reader.store(store=reader.blueprints()[0]).stream()]
+    return {
+        n for b in batches if column in b.schema.names for row in b.column(column).to_pylist() for n in row
+    }
+
+
+def test_comparison_names_its_bars_by_variant_and_every_2d_plot_names_its_axes(study):
+    rrd = study / "study.rrd"
+    for bars in ("final_attitude_error_deg", "torque_saturation"):
+        # The x tick labels: one per bar, the variant's name under it.
+        assert _static(rrd, f"/comparison/{bars}/axes/x_ticks", "Points2D:labels") == VARIANTS
+        values = _static(rrd, f"/comparison/{bars}/values", "Points2D:labels")
+        assert len(values) == 4 and all(v[0].isdigit() for v in values)
+        assert len(_static(rrd, f"/comparison/{bars}/seeds", "Points2D:positions")) == 4 * 2  # 2 seeds
+    td = "/comparison/td_plot"
+    assert _static(rrd, f"{td}/axes/names", "Points2D:labels") == ["episode", "mean |TD| (log scale)"]
+    assert _static(rrd, f"{td}/axes/legend", "Points2D:labels") == VARIANTS
+    assert _static(rrd, f"{td}/axes/x_ticks", "Points2D:labels") == ["0", "1"]  # 2 episodes
+    decades = _static(rrd, f"{td}/axes/y_ticks", "Points2D:labels")
+    assert len(decades) >= 2 and all(re.fullmatch(r"1e-?\d+|0\.0*1|10*", t) for t in decades)  # log axis
+    for variant in VARIANTS:
+        root = f"/{variant}/seed0"
+        assert _static(rrd, f"{root}/td_by_episode/plot/axes/names", "Points2D:labels") == [
+            "episode",
+            "TD error",
+        ]
+        x_name, y_name = _static(rrd, f"{root}/state_td/axes/names", "Points2D:labels")
+        assert x_name.startswith("state PC1") and y_name == "TD error"
+    names = _view_names(rrd)
+    assert "Final attitude error, last episode, dots: seeds" in names
+    assert "Mean |TD| by episode, all variants, log scale (faint: ± std over seeds)" in names
+    assert "Legend" not in names  # the bars name themselves
+
+
+def test_a_trained_run_opens_on_grouped_plots_with_the_torque_limit(study):
+    import pyarrow as pa
+    import rerun as rr
+
+    rrd = study / "target-seed0.rrd"
+    verify = subprocess.run([*RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    assert {
+        "Quaternion q",
+        "Angular velocity ω [rad/s]",
+        "Control torque [N·m], limit ±0.5",
+        "TD error, TD target and critic value",
+        "Episode TD error",
+        "Weight norms ‖w‖",
+        "train/noise",  # a field no group plots, in the second tab
+    } <= _view_names(rrd)
+    store = rr.chunk.RrdReader(str(rrd)).store()
+
+    def table(entity):
+        return pa.Table.from_batches(
+            [c.to_record_batch() for c in store.stream().filter(content=entity, is_static=False)]
+        )
+
+    limit, td = table("/lines/train/action"), table("/train/td_error")
+    assert all(v == [0.5, -0.5] for v in limit.column("Scalars:scalars").to_pylist())
+    steps = td.column("step").to_pylist()
+    assert (min(limit.column("step").to_pylist()), max(limit.column("step").to_pylist())) == (
+        min(steps),
+        max(steps),
+    )
+    quaternion = table("/train/state/quaternion").column("Scalars:scalars").to_pylist()
+    assert len(quaternion) == len(steps) and all(len(q) == 4 for q in quaternion)
+    assert _static(rrd, "/train/state/angular_velocity", "SeriesLines:names") == ["ω1", "ω2", "ω3"]
+
+
 def test_report_has_a_row_per_variant_with_finite_numbers(study):
     report = (study / "report.md").read_text()
     for variant in ("basic", "target", "stabilized-tps", "stabilized"):

@@ -729,3 +729,139 @@ def test_attachments_declared_before_start_are_written_with_the_metadata(tmp_pat
     with open(path, "rb") as f:  # a third-party reader sees it too
         names = {a.name: a.media_type for a in make_reader(f).iter_attachments()}
     assert names == {"config.json": "application/json", "program/actor.json": "application/json"}
+
+
+# --- The .rrd's layout ---------------------------------------------------------------------------
+
+
+def _rrd_column(path: Path, entity: str, column: str, static: bool | None = None) -> list:
+    """Every value of one component column of ``entity`` in a .rrd, in chunk order."""
+    import rerun as rr
+
+    store = rr.chunk.RrdReader(str(path)).store()
+    chunks = [c for c in store.stream().filter(content=entity) if static is None or c.is_static == static]
+    return [v for c in chunks for v in c.to_record_batch().column(column).to_pylist()]
+
+
+def _rrd_view_names(path: Path) -> set[str]:
+    """The names of the views of the blueprint embedded in a .rrd."""
+    import rerun as rr
+
+    reader = rr.chunk.RrdReader(str(path))
+    store = reader.store(store=reader.blueprints()[0])
+    column = "ViewBlueprint:display_name"
+    batches = [c.to_record_batch() for c in store.stream() if str(c.entity_path).startswith("/view/")]
+    return {
+        n for b in batches if column in b.schema.names for row in b.column(column).to_pylist() for n in row
+    }
+
+
+def _tabs(bp) -> dict:
+    """Tab name → the views under it (depth first) of a blueprint built in Python."""
+    import rerun.blueprint as rrb
+
+    def views(item):
+        if isinstance(item, rrb.View):
+            return [item]
+        return [v for child in item.contents for v in views(child)]
+
+    return {tab.name: views(tab) for tab in bp.root_container.contents}
+
+
+def test_default_layout_groups_fields_by_stream_and_shows_the_whole_run(tmp_path):
+    from telemetry.rerun_sink import blueprint
+
+    rec = Recorder(tmp_path / "d.mcap")
+    rec.add_step_stream("train", FIELDS)
+    rec.add_vector_stream("actor", 5)
+    rec.add_vector_stream("critic", 5)
+    tabs = _tabs(blueprint(rec._run_spec()))
+    assert list(tabs) == ["Training", "Run"]  # every field is plotted: no "Other fields" tab
+    training = tabs["Training"]
+    assert [v.name for v in training] == [f.name for f in FIELDS] + ["Vector norms ‖v‖"]
+    assert training[1].contents == ["+ /train/state"]  # an array is one plot of its elements
+    assert training[-1].contents == ["+ /vectors/actor/norm", "+ /vectors/critic/norm"]
+    for view in training:  # x axis: the whole run, not the viewer's window around the time cursor
+        view_range = view.properties["TimeAxis"].view_range.as_arrow_array().to_pylist()
+        assert view_range == [{"start": None, "end": None}]  # both ends unbounded
+
+
+def _views_run(path: Path, views, steps: int = 300) -> np.ndarray:
+    rng = np.random.default_rng(3)
+    state = rng.normal(size=(steps, 7))
+    rec = Recorder(path, rrd_path=path.with_suffix(".rrd"), views=views, block_rows=100, weights_every=50)
+    with rec:
+        rec.add_step_stream("train", [FieldSpec("state", (7,)), FieldSpec("u", (2,)), FieldSpec("loss")])
+        rec.add_vector_stream("w", 4)
+        rec.start()
+        for s in range(steps):
+            rec.record_step(
+                "train", s, s // 100, 0.1 * s, state=state[s], u=np.clip(state[s, :2], -1, 1), loss=s
+            )
+            if rec.wants_vector(s):
+                rec.record_vector("w", s, s // 100, 0.1 * s, np.ones(4, np.float32))
+    return state
+
+
+def test_producer_layout_reaches_the_rrd_parts_lines_names_and_views(tmp_path):
+    from telemetry.layout import Plot, PlotRow, RunViews
+
+    views = RunViews(
+        rows=(
+            PlotRow(
+                "State",
+                (Plot("Head a", ("train/state/a",)), Plot("Tail b", ("train/state/b",))),
+            ),
+            PlotRow("Control", (Plot("Input u, limit ±1", ("train/u",), (("+1", 1.0), ("-1", -1.0))),)),
+        ),
+        parts={"train/state": {"a": (0, 4), "b": (4, 7)}},
+        names={"train/state/a": ("a0", "a1", "a2", "a3"), "train/u": ("left", "right")},
+    )
+    path = tmp_path / "v.mcap"
+    state = _views_run(path, views)
+    rrd = path.with_suffix(".rrd")
+    out = subprocess.run([*RERUN, "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    import rerun as rr
+
+    names = {str(c.entity_path) for c in rr.chunk.RrdReader(str(rrd)).store().stream()}
+    assert {"/train/state/a", "/train/state/b", "/lines/train/u"} <= names and "/train/state" not in names
+    head = np.array(_rrd_column(rrd, "/train/state/a", "Scalars:scalars", static=False))
+    np.testing.assert_array_equal(head, state[:, :4])  # a part holds exactly its elements
+    assert _rrd_column(rrd, "/train/state/a", "SeriesLines:names", static=True) == [["a0", "a1", "a2", "a3"]]
+    assert _rrd_column(rrd, "/train/state/b", "SeriesLines:names", static=True) == [
+        ["state[4]", "state[5]", "state[6]"]
+    ]
+    # The limit lines: at the first and last step of each of the three hand-offs, so over the run.
+    import pyarrow as pa
+
+    store = rr.chunk.RrdReader(str(rrd)).store()
+    lines = pa.Table.from_batches(
+        [c.to_record_batch() for c in store.stream().filter(content="/lines/train/u", is_static=False)]
+    )
+    steps = lines.column("step").to_pylist()
+    assert min(steps) == 0 and max(steps) == 299
+    assert all(v == [1.0, -1.0] for v in lines.column("Scalars:scalars").to_pylist())
+    assert _rrd_column(rrd, "/lines/train/u", "SeriesLines:names", static=True) == [["+1", "-1"]]
+    # The blueprint in the file: the producer's plots, then what they leave out (loss, the norm).
+    assert {"Head a", "Tail b", "Input u, limit ±1", "train/loss", "vectors/w/norm"} <= _rrd_view_names(rrd)
+
+
+def test_bad_views_are_refused_before_any_file_exists(tmp_path):
+    from telemetry.layout import Plot, PlotRow, RunViews
+
+    def row(*entities):
+        return (PlotRow("r", (Plot("p", entities),)),)
+
+    bad = {
+        "not in the run": RunViews(row("train/nope")),
+        "array field": RunViews(row("train/loss"), parts={"train/loss": {"a": (0, 1)}}),
+        "start < stop": RunViews(row("train/u"), parts={"train/state": {"a": (3, 9)}}),
+        "names": RunViews(row("train/u"), names={"train/u": ("only one",)}),
+        "parts of": RunViews(row("train/state"), parts={"train/state": {"a": (0, 3)}, "x/y": {"b": (0, 1)}}),
+    }
+    for message, views in bad.items():
+        path = tmp_path / f"{len(message)}.mcap"
+        with pytest.raises(ValueError, match=message):
+            _views_run(path, views, steps=3)
+        assert not path.exists() and not path.with_suffix(".rrd").exists()
