@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 RTOL = 2e-5
 
 
-def landscape_on_plane(*args: str) -> None:
+def _landscape(*args: str) -> None:
     out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
 
@@ -33,12 +33,12 @@ def analysed(request, tmp_path_factory) -> tuple[Path, dict]:
     basic: both networks move (PCA planes), ½e²; stabilized-tps: Huber, cost scaling, TPS, actor L2,
     and an actor still frozen after 900 steps (a random plane)."""
     out = tmp_path_factory.mktemp("contract")
-    landscape_on_plane(
+    _landscape(
         "train", "--variant", request.param, "--episodes", "3", "--steps", "300",
         "--weights-every", "50", "--out", str(out), "--no-rrd", "--no-progress",
     )  # fmt: skip
     run = out / f"{request.param}-seed0.mcap"
-    landscape_on_plane(
+    _landscape(
         "analyze", str(run), "--resolution", "7", "--samples", "300", "--probes", "64", "--trained-loss"
     )
     with np.load(run.with_suffix(".analysis.npz")) as npz:
