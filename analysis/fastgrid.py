@@ -19,6 +19,10 @@ Each chunk of grid points runs in three stages:
 
 tanh is :func:`fast_tanh.tanh32` (within 6.5 ulp); values equal a point-by-point evaluation to float32
 rounding (tests hold them to the per-point path and to an independent re-implementation).
+
+Opt-in (``evaluate_plane(..., algebra=True)``): for the paper's critic the algebra saves the first
+layer's 10x64 product, a tenth of the FLOPs, and on 2-core CPUs the 64x64 products and the tanh it
+leaves take as long as the batched grid's whole pass (measured 0.95x, ``benchmarks/landscape_bench.py``).
 """
 
 from __future__ import annotations

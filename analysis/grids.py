@@ -162,15 +162,17 @@ def evaluate_plane(
     *,
     device: torch.device,
     memory_budget: int = GRID_MEMORY_BUDGET,
-    reference: bool = False,
+    algebra: bool = False,
 ) -> np.ndarray:
-    """``loss`` on every (α, β) of the grid, in chunks whose activations fit ``memory_budget``.
+    """``loss`` on every (α, β) of the grid, in chunks whose activations fit ``memory_budget``: every
+    grid point's weights evaluated as they are.
 
-    A critic loss of a tanh MLP on the CPU takes the fast path (:mod:`analysis.fastgrid`, the plane's
-    algebra in the first layer); ``reference=True`` evaluates every grid point's weights as they are
-    instead (the reference the fast path is tested against)."""
+    ``algebra=True``: a critic loss of a tanh MLP on the CPU uses the plane's algebra instead
+    (:mod:`analysis.fastgrid`: the first layer from three products per sample). Off by default: on
+    the 2-core machines this was built on it measured no faster than the batched grid (0.95x, see
+    docs/benchmarks.md), because the 64x64 products and the tanh it leaves dominate either way."""
     aa, bb = np.meshgrid(alphas, betas, indexing="ij")
-    if fastgrid.applies(loss) and not reference:
+    if algebra and fastgrid.applies(loss):
         r = loss.residual
         chunk = grid_chunk(loss.point_bytes, memory_budget)
         values = fastgrid.critic_plane_losses(

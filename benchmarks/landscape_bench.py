@@ -290,20 +290,20 @@ def main() -> None:
             def loop():
                 return per_point_loop(module, land.plane, land.alphas, land.betas, obs, act, targets)
 
-            def reference():  # the batched grid without the plane's algebra
+            def with_algebra():  # the batched grid with the plane's algebra (analysis.fastgrid)
                 return evaluate_plane(land.plane, land.alphas, land.betas, loss, device=torch.device("cpu"),
-                                      reference=True)  # fmt: skip
+                                      algebra=True)  # fmt: skip
 
             # interleaved, best of each: this machine's speed drifts by tens of percent within a minute
-            grid_s = program_s = loop_s = reference_s = math.inf
+            grid_s = program_s = loop_s = algebra_s = math.inf
             flops, tanhs = 0.0, 0.0
             for _ in range(repeat):
                 t, mlp_values = timed(grid)
                 grid_s = min(grid_s, t)
                 t, loop_values = timed(loop)
                 loop_s = min(loop_s, t)
-                t, reference_values = timed(reference)
-                reference_s = min(reference_s, t)
+                t, algebra_values = timed(with_algebra)
+                algebra_s = min(algebra_s, t)
                 t, program_values = timed(lambda: grid(program_loss))
                 program_s = min(program_s, t)
                 # the machine's best over chunk sizes, so a cache-friendlier chunk would not beat the roofline
@@ -324,19 +324,20 @@ def main() -> None:
         print(
             f"grid {RES}x{RES} x {SAMPLES} samples = {evals / 1e6:.1f} M critic evaluations, best of "
             f"{repeat} interleaved: analyzer {grid_s:.2f} s ({evals / grid_s / 1e6:.2f} M evals/s); "
-            f"without the algebra {reference_s:.2f} s ({evals / reference_s / 1e6:.2f} M/s); Li-style "
+            f"with the plane's algebra {algebra_s:.2f} s ({evals / algebra_s / 1e6:.2f} M/s); Li-style "
             f"per-point loop {loop_s:.2f} s ({evals / loop_s / 1e6:.2f} M/s)"
         )
         print(
             f"  analyzer vs the per-point loop: {loop_s / grid_s:.2f}x faster (issue #13's target >= 4x); "
-            f"vs the batched grid without the algebra: {reference_s / grid_s:.2f}x"
+            f"the algebra vs the analyzer's default: {grid_s / algebra_s:.2f}x"
         )
         print(
-            f"  roofline after the algebra ({algebra_flops:,} FLOP + {2 * HIDDEN} tanh per evaluation) "
-            f"{roof:.2f} s -> achieved {roof / grid_s:.0%} of it (target >= 60%); the roofline itself is "
-            f"{loop_s / roof:.2f}x the per-point loop (without the algebra: {plain_roof:.2f} s)"
+            f"  roofline ({plain_flops:,} FLOP + {2 * HIDDEN} tanh per evaluation) {plain_roof:.2f} s -> "
+            f"achieved {plain_roof / grid_s:.0%} of it (target >= 60%); after the algebra "
+            f"({algebra_flops:,} FLOP) {roof:.2f} s, which is {loop_s / roof:.2f}x the per-point loop: the "
+            "most any evaluation of these FLOPs at this machine's rates could reach"
         )
-        for name, values in (("per-point loop", loop_values), ("grid without the algebra", reference_values)):
+        for name, values in (("per-point loop", loop_values), ("grid with the algebra", algebra_values)):
             diff = relative_difference(mlp_values, values)
             assert diff < 1e-4, (name, diff)
             print(f"  the analyzer's grid agrees with the {name} to {diff:.1e} (relative)")

@@ -737,8 +737,10 @@ def test_the_fast_grid_equals_a_per_point_evaluation_with_and_without_the_algebr
         assert applies(loss)
         # 3 grid points per chunk, the last chunk partial: buffers reused across chunks
         budget = 3 * loss.point_bytes
-        fast = evaluate_plane(plane, alphas, betas, loss, device=torch.device("cpu"), memory_budget=budget)
-        plain = evaluate_plane(plane, alphas, betas, loss, device=torch.device("cpu"), reference=True)
+        fast = evaluate_plane(
+            plane, alphas, betas, loss, device=torch.device("cpu"), memory_budget=budget, algebra=True
+        )
+        plain = evaluate_plane(plane, alphas, betas, loss, device=torch.device("cpu"))
         assert fast.shape == plain.shape == (7, 5)
         for i, j in [(0, 0), (6, 4), (3, 1), (1, 3), (5, 0), (2, 4)]:
             point = plane.origin + alphas[i] * plane.directions[0] + betas[j] * plane.directions[1]
