@@ -178,3 +178,34 @@ def test_sac_with_gsde_records_its_mean_action_and_no_distribution(tmp_path):
     )
     assert bad.returncode == 2 and "no policy distribution" in bad.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "bad.rrd").exists()
+
+
+def test_with_vecnormalize_the_states_are_recorded_as_the_networks_see_them(tmp_path):
+    """VecNormalize: the recorded states are the normalised observations the critic was given, so the
+    recorded critic value is the critic of the recorded (state, action) — checked with the weights
+    recorded at that step in the model's own critic class."""
+    import copy
+
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=1, seed=0), norm_obs=True, norm_reward=True)
+    path = tmp_path / "norm.mcap"
+    model = sb3.TD3(
+        "MlpPolicy", env, learning_starts=100, seed=0, device="cpu", policy_kwargs={"net_arch": [16, 16]}
+    )
+    model.learn(300, callback=LandscapeCallback(path, weights_every=100, rrd=False))
+    with open_recording(path) as rec:
+        train = rec.scalars("train")
+        steps, critics = rec.vectors("critic")
+        assert "VecNormalize" in rec.config["user"]["normalization"]
+    # raw Pendulum observations are (cos θ, sin θ, θ̇): cos² + sin² = 1 on every row; normalised ones not
+    assert not np.allclose((train["state"][:, :2] ** 2).sum(axis=1), 1.0, atol=1e-3)
+    critic = copy.deepcopy(model.policy.critic)
+    for k in (1, len(steps) - 1):
+        s = int(steps[k])
+        x = torch.as_tensor(train["state"][s : s + 1], dtype=torch.float32)
+        a = torch.as_tensor(train["action"][s : s + 1], dtype=torch.float32)
+        with torch.no_grad():
+            q1 = _load(critic, critics[k])(x, a)[0].item()
+        assert train["critic_value"][s] == pytest.approx(q1, rel=1e-5, abs=1e-5), s
