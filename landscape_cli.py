@@ -17,6 +17,7 @@ __all__ = ["main"]
 #: (module, function) of each subcommand; every package keeps its own beside its code.
 _SUBCOMMANDS = [
     ("study.cli", "add_study"),
+    ("sweep.cli", "add_sweep"),
     ("agents.cli", "add_train"),
     ("analysis.cli", "add_analyze"),
     ("analysis.compare", "add_compare"),

@@ -15,7 +15,9 @@ t are the weights *after* the update of step t.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import signal
 import sys
 import threading
 import time
@@ -210,9 +212,37 @@ def train_agents(
     # training, then restore the default (the flag is per thread and affects numpy and numba too).
     torch.set_flush_denormal(True)
     try:
-        return _train(agents, options)
+        with _sigterm_as_interrupt():
+            return _train(agents, options)
     finally:
         torch.set_flush_denormal(False)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived while training: raised in the main thread so the run ends as Ctrl-C ends it
+    (every recording finished: MCAP footer, complete .rrd)."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """While training, SIGTERM (what Ray, SLURM and Kubernetes send before SIGKILL) raises
+    :class:`Terminated`; a second one is ignored so the files can finish. The previous handler is
+    restored after. Signal handlers live in the main thread only: elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received = []
+
+    def handler(signum, frame):
+        if not received:
+            received.append(signum)
+            raise Terminated(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def _prepare_kernels(config: ADHDPConfig) -> None:

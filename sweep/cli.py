@@ -1,0 +1,57 @@
+"""`landscape sweep`: train and analyse a grid of configurations × seeds as Ray tasks."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from landscape_args import positive_int
+
+
+def add_sweep(sub: argparse._SubParsersAction):
+    p = sub.add_parser(
+        "sweep",
+        help="train and analyse a grid of configurations × seeds on Ray",
+        description="Run every trial (configuration × seed) of SWEEP.toml as a Ray task: train, then "
+        "analyse; outputs in DIR/<trial-id>/, DIR/manifest.json and DIR/sweep.md. The file format is "
+        "documented in sweep/config.py.",
+    )
+    p.add_argument("sweep_file", type=Path, metavar="SWEEP.toml", help="the sweep file")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/sweep/<file name>)")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="join this Ray cluster (auto or HOST:PORT); default: a local cluster for this sweep",
+    )
+    p.add_argument("--resume", action="store_true", help="re-run only the trials not finished in --out")
+    p.add_argument("--force", action="store_true", help="delete a previous sweep in --out and start over")
+    p.add_argument("--max-parallel", type=positive_int, default=None, help="at most N trials at once")
+    p.add_argument(
+        "--num-cpus", type=positive_int, default=None, help="CPUs of the local cluster (default: all)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return run_sweep_command
+
+
+def run_sweep_command(args: argparse.Namespace) -> int:
+    from sweep.config import load_sweep
+    from sweep.run import run_sweep
+
+    sweep = load_sweep(args.sweep_file)
+    out = args.out if args.out is not None else Path("runs/sweep") / args.sweep_file.stem
+    result = run_sweep(
+        sweep,
+        out,
+        address=args.address,
+        resume=args.resume,
+        force=args.force,
+        max_parallel=args.max_parallel,
+        num_cpus=args.num_cpus,
+        progress=not args.no_progress,
+    )
+    statuses = [r["status"] for r in result.records.values()]
+    print(
+        f"{len(result.ran)} trials run in {result.seconds:.1f} s; {statuses.count('finished')} finished, "
+        f"{statuses.count('failed')} failed of {len(statuses)}. Report: {out / 'sweep.md'}"
+    )
+    return 0 if "failed" not in statuses else 1

@@ -1,0 +1,230 @@
+"""`landscape sweep` on a local Ray cluster, and SIGTERM finishing a training run's files."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import landscape_cli
+from sweep.config import load_sweep
+from sweep.run import MANIFEST, run_sweep
+from telemetry import open_recording
+
+pytest.importorskip("ray")
+
+#: 2 configurations × 2 seeds at a tiny budget.
+SWEEP = """
+variants = ["target"]
+seeds = [0, 1]
+[train]
+episodes = 2
+steps = 100
+[analysis]
+resolution = 5
+samples = 64
+probes = 64
+[grid]
+critic_lr = [1e-3, 3e-3]
+"""
+
+
+def _sweep(*args: str) -> int:
+    return landscape_cli.main(["sweep", *args, "--num-cpus", "2", "--no-progress"])
+
+
+def _manifest(out: Path) -> dict:
+    return json.loads((out / MANIFEST).read_text())
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory):
+    """The sweep of :data:`SWEEP`, run once through the CLI on its own local cluster."""
+    root = tmp_path_factory.mktemp("sweep")
+    path = root / "grid.toml"
+    path.write_text(SWEEP)
+    out = root / "out"
+    assert _sweep(str(path), "--out", str(out)) == 0
+    return path, out
+
+
+def test_sweep_end_to_end_writes_every_trial_the_manifest_and_the_report(swept):
+    _, out = swept
+    trials = _manifest(out)["trials"]
+    assert len(trials) == 4
+    assert {r["seed"] for r in trials.values()} == {0, 1}
+    assert len({r["configuration"] for r in trials.values()}) == 2
+    for record in trials.values():
+        assert record["status"] == "finished" and record["attempts"] == 1, record
+        assert record["timings"]["train_s"] > 0 and record["timings"]["analysis_s"] > 0
+        for rel in record["paths"]:
+            assert (out / rel).is_file(), rel
+        with open_recording(out / record["id"] / "run.mcap", salvage=False) as rec:
+            assert rec.verify() > 0
+        assert np.isfinite(record["indices"]["critic"]["sharpness"])
+    rows = [line for line in (out / "sweep.md").read_text().splitlines() if line.startswith("| target")]
+    assert len(rows) == 2
+    assert all("| 2/2 |" in row for row in rows)
+
+
+def test_a_trial_equals_training_and_analysing_it_alone(swept, tmp_path):
+    _, out = swept
+    record = _manifest(out)["trials"][sorted(_manifest(out)["trials"])[-1]]
+    mcap = tmp_path / "alone.mcap"
+    stride = load_sweep(swept[0]).train.stride
+    # Alone, in a fresh process with the 1 CPU the trial's task declares (Ray sets OMP_NUM_THREADS=1 in
+    # its worker; with more BLAS threads the PCA projection sums in another order, 1 ulp apart).
+    alone = f"""
+from agents.config import ADHDPConfig
+from agents.train import AgentSpec, train_agents
+from analysis.run import AnalysisOptions, analyse_file
+from pathlib import Path
+agent = AgentSpec(ADHDPConfig(**{record["config"]!r}), {record["seed"]}, Path({str(mcap)!r}))
+train_agents([agent], episodes=2, steps=100, weights_every={stride}, progress=False)
+analyse_file({str(mcap)!r}, options=AnalysisOptions(resolution=5, samples=64, probes=64))
+"""
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-c", alone], check=True, env=env, timeout=300)
+    with (
+        np.load(mcap.with_suffix(".analysis.npz")) as alone,
+        np.load(out / record["id"] / "run.analysis.npz") as swept_npz,
+    ):
+        for key in (
+            "critic_values",
+            "actor_values",
+            "critic_coords",
+            "actor_coords",
+            "td_by_episode_mean_abs_td",
+        ):
+            np.testing.assert_array_equal(alone[key], swept_npz[key], err_msg=key)
+
+
+def test_resume_reruns_only_the_trial_whose_files_are_gone(swept):
+    path, out = swept
+    before = _manifest(out)["trials"]
+    victim = sorted(before)[0]
+    (out / victim / "run.analysis.npz").unlink()
+    assert _sweep(str(path), "--out", str(out), "--resume") == 0
+    after = _manifest(out)["trials"]
+    assert after[victim]["status"] == "finished"
+    assert after[victim]["attempts"] == 2  # one more line in its attempts log
+    assert (out / victim / "partial-1" / "run.mcap").is_file()  # the old files kept, not overwritten
+    assert (out / victim / "run.analysis.npz").is_file()
+    for trial_id in before:
+        if trial_id != victim:
+            assert after[trial_id]["started"] == before[trial_id]["started"], trial_id
+            assert after[trial_id]["attempts"] == 1
+
+
+def test_a_changed_sweep_file_or_a_rerun_without_resume_is_refused(swept, capsys, tmp_path):
+    path, out = swept
+    manifest = (out / MANIFEST).read_bytes()
+    changed = tmp_path / "grid.toml"
+    changed.write_text(SWEEP.replace("seeds = [0, 1]", "seeds = [0, 1, 2]"))
+    assert _sweep(str(changed), "--out", str(out), "--resume") == 2
+    assert "different sweep" in capsys.readouterr().err
+    assert _sweep(str(path), "--out", str(out)) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert (out / MANIFEST).read_bytes() == manifest
+    # Key order and formatting do not change the sweep.
+    reordered = tmp_path / "reordered.toml"
+    reordered.write_text("seeds = [ 0, 1 ]\n" + SWEEP.replace("seeds = [0, 1]", ""))
+    assert load_sweep(reordered).hash == load_sweep(path).hash
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("variants = ['target']\ncolour = 'red'", "colour"),
+        ("variants = ['fancy']", "variants"),
+        ("variants = ['basic']\n[grid]\nlearning_rate = [0.1]", "grid.learning_rate"),
+        ("variants = ['basic']\n[grid]\ncritic_lr = 'fast'", "grid.critic_lr"),
+        ("variants = ['basic']\n[grid]\ntau = [0.5, 2.0]", "grid"),
+        ("variants = ['basic']\n[grid]\ntarget_network = 1", "grid.target_network"),
+        ("variants = ['basic']\n[analysis]\nresolution = 4", "analysis.resolution"),
+        ("variants = ['basic']\n[train]\nepisodes = 0", "train.episodes"),
+        ("variants = ['basic']\n[train]\nepochs = 3", "train.epochs"),
+        ("variants = ['basic']\nseeds = [0, 0]", "seeds"),
+        ("[[trial]]\ntau = 0.1", "trial[0].variant"),
+        ("[[trial]]\nvariant = 'basic'\ntau = [0.1, 0.2]", "trial[0].tau"),
+        ("variants = ['basic'", "not valid TOML"),
+    ],
+)
+def test_bad_sweep_files_give_one_line_naming_the_key_and_create_nothing(text, key, tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert landscape_cli.main(["sweep", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("landscape sweep: error:"), err
+    assert key in err[0]
+    assert not out.exists()
+
+
+def test_without_ray_the_sweep_says_how_to_install_it(tmp_path):
+    path = tmp_path / "grid.toml"
+    path.write_text(SWEEP)
+    code = (  # `import ray` fails as it does where Ray is not installed
+        "import sys; sys.modules['ray'] = None; import landscape_cli; "
+        "sys.exit(landscape_cli.main(sys.argv[1:]))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, "sweep", str(path), "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        'landscape sweep: error: landscape sweep needs Ray: pip install "rl-landscape[ray]"'
+    ]
+
+
+def test_a_worker_killed_mid_trial_is_retried_and_its_partial_recording_kept(tmp_path):
+    path = tmp_path / "one.toml"
+    path.write_text(SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("[1e-3, 3e-3]", "3e-3"))
+    out = tmp_path / "out"
+    result = run_sweep(load_sweep(path), out, num_cpus=1, progress=False, crash_first_attempt=True)
+    (record,) = result.records.values()
+    assert record["status"] == "finished" and record["attempts"] == 2, record
+    partial = out / record["id"] / "partial-1"
+    assert (partial / "run.mcap").is_file()
+    # Killed before its first chunk was flushed: the recovery is the header and what it states, complete.
+    with open_recording(partial / "run.recovered.mcap", salvage=False) as rec:
+        assert rec.verify() >= 0  # opening without salvage is the check: it raises on a torn file
+
+
+def test_sigterm_finishes_a_training_runs_files_as_ctrl_c_does(tmp_path):
+    cmd = [sys.executable, "-m", "landscape_cli", "train", "--variant", "basic", "--episodes", "5000"]
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(tmp_path), "--no-progress"], stderr=subprocess.PIPE, text=True
+    )
+    mcap = tmp_path / "basic-seed0.mcap"
+    try:
+        deadline = time.monotonic() + 120
+        while not (mcap.exists() and mcap.stat().st_size > 1_000_000):  # started and recording
+            assert proc.poll() is None and time.monotonic() < deadline, "training ended or never started"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    with open_recording(mcap, salvage=False) as rec:  # complete: footer written, no salvage needed
+        assert rec.verify() > 0
+    verify = subprocess.run(
+        [sys.executable, "-m", "rerun", "rrd", "verify", str(mcap.with_suffix(".rrd"))],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert verify.returncode == 0, verify.stderr
