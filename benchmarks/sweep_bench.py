@@ -5,7 +5,9 @@ The trials: 2 variants (target, stabilized) × 2 critic learning rates × 2 seed
 ``--episodes`` × ``--steps`` and analysed (21×21 grids, 512 samples, 128 probes), exactly as
 ``sweep.run.run_trial`` runs them in a worker. Prints, for each way of running them, the wall time
 and the throughput in agent-steps per second (training steps of all trials / wall time, analysis
-included), the scaling ratio 2 workers / 1 worker (issue #14's target: ≥ 1.7×), Ray's fixed cost per
+included), the scaling ratio 2 workers / 1 worker (issue #14's target: ≥ 1.7×) end to end and over the
+trials' span (first start to last end, from the manifest: without Ray's start, its workers' imports
+and its stop), Ray's fixed cost per
 sweep (starting and stopping the local cluster: a `--resume` of the finished sweep, which runs no
 trial) and the per-trial overhead ((1-worker sweep − fixed cost − sequential) / trials; target < 1 s).
 
@@ -40,6 +42,13 @@ def agent_steps(out: Path) -> int:
     return sum(t["summary"]["steps"] for t in manifest["trials"].values())
 
 
+def trial_span(out: Path) -> float:
+    """From the first trial's start to the last one's end, as the manifest records them: the sweep
+    without starting Ray, its workers (importing torch and loading the compiled kernels) and stopping."""
+    trials = json.loads((out / "manifest.json").read_text())["trials"].values()
+    return max(t["finished"] for t in trials) - min(t["started"] for t in trials)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=4)
@@ -57,7 +66,7 @@ def main() -> None:
             assert record["status"] == "finished", record
             steps += record["summary"]["steps"]
         sequential = time.perf_counter() - t0
-        walls = {}
+        walls, spans = {}, {}
         for workers in (1, 2):  # each a fresh local cluster of that many CPUs
             out = tmp / f"sweep-{workers}"
             t0 = time.perf_counter()
@@ -65,6 +74,7 @@ def main() -> None:
             walls[workers] = time.perf_counter() - t0
             assert all(r["status"] == "finished" for r in result.records.values())
             assert agent_steps(out) == steps
+            spans[workers] = trial_span(out)
         t0 = time.perf_counter()
         run_sweep(sweep, tmp / "sweep-2", resume=True, num_cpus=2, progress=False)  # nothing to run
         fixed = time.perf_counter() - t0
@@ -75,10 +85,14 @@ def main() -> None:
     )
     print(f"  one after another in one process: {sequential:.1f} s ({steps / sequential:,.0f} agent-steps/s)")
     for workers, wall in walls.items():
-        print(f"  landscape sweep, {workers} worker(s): {wall:.1f} s ({steps / wall:,.0f} agent-steps/s)")
+        print(
+            f"  landscape sweep, {workers} worker(s): {wall:.1f} s ({steps / wall:,.0f} agent-steps/s); "
+            f"first trial's start to last trial's end {spans[workers]:.1f} s"
+        )
     print(
         f"  scaling 2 workers / 1 worker: {walls[1] / walls[2]:.2f}x (target >= 1.7x); without Ray's fixed "
-        f"cost (below): {(walls[1] - fixed) / (walls[2] - fixed):.2f}x"
+        f"cost (below): {(walls[1] - fixed) / (walls[2] - fixed):.2f}x; of the trials' span alone: "
+        f"{spans[1] / spans[2]:.2f}x"
     )
     print(
         f"  Ray's fixed cost per sweep (start + stop, a --resume with nothing to run): {fixed:.1f} s; "

@@ -91,6 +91,7 @@ def run_trial(spec: dict) -> dict:
     """Train and analyse one trial into ``spec["dir"]``; returns its manifest record. A failure in the
     trial's own code is returned as ``status: failed`` with its reason (Ray does not retry those)."""
     import torch
+    from threadpoolctl import threadpool_limits
 
     from agents.config import ADHDPConfig
     from agents.train import AgentSpec, train_agents
@@ -105,7 +106,11 @@ def run_trial(spec: dict) -> dict:
     partial = _set_aside(trial_dir, attempts - 1)
     if partial is not None:
         record["partial"] = partial.name
-    torch.set_num_threads(spec["cpus"])  # the CPUs the task declared, not the machine's
+    # The CPUs the task declared, not the machine's: torch, and the BLAS that numpy, scipy and
+    # scikit-learn call (its idle threads spin, so two trials with two threads each on two cores run
+    # at a third of their speed).
+    torch.set_num_threads(spec["cpus"])
+    threadpool_limits(spec["cpus"])
     mcap = trial_dir / "run.mcap"
     on_step = None
     if spec.get("crash_first_attempt") and attempts == 1:  # fault injection (tests): a worker death
