@@ -202,8 +202,9 @@ LANDSCAPE_NAMES = {
 @dataclass
 class LossData:
     """What one loss reads from a recording: the network's checkpoints, the recorded rows that supply
-    its samples (``rows``: replace them for another selection, e.g. a window of the run), and (for
-    ``loss="trained"``) the training loss its layout states."""
+    its samples (``rows``: replace them for another selection, e.g. a window of the run), (for
+    ``loss="trained"``) the training loss its layout states, and the precision its losses evaluate in
+    (float32 for grids; float64 for Hessian-vector products)."""
 
     recording: Recording
     ckpt: Checkpoints
@@ -212,6 +213,7 @@ class LossData:
     device: torch.device
     loss: LossChoice
     stated_loss: dict | None
+    dtype: torch.dtype = torch.float32
 
     @classmethod
     def read(
@@ -226,9 +228,9 @@ class LossData:
         return cls(recording, ckpt, train, spread(len(train["step"]), n), device, loss, stated)
 
     def tensor(self, *fields: str) -> torch.Tensor:
-        """The recorded ``fields`` at the sample rows, side by side, float32 on the grid's device."""
+        """The recorded ``fields`` at the sample rows, side by side, in ``dtype`` on ``device``."""
         columns = [self.train[f][self.rows].reshape(len(self.rows), -1) for f in fields]
-        return torch.as_tensor(np.concatenate(columns, axis=1), dtype=torch.float32, device=self.device)
+        return torch.as_tensor(np.concatenate(columns, axis=1), dtype=self.dtype, device=self.device)
 
 
 def critic_landscape(
@@ -300,7 +302,7 @@ def actor_weight_loss(
     """The actor loss ``data`` asks for, on its probe states, under the critic checkpoint
     ``judge.weights[judge_row]`` frozen (with ``entropy``: SAC's loss, noise drawn from ``seed``)."""
     recording = data.recording
-    frozen = torch.as_tensor(judge.weights[judge_row : judge_row + 1], device=data.device)
+    frozen = torch.as_tensor(judge.weights[judge_row : judge_row + 1], dtype=data.dtype, device=data.device)
     states = data.tensor("state")
     if entropy:
         dist = policy_distribution(recording)

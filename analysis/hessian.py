@@ -27,8 +27,8 @@ import torch
 from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
 
 from analysis.errors import AnalysisError
-from analysis.grids import DEFAULT_PROBES, DEFAULT_SAMPLES
-from analysis.losses import WeightLoss, actor_loss, critic_match_loss
+from analysis.grids import DEFAULT_PROBES, DEFAULT_SAMPLES, LossData, actor_weight_loss, critic_weight_loss
+from analysis.losses import WeightLoss
 from analysis.planes import Plane, _project
 from analysis.recorded import Checkpoints, checkpoints, objective, spread, train_steps
 from telemetry import Recording
@@ -242,10 +242,9 @@ def _rows(train: dict[str, np.ndarray], n: int, sample_rows) -> np.ndarray:
     return rows.astype(np.int64)
 
 
-def _columns(train: dict[str, np.ndarray], rows: np.ndarray, *fields: str) -> torch.Tensor:
-    """The recorded ``fields`` at ``rows``, side by side, float64 (not the grids' float32)."""
-    columns = [train[f][rows].reshape(len(rows), -1) for f in fields]
-    return torch.as_tensor(np.concatenate(columns, axis=1), dtype=torch.float64)
+def _float64(recording: Recording, ckpt: Checkpoints, train: dict, rows: np.ndarray) -> LossData:
+    """The paper's loss data at ``rows``, in float64 on the CPU (where the Hessian-vector products run)."""
+    return LossData(recording, ckpt, train, rows, torch.device("cpu"), "paper", None, torch.float64)
 
 
 @dataclass
@@ -284,9 +283,7 @@ def _point(
         ckpt = checkpoints(recording, critic, critic_output)
         index = _checkpoint_index(ckpt, step, recording.path)
         rows = _rows(train, samples, sample_rows)
-        loss = critic_match_loss(
-            ckpt.spec, _columns(train, rows, "state", "action"), _columns(train, rows, "td_target")[:, 0]
-        )
+        loss = critic_weight_loss(_float64(recording, ckpt, train, rows))
         what = (
             f"the paper's critic match loss, mean (J(x, u; w) − y)² over {len(rows)} recorded "
             f"(state, action, TD target) samples, at the {critic!r} checkpoint of step {ckpt.steps[index]}"
@@ -300,8 +297,7 @@ def _point(
     j = _checkpoint_index(judge, None if step is None else int(ckpt.steps[index]), recording.path)
     rows = _rows(train, probes, sample_rows)
     sense = objective(recording)
-    frozen = torch.as_tensor(judge.weights[j : j + 1], dtype=torch.float64)
-    loss = actor_loss(ckpt.spec, _columns(train, rows, "state"), judge.spec, frozen, objective=sense)
+    loss = actor_weight_loss(_float64(recording, ckpt, train, rows), judge, j)
     value = "mean Ĵ(x, π_w(x))" if sense == "cost" else "−mean Q(x, π_w(x)) (a return, negated)"
     what = (
         f"the paper's actor loss, {value} over {len(rows)} recorded probe states, the {critic!r} "

@@ -34,9 +34,8 @@ from analysis.grids import (
 )
 from analysis.hessian import curvature
 from analysis.indices import landscape_indices
-from analysis.losses import actor_loss, critic_match_loss
 from analysis.planes import Plane
-from analysis.recorded import checkpoints, objective
+from analysis.recorded import checkpoints
 from telemetry import Recording
 
 #: At least two landscapes make a timeline.
@@ -178,18 +177,10 @@ def timeline(
 
 def _curvature(data: LossData, row: int, judge, judge_row: int | None, *, seed: int) -> dict[str, float]:
     """The Hessian's extremes and trace of the paper's loss at checkpoint ``row``, on ``data``'s rows,
-    in float64 (the same loss as the surface: :func:`critic_match_loss` or :func:`actor_loss`)."""
-    spec, train, rows = data.ckpt.spec, data.train, data.rows
-
-    def column(*fields: str) -> torch.Tensor:
-        return torch.as_tensor(np.concatenate([train[f][rows].reshape(len(rows), -1) for f in fields], 1),
-                               dtype=torch.float64)  # fmt: skip
-
-    if judge is None:
-        loss = critic_match_loss(spec, column("state", "action"), column("td_target")[:, 0])
-    else:
-        frozen = torch.as_tensor(judge.weights[judge_row : judge_row + 1], dtype=torch.float64)
-        loss = actor_loss(spec, column("state"), judge.spec, frozen, objective=objective(data.recording))
+    in float64 (the surface's own loss, built by the same functions: :func:`critic_weight_loss` or
+    :func:`actor_weight_loss`)."""
+    data = replace(data, dtype=torch.float64, device=torch.device("cpu"))  # where the HVPs run
+    loss = critic_weight_loss(data) if judge is None else actor_weight_loss(data, judge, judge_row)
     weights = data.ckpt.weights[row]
     c = curvature(
         lambda w: loss(w[None])[0],
