@@ -30,6 +30,7 @@ from analysis.networks import check_device, torch_device
 from analysis.planes import Plane, PlaneKind, check_plane_kind, trajectory_plane
 from analysis.recorded import (
     Checkpoints,
+    PolicyDistribution,
     checkpoints,
     objective,
     policy_distribution,
@@ -289,28 +290,34 @@ def actor_landscape(
         raise AnalysisError("the entropy term applies to the paper's actor loss only")
     data = LossData.read(recording, "actor", probes, grid, loss)
     judge = checkpoints(recording, critic, critic_output)
-    weight_loss = actor_weight_loss(data, judge, len(judge.steps) - 1, entropy=entropy, seed=grid.seed)
+    dist = policy_distribution(recording) if entropy else None
+    weight_loss = actor_weight_loss(data, judge, len(judge.steps) - 1, distribution=dist, seed=grid.seed)
     land = landscape_on_plane(data, weight_loss, role="actor", grid=grid, plane=plane)
-    if entropy:
-        land.info["entropy_coef"] = policy_distribution(recording).alpha
+    if dist is not None:
+        land.info["entropy_coef"] = dist.alpha
     return land
 
 
 def actor_weight_loss(
-    data: LossData, judge: Checkpoints, judge_row: int, *, entropy: bool = False, seed: int = 0
+    data: LossData,
+    judge: Checkpoints,
+    judge_row: int,
+    *,
+    distribution: PolicyDistribution | None = None,
+    seed: int = 0,
 ) -> WeightLoss:
     """The actor loss ``data`` asks for, on its probe states, under the critic checkpoint
-    ``judge.weights[judge_row]`` frozen (with ``entropy``: SAC's loss, noise drawn from ``seed``)."""
+    ``judge.weights[judge_row]`` frozen (with a recorded ``distribution``: SAC's loss with its entropy
+    term, noise drawn from ``seed``)."""
     recording = data.recording
     frozen = torch.as_tensor(judge.weights[judge_row : judge_row + 1], dtype=data.dtype, device=data.device)
     states = data.tensor("state")
-    if entropy:
-        dist = policy_distribution(recording)
-        shape = (len(states), len(dist.squash["action_bias"]))
+    if distribution is not None:
+        shape = (len(states), len(distribution.squash["action_bias"]))
         noise = torch.as_tensor(np.random.default_rng(seed).standard_normal(shape), dtype=torch.float32,
                                 device=data.device)  # fmt: skip
         return actor_entropy_loss(
-            dist.program, states, noise, judge.spec, frozen, dist.squash, dist.alpha,
+            distribution.program, states, noise, judge.spec, frozen, distribution.squash, distribution.alpha,
             objective=objective(recording),
         )  # fmt: skip
     value = (data.ckpt.spec, states, judge.spec, frozen)
