@@ -1,4 +1,4 @@
-"""Agents: the paper's ADHDP learner and its four variants (torch), and the ways in for other
+"""Agents: the paper's ADHDP learner, its four variants and our remedy (torch), and the ways in for other
 people's actor-critic agents - :class:`ActorCriticRecorder` for your own training loop, and
 ``agents.sb3.LandscapeCallback`` for Stable-Baselines3 (optional extra ``rl-landscape[sb3]``)."""
 

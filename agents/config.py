@@ -1,4 +1,4 @@
-"""ADHDP hyperparameters: one frozen dataclass, and the paper's four variants (Table 2).
+"""ADHDP hyperparameters: one frozen dataclass, the paper's four variants (Table 2) and ``remedy``.
 
 Where the paper is silent or contradicts itself, the choice is documented on the field.
 """
@@ -54,8 +54,30 @@ class ADHDPConfig:
     #: Steps at the start during which the actor is frozen and only the critic trains. The paper
     #: says both 30,000 and 10,000; we take 10,000 (its "Pretrain freeze" paragraph).
     actor_freeze_steps: int = 0
-    #: L2 regularisation λ of the actor: the actor loss adds ½ λ ‖w_a‖².
+    #: L2 regularisation λ of the actor's weights and biases (see ``actor_l2_mode``).
     actor_l2: float = 0.0
+    #: How λ acts. "loss": the actor loss adds ½ λ ‖w_a‖², whose gradient goes through the gradient
+    #: clip and Adam (= torch ``Adam(weight_decay=λ)``; the paper's "L2 regularization"). "decoupled":
+    #: AdamW's weight decay, w_a ← (1 − lr·λ) w_a before each Adam step, outside clip and Adam.
+    actor_l2_mode: Literal["loss", "decoupled"] = "loss"
+    #: Effort penalty ρ (issue #15, the paper's "stronger regularisation of control effort"): the
+    #: actor's objective adds ½ ρ ‖π(x) / max_torque‖², in units of the scaled cost.
+    effort_penalty: float = 0.0
+    #: Saturation barrier μ (the paper's "objective that penalises near-saturation actions"): the
+    #: actor's objective adds ½ μ Σ_i max(0, |π_i(x)| / max_torque − saturation_margin)², a hinge
+    #: that is zero below the margin.
+    saturation_penalty: float = 0.0
+    #: Where the saturation barrier starts, as a fraction of max_torque.
+    saturation_margin: float = 0.8
+    #: The actor's last layer at initialisation: PyTorch's default init times this. At 1 the untrained
+    #: actor already commands a state-independent torque of ~0.1 N·m (tanh of its output bias and
+    #: weights), which spins the spacecraft away during the actor's freeze; DDPG (Lillicrap et al.
+    #: 2016) draws its last layer from U(±3e-3) for this reason, about 0.02 here.
+    actor_output_init: float = 1.0
+    #: The actor's output range as a fraction f of the limit (the paper's "actor output scaling
+    #: relative to the torque limit"): π(x) = f · max_torque · tanh(·). Applied torques are still
+    #: clipped to ±max_torque (noise can reach it).
+    actor_output_fraction: float = 1.0
     #: Actuator limit (N·m); the actor's tanh output is scaled to it and actions clipped to it.
     max_torque: float = 0.5
 
@@ -65,6 +87,11 @@ class ADHDPConfig:
         return self.exploration_sigma_start + frac * (
             self.exploration_sigma_end - self.exploration_sigma_start
         )
+
+    @property
+    def actor_scale(self) -> float:
+        """The actor's output scale f · max_torque (N·m): π(x) = actor_scale · tanh(·)."""
+        return self.actor_output_fraction * self.max_torque
 
     def actor_updates_at(self, step: int) -> bool:
         """True if the actor takes a gradient step at global step ``step``."""
@@ -90,6 +117,17 @@ class ADHDPConfig:
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive")
+        if self.actor_l2_mode not in ("loss", "decoupled"):
+            raise ValueError(f"actor_l2_mode must be 'loss' or 'decoupled', got {self.actor_l2_mode!r}")
+        for name in ("actor_l2", "effort_penalty", "saturation_penalty"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0")
+        if not 0 <= self.saturation_margin < 1:
+            raise ValueError("saturation_margin must be in [0, 1)")
+        if not self.actor_output_init >= 0:
+            raise ValueError("actor_output_init must be >= 0")
+        if not 0 < self.actor_output_fraction <= 1:
+            raise ValueError("actor_output_fraction must be in (0, 1]")
         if not 0 < self.tau <= 1:
             raise ValueError("tau must be in (0, 1]")
         if self.actor_every < 1 or self.actor_freeze_steps < 0 or self.hidden < 1:
@@ -107,6 +145,37 @@ _STABLE = dict(
     actor_l2=0.1,
 )
 
+#: ``remedy`` (issue #15): the stabilised variant changed where the diagnosis pointed, field by field.
+#: It is the most stable learner we found, NOT one that meets the issue's success criterion: on the
+#: paper's protocol, seeds 0-7, its greedy evaluation episode never terminated and never saturated
+#: (8/8), ended with ‖ω‖ ≤ 0.015 rad/s, but 14-35° from the target (0/8 successes; the start is 20°):
+#: it learns to hold still, not to regulate. The evidence for each field (8 seeds unless stated):
+_REMEDY = dict(
+    _STABLE,
+    # λ = 0: with λ > 0 under Adam the actor's first two layers decay to exactly zero and its Jacobian
+    # with respect to every state input is 0 from ~26k steps on (a constant torque; 4 seeds each at
+    # λ = 0.1 and 0.01); the L2 pull beats the critic's small gradient in most parameters.
+    actor_l2=0.0,
+    # The untrained actor (PyTorch's init) commands a state-independent ~0.07 N·m at the start state
+    # (seed 0: [-0.068, -0.011, -0.016]) that spins the craft off during the 10k-step freeze; 0.02
+    # (DDPG's small last layer) starts it at ~0.001 N·m.
+    actor_output_init=0.02,
+    # ½ρ‖u/u_max‖², ρ = 1: where the critic's ∂J/∂u is mostly its own error, the actor is held near zero
+    # torque instead of following that error into a bias. Not separated from the rest: at γ = 0.95
+    # with λ = 0 it alone gives 1/8 surviving greedy episodes, as λ = 0.1 without it does.
+    effort_penalty=1.0,
+    # γ = 0.99 per 0.01 s step looks ~1 s ahead instead of 0.2 s: the true ∂Q/∂u at the start grows
+    # from 0.14 to 3.6 per N·m (finite differences, fidelity-audit.md); cost ÷ 100 keeps J ~ 1 (Huber).
+    gamma=0.99,
+    cost_scale=100.0,
+    # Two timescales: a critic 3x faster, an actor 30x slower and frozen for 50k steps, so the actor
+    # follows a critic that has caught up with it. With cost ÷ 100: 8/8 greedy episodes survive;
+    # the same without these four (cost ÷ 10): 3/8.
+    critic_lr=3e-3,
+    actor_lr=3e-6,
+    actor_freeze_steps=50_000,
+)
+
 #: The paper's Table 2. ``basic``: ADHDP as in Si & Wang (online critic bootstraps itself; actor every
 #: step; policy noise 0.02 → 0.005 over 50k steps). ``target``: + target critic (τ = 0.005), delayed
 #: and frozen actor, actor L2 0.1, exploration 0.05 → 0.02. ``stabilized-tps``: + cost scaling (10),
@@ -119,4 +188,5 @@ VARIANTS: dict[str, ADHDPConfig] = {
         name="stabilized-tps", cost_scale=10.0, critic_loss="huber", tps=True, **_STABLE
     ),
     "stabilized": ADHDPConfig(name="stabilized", cost_scale=10.0, critic_loss="huber", **_STABLE),
+    "remedy": ADHDPConfig(name="remedy", critic_loss="huber", **_REMEDY),
 }

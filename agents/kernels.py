@@ -47,8 +47,13 @@ BETA1, BETA2, EPS = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
     MAX_TORQUE,
     ACTOR_FREEZE,
     ACTOR_EVERY,
+    ACTOR_SCALE,  # the actor's output scale f · u_max
+    EFFORT,  # effort penalty ρ
+    SATURATION,  # saturation barrier μ
+    SATURATION_MARGIN,
+    DECOUPLED_L2,  # 1: λ as AdamW's decoupled decay, 0: as a loss term
     N_HYPER,
-) = range(12)
+) = range(17)
 
 
 _tanh = fast_tanh.tanh32  # within 6.5 ulp; branch-free, so a layer's activations vectorise
@@ -179,13 +184,14 @@ def _polyak(target, online, tau):
 
 
 @njit(inline="always", **_JIT)
-def _actor_means(hidden, actor, max_torque, x, out):
-    """π(x_k) for every agent: ``actor`` (K, P), ``x`` (K, 7) float32 → ``out`` (K, 3) float32."""
+def _actor_means(hidden, actor, scale, x, out):
+    """π(x_k) for every agent: ``actor`` (K, P), ``scale`` (K,) its output scale (N·m), ``x`` (K, 7)
+    float32 → ``out`` (K, 3) float32."""
     h1 = np.empty(hidden, np.float32)
     h2 = np.empty(hidden, np.float32)
     y = np.empty(ACTION_DIM, np.float32)
     for k in range(actor.shape[0]):
-        u_max = np.float32(max_torque)
+        u_max = np.float32(scale[k])
         _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, x[k], h1, h2, y)
         for a in range(ACTION_DIM):
             out[k, a] = _tanh(y[a]) * u_max
@@ -229,6 +235,7 @@ def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
     for k in range(actor.shape[0]):
         u_max = np.float32(hyper[k, MAX_TORQUE])
         inv_u_max = np.float32(1.0 / hyper[k, MAX_TORQUE])
+        scale = np.float32(hyper[k, ACTOR_SCALE])
         for i in range(STATE_DIM):
             xs[i] = x[k, i]
             xs_next[i] = x_next[k, i]
@@ -238,7 +245,7 @@ def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
         for i in range(STATE_DIM):
             z[i] = xs_next[i]
         for a in range(ACTION_DIM):
-            mean = _tanh(a_out[a]) * u_max
+            mean = _tanh(a_out[a]) * scale
             mean_next_out[k, a] = mean
             smoothed = min(max(mean + np.float32(smoothing[k, a]), -u_max), u_max)
             z[STATE_DIM + a] = smoothed * inv_u_max
@@ -266,32 +273,46 @@ def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
         updated_out[k] = step >= hyper[k, ACTOR_FREEZE] and step % hyper[k, ACTOR_EVERY] == 0
         if not updated_out[k]:
             continue
-        # 3. Actor: gradient of J(x, π(x)) + ½ λ ‖w_a‖² through the updated critic; clip; Adam.
+        # 3. Actor: gradient of J(x, π(x)) + ½ λ ‖w_a‖² (+ the effort and saturation penalties)
+        # through the updated critic; clip; Adam.
         _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs, a1, a2, a_out)
         for a in range(ACTION_DIM):
             a_out[a] = _tanh(a_out[a])
-            z[STATE_DIM + a] = (a_out[a] * u_max) * inv_u_max
+            z[STATE_DIM + a] = (a_out[a] * scale) * inv_u_max
         _mlp(critic[k], CRITIC_IN, hidden, 1, z, h1, h2, j)
         # dJ/dz: back through the critic's layers to its input.
         d_j[0] = 1.0
         _backward(critic[k], CRITIC_IN, hidden, 1, h1, h2, d_j, d2, d1)
         _back_dense(critic[k], 0, CRITIC_IN, hidden, d1, d_z)
-        # Through u/u_max (critic input) and u_max·tanh (actor output) to the actor's last layer.
+        # dL/du: through u/u_max (critic input), plus the penalties on r = u/u_max: ½ρr² → ρr/u_max and
+        # ½μ·max(0, |r| − m)² → μ·sign(r)·max(0, |r| − m)/u_max; then through scale·tanh to the last layer.
+        effort, barrier = np.float32(hyper[k, EFFORT]), np.float32(hyper[k, SATURATION])
+        margin = np.float32(hyper[k, SATURATION_MARGIN])
         for a in range(ACTION_DIM):
-            d = d_z[STATE_DIM + a] * inv_u_max * u_max
+            r = (a_out[a] * scale) * inv_u_max
+            d_u = d_z[STATE_DIM + a] + effort * r
+            excess = abs(r) - margin
+            if barrier != 0 and excess > 0:
+                d_u += barrier * excess if r > 0 else -(barrier * excess)
+            d = d_u * inv_u_max * scale
             d_a[a] = d - d * a_out[a] * a_out[a]
         _mlp_grad(actor[k], STATE_DIM, hidden, ACTION_DIM, xs, a1, a2, d_a, d2, d1, g_actor)
         l2 = np.float32(hyper[k, ACTOR_L2])
         if l2 != 0:
-            for i in range(n_actor):
-                g_actor[i] += actor[k, i] * l2
+            if hyper[k, DECOUPLED_L2] != 0:  # AdamW: p ← p (1 − lr λ), before the Adam step
+                shrink = np.float32(1.0 - hyper[k, ACTOR_LR] * hyper[k, ACTOR_L2])
+                for i in range(n_actor):
+                    actor[k, i] *= shrink
+            else:
+                for i in range(n_actor):
+                    g_actor[i] += actor[k, i] * l2
         actor_steps[k] += 1
         coef = _clip_coefficient(g_actor, hyper[k, GRAD_CLIP])
         _adam(actor[k], actor_m[k], actor_v[k], g_actor, coef, actor_steps[k], hyper[k, ACTOR_LR])
         # The next action's mean, with the updated actor.
         _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs_next, a1, a2, a_out)
         for a in range(ACTION_DIM):
-            mean_next_out[k, a] = _tanh(a_out[a]) * u_max
+            mean_next_out[k, a] = _tanh(a_out[a]) * scale
 
 
 # Each kernel is compiled twice from the one body above: with the paper's hidden size as a constant
@@ -300,21 +321,21 @@ PAPER_HIDDEN = 64
 
 
 @njit(**_JIT)
-def _actor_means_paper(actor, max_torque, x, out):
-    _actor_means(PAPER_HIDDEN, actor, max_torque, x, out)
+def _actor_means_paper(actor, scale, x, out):
+    _actor_means(PAPER_HIDDEN, actor, scale, x, out)
 
 
 @njit(**_JIT)
-def _actor_means_any(hidden, actor, max_torque, x, out):
-    _actor_means(hidden, actor, max_torque, x, out)
+def _actor_means_any(hidden, actor, scale, x, out):
+    _actor_means(hidden, actor, scale, x, out)
 
 
-def actor_means(hidden: int, actor, max_torque: float, x, out) -> None:
-    """π(x_k) for every agent (see :func:`_actor_means`), compiled for ``hidden``."""
+def actor_means(hidden: int, actor, scale, x, out) -> None:
+    """π(x_k) for every agent (see :func:`_actor_means`; ``scale`` (K,) float64), compiled for ``hidden``."""
     if hidden == PAPER_HIDDEN:
-        _actor_means_paper(actor, max_torque, x, out)
+        _actor_means_paper(actor, scale, x, out)
     else:
-        _actor_means_any(hidden, actor, max_torque, x, out)
+        _actor_means_any(hidden, actor, scale, x, out)
 
 
 @njit(**_JIT)

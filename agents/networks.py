@@ -75,15 +75,16 @@ def num_params(kind: str, hidden: int) -> int:
     return last["offset"] + last["size"]
 
 
-def layout(kind: str, hidden: int, max_torque: float) -> dict:
+def layout(kind: str, hidden: int, max_torque: float, actor_scale: float | None = None) -> dict:
     """What a flat vector of ``kind`` ("actor", "critic", "target_critic") holds and how to rebuild it
-    (the JSON recorded beside the vector stream; docs/recording-format.md documents every key)."""
+    (the JSON recorded beside the vector stream; docs/recording-format.md documents every key).
+    ``actor_scale``: the actor's output scale (default ``max_torque``)."""
     base = "actor" if kind == "actor" else "critic"
     mlp = {
         "sizes": layer_sizes(base, hidden),
         "activation": "tanh",
         "output_activation": "tanh" if base == "actor" else "identity",
-        "output_scale": max_torque if base == "actor" else 1.0,
+        "output_scale": (max_torque if actor_scale is None else actor_scale) if base == "actor" else 1.0,
         "weight_convention": "torch.nn.Linear: weight (out, in), y = x W^T + b",
     }
     if base == "critic":
@@ -101,13 +102,16 @@ def layout(kind: str, hidden: int, max_torque: float) -> dict:
     }
 
 
-def initial_parameters(kind: str, hidden: int, generator: torch.Generator) -> torch.Tensor:
+def initial_parameters(
+    kind: str, hidden: int, generator: torch.Generator, output_scale: float = 1.0
+) -> torch.Tensor:
     """A flat float32 vector with PyTorch's default ``nn.Linear`` init (U(±1/√fan_in)), drawn from
-    ``generator`` so that every implementation starts from the same weights."""
+    ``generator`` so that every implementation starts from the same weights; the last layer's
+    weights and bias multiplied by ``output_scale`` (the same draws, so later draws are unchanged)."""
     sizes = layer_sizes(kind, hidden)
     parts = []
-    for i, o in zip(sizes[:-1], sizes[1:]):
-        bound = 1.0 / math.sqrt(i)
+    for layer, (i, o) in enumerate(zip(sizes[:-1], sizes[1:])):
+        bound = (output_scale if layer == len(sizes) - 2 else 1.0) / math.sqrt(i)
         parts.append((torch.rand(o * i, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
         parts.append((torch.rand(o, generator=generator, dtype=torch.float64) * 2 - 1) * bound)
     return torch.cat(parts).to(torch.float32)

@@ -23,17 +23,22 @@ class ReferenceADHDP:
     def __init__(self, config: ADHDPConfig, seed: int) -> None:
         self.config = c = config
         gen = agent_generator(seed)
-        self.actor = Actor(c.hidden, c.max_torque)
+        self.actor = Actor(c.hidden, c.actor_scale)
         self.critic = Critic(c.hidden, c.max_torque)
         torch.nn.utils.vector_to_parameters(
-            initial_parameters("actor", c.hidden, gen), self.actor.parameters()
+            initial_parameters("actor", c.hidden, gen, c.actor_output_init), self.actor.parameters()
         )
         torch.nn.utils.vector_to_parameters(
             initial_parameters("critic", c.hidden, gen), self.critic.parameters()
         )
         self.target = Critic(c.hidden, c.max_torque)
         self.target.load_state_dict(self.critic.state_dict())
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
+        if c.actor_l2_mode == "decoupled":  # λ as AdamW's decay, outside the loss
+            self.actor_opt = torch.optim.AdamW(
+                self.actor.parameters(), lr=c.actor_lr, weight_decay=c.actor_l2
+            )
+        else:  # AdamW's default decay would act too: the loss term below is the only L2
+            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr)
         self.noise = NoiseStream(seed)
 
@@ -80,11 +85,19 @@ class ReferenceADHDP:
                 for p_target, p in zip(self.target.parameters(), self.critic.parameters()):
                     p_target.lerp_(p, c.tau)
 
-        # Actor: minimise the (updated) critic's cost-to-go of its own action, plus ½ λ ‖w‖².
+        # Actor: minimise the (updated) critic's cost-to-go of its own action, plus ½ λ ‖w‖² and the
+        # penalties on r = π(x) / u_max: effort ½ ρ ‖r‖², saturation barrier ½ μ Σ max(0, |r| − m)².
         actor_updated = c.actor_updates_at(step)
         if actor_updated:
-            actor_loss = self.critic(x, self.actor(x)).sum()
-            if c.actor_l2 > 0:
+            u_pi = self.actor(x)
+            actor_loss = self.critic(x, u_pi).sum()
+            r = u_pi / c.max_torque
+            if c.effort_penalty > 0:
+                actor_loss = actor_loss + 0.5 * c.effort_penalty * r.square().sum()
+            if c.saturation_penalty > 0:
+                excess = (r.abs() - c.saturation_margin).clamp(min=0)
+                actor_loss = actor_loss + 0.5 * c.saturation_penalty * excess.square().sum()
+            if c.actor_l2 > 0 and c.actor_l2_mode == "loss":
                 actor_loss = actor_loss + 0.5 * c.actor_l2 * sum(
                     (p * p).sum() for p in self.actor.parameters()
                 )

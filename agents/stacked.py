@@ -13,8 +13,9 @@ identities that make every variant the same program:
 Per step (one transition x_t, u_t → x_{t+1} per agent), in the reference's order:
   1. ũ' = clip(π(x') + σ_tps ε, ±u_max); y = c' + γ (1 − terminal) J̄(x', ũ')
   2. critic: gradient of the loss on e = y − J(x, u), clip to norm 1, Adam; then w̄ ← lerp(w̄, w, τ)
-  3. actor (agents whose schedule says so): gradient of J(x, π(x)) + ½ λ ‖w_a‖² through the updated
-     critic, clip, Adam.
+  3. actor (agents whose schedule says so): gradient of J(x, π(x)) + ½ λ ‖w_a‖² (+ the effort and
+     saturation penalties of :class:`ADHDPConfig`) through the updated critic, clip, Adam (AdamW's
+     decoupled decay instead of the ½ λ ‖w_a‖² term with ``actor_l2_mode="decoupled"``).
 """
 
 from __future__ import annotations
@@ -48,12 +49,16 @@ class LearnerState:
     critic_steps: np.ndarray
 
     @classmethod
-    def initial(cls, seeds: Sequence[int], hidden: int) -> LearnerState:
-        """Fresh agents: PyTorch's default init from each agent's seed, target = critic, Adam at 0."""
+    def initial(
+        cls, seeds: Sequence[int], hidden: int, actor_output_init: Sequence[float] | None = None
+    ) -> LearnerState:
+        """Fresh agents: PyTorch's default init from each agent's seed (the actor's last layer times
+        ``actor_output_init``, per agent), target = critic, Adam at 0."""
         actors, critics = [], []
-        for seed in seeds:
+        for k, seed in enumerate(seeds):
             gen = agent_generator(seed)
-            actors.append(initial_parameters("actor", hidden, gen).numpy())
+            scale = 1.0 if actor_output_init is None else actor_output_init[k]
+            actors.append(initial_parameters("actor", hidden, gen, scale).numpy())
             critics.append(initial_parameters("critic", hidden, gen).numpy())
         actor, critic = np.stack(actors), np.stack(critics)
         zeros = np.zeros_like
@@ -84,6 +89,10 @@ def _hyperparameters(configs: Sequence[ADHDPConfig]) -> np.ndarray:
         row[kernels.GRAD_CLIP] = c.grad_clip
         row[kernels.CRITIC_LR], row[kernels.ACTOR_LR] = c.critic_lr, c.actor_lr
         row[kernels.MAX_TORQUE] = c.max_torque
+        row[kernels.ACTOR_SCALE] = c.actor_scale
+        row[kernels.EFFORT], row[kernels.SATURATION] = c.effort_penalty, c.saturation_penalty
+        row[kernels.SATURATION_MARGIN] = c.saturation_margin
+        row[kernels.DECOUPLED_L2] = c.actor_l2_mode == "decoupled"
     return hyper
 
 
@@ -108,7 +117,11 @@ class StackedADHDP:
         self.configs, self.seeds = list(configs), list(seeds)
         self.k = len(configs)
         self.hidden, self.max_torque = hidden.pop(), torque.pop()
-        self.state = state if state is not None else LearnerState.initial(seeds, self.hidden)
+        self.state = (
+            state
+            if state is not None
+            else LearnerState.initial(seeds, self.hidden, [c.actor_output_init for c in configs])
+        )
         self.noise = noise if noise is not None else StackedNoise.from_seeds(seeds)
         # Per-agent constants, derived from the configs.
         self.hyper = _hyperparameters(configs)
@@ -141,7 +154,8 @@ class StackedADHDP:
             self._mean_at is states or (self._mean_at is not None and np.array_equal(self._mean_at, states))
         ):
             x = np.ascontiguousarray(states, dtype=np.float32).reshape(self.k, STATE_DIM)
-            kernels.actor_means(self.hidden, self.state.actor, self.max_torque, x, self._mean)
+            scale = self.hyper[:, kernels.ACTOR_SCALE]
+            kernels.actor_means(self.hidden, self.state.actor, scale, x, self._mean)
             self._mean_at = states
         return self._mean
 

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agents import kernels
 from agents.config import ADHDPConfig
 from agents.networks import layout
 from agents.stacked import StackedADHDP, compile_kernels
@@ -58,6 +59,18 @@ EPISODE_FIELDS = [
     FieldSpec("mean_abs_td"),
     FieldSpec("mean_td"),
     FieldSpec("std_td"),
+]
+#: The greedy evaluation episode after training (issue #15): the actor's own torque, no noise, no
+#: learning, from the paper's start state, recorded as stream ``evaluation`` at global steps after the
+#: last training step (episode = the number of training episodes). As in ``train``, record t is the
+#: transition x_t → x_{t+1}: ``attitude_error`` and ``angular_rate`` (‖ω‖) are those of x_{t+1}.
+EVALUATION_FIELDS = [
+    FieldSpec("state", (STATE_DIM,)),
+    FieldSpec("action", (ACTION_DIM,)),
+    FieldSpec("cost"),
+    FieldSpec("attitude_error"),
+    FieldSpec("angular_rate"),
+    FieldSpec("terminal", (), "bool"),
 ]
 #: |torque| at or above this fraction of the limit counts as saturated.
 SATURATION_THRESHOLD = 0.99
@@ -94,6 +107,9 @@ class RunSummary:
     terminated: bool = False
     diverged: str | None = None
     seconds: float = 0.0
+    #: The greedy evaluation episode: final attitude error (rad), ‖ω‖ (rad/s), saturation fraction,
+    #: terminated (None: not evaluated: diverged, interrupted or stopped at a step limit).
+    evaluation: dict | None = None
 
 
 def output_paths(out_dir: Path, configs: Sequence[ADHDPConfig], seeds: Sequence[int]) -> list[AgentSpec]:
@@ -122,6 +138,11 @@ class TrainOptions:
     live_url: str | None = None
     #: Called with the number of steps done after every lockstep step.
     on_step: Callable[[int], None] | None = None
+    #: Record one greedy evaluation episode per agent after its training (stream ``evaluation``).
+    evaluate: bool = True
+    #: Step each spacecraft as it is stepped alone (:class:`dynamics.SpacecraftBatch` ``per_row``), so
+    #: that each agent's numbers equal its run alone to the bit (sweeps); slower beyond 2 agents.
+    per_row: bool = False
 
 
 def check_outputs(agents: Sequence[AgentSpec], rrd: bool, force: bool) -> None:
@@ -135,9 +156,21 @@ def check_outputs(agents: Sequence[AgentSpec], rrd: bool, force: bool) -> None:
 def training_loss(config: ADHDPConfig, network: str) -> dict:
     """What ``network`` ("actor", "critic", "target_critic") is trained to minimise, as recorded in its
     layout (docs/recording-format.md): the critic ``huber`` (κ) or ``half_squared`` (½e²) on
-    e = J(x, u) − y per sample; the actor the critic's value of its own action plus ½ λ ‖w‖²."""
+    e = J(x, u) − y per sample; the actor the critic's value of its own action plus ½ λ ‖w‖² (as AdamW's
+    decoupled decay with ``l2_mode: decoupled``) and, when set, the effort and saturation penalties on
+    r = π(x) / max_torque: ½ ρ ‖r‖² + ½ μ Σ max(0, |r| − margin)² per sample."""
     if network == "actor":
-        return {"kind": "critic_value", "l2": config.actor_l2}
+        loss = {"kind": "critic_value", "l2": config.actor_l2}
+        if config.actor_l2_mode != "loss":
+            loss["l2_mode"] = config.actor_l2_mode
+        if config.effort_penalty or config.saturation_penalty:
+            loss.update(
+                max_torque=config.max_torque,
+                effort_penalty=config.effort_penalty,
+                saturation_penalty=config.saturation_penalty,
+                saturation_margin=config.saturation_margin,
+            )
+        return loss
     if config.critic_loss == "huber":
         return {"kind": "huber", "kappa": config.huber_kappa}
     return {"kind": "half_squared"}
@@ -170,12 +203,14 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
         overwrite=options.force,
         extra_metadata={"variant": c.name, "producer": "agents.train"},
         live_url=options.live_url,
-        views=adhdp_views(c.max_torque, networks),
+        views=adhdp_views(c.max_torque, networks, task.max_steps if options.evaluate else None),
     )
     rec.add_step_stream("train", TRAIN_FIELDS)
     rec.add_step_stream("episodes", EPISODE_FIELDS)
+    if options.evaluate:
+        rec.add_step_stream("evaluation", EVALUATION_FIELDS)
     for name in networks:
-        kind_layout = layout(name, c.hidden, c.max_torque)
+        kind_layout = layout(name, c.hidden, c.max_torque, c.actor_scale)
         kind_layout["timing"] = "after the update of the recorded step"
         kind_layout["training_loss"] = training_loss(c, name)
         rec.add_vector_stream(name, kind_layout["dim"], kind_layout)
@@ -194,6 +229,8 @@ def train_agents(
     on_step: Callable[[int], None] | None = None,
     step_limit: int | None = None,
     live_url: str | None = None,
+    evaluate: bool = True,
+    per_row: bool = False,
 ) -> list[RunSummary]:
     """Train all ``agents`` in lockstep and record each; the keywords are :class:`TrainOptions`."""
     options = TrainOptions(
@@ -206,6 +243,8 @@ def train_agents(
         step_limit=step_limit,
         live_url=live_url,
         on_step=on_step,
+        evaluate=evaluate,
+        per_row=per_row,
     )
     check_outputs(agents, options.rrd, options.force)
     # Denormal Adam moments make every update ~2x slower and change nothing; flush them while
@@ -275,9 +314,16 @@ def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummar
             summaries,
             recorders,
             StackedADHDP([a.config for a in agents], [a.seed for a in agents]),
-            SpacecraftBatch(len(agents), task),
+            SpacecraftBatch(len(agents), task, per_row=options.per_row),
         )
-        _loop(population, options)
+        trained = _loop(population, options)
+        if options.evaluate and trained:
+            rows = list(trained)
+            evaluate_greedy(
+                [agents[i].config for i in rows], np.stack([trained[i][1] for i in rows]), task,
+                [recorders[i] for i in rows], [trained[i][0] + 1 for i in rows],
+                [summaries[i].episodes for i in rows], [summaries[i] for i in rows], options.per_row,
+            )  # fmt: skip
     finally:
         for rec in recorders:
             rec.close()
@@ -412,9 +458,10 @@ class Population:
         self.episode[row] += 1
 
 
-def _loop(pop: Population, options: TrainOptions) -> None:
+def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.ndarray]]:
     """The lockstep training loop: act, step the spacecraft, learn, record, end episodes, drop the
-    agents that are done."""
+    agents that are done. Returns, for each agent (index in the agents given) that ran all its
+    episodes without diverging: its last step and its final actor weights."""
     from tqdm import tqdm
 
     task = pop.env.task
@@ -430,6 +477,8 @@ def _loop(pop: Population, options: TrainOptions) -> None:
     t0 = time.perf_counter()
     step = 0
     finished: list[int] = []  # rows of ``pop`` whose run has ended
+    trained: dict[int, tuple[int, np.ndarray]] = {}
+    index = {id(a): i for i, a in enumerate(pop.agents)}
     x = pop.env.reset()
     try:
         while options.step_limit is None or step < options.step_limit:
@@ -472,6 +521,8 @@ def _loop(pop: Population, options: TrainOptions) -> None:
                     finished.append(int(row))
                     summary = pop.summaries[row]
                     summary.steps, summary.seconds = step + 1, time.perf_counter() - t0
+                    if not diverged:
+                        trained[index[id(pop.agents[row])]] = (step, pop.learner.state.actor[row].copy())
             step += 1
             if options.on_step is not None:
                 options.on_step(step)
@@ -491,6 +542,64 @@ def _loop(pop: Population, options: TrainOptions) -> None:
         for row, summary in enumerate(pop.summaries):
             if row not in finished:  # still running at the end (step limit, interrupt)
                 summary.steps, summary.seconds = step, time.perf_counter() - t0
+    return trained
+
+
+def evaluate_greedy(
+    configs: Sequence[ADHDPConfig],
+    actors: np.ndarray,
+    task: AttitudeTask,
+    recorders: Sequence[Recorder],
+    first_steps: Sequence[int],
+    episodes: Sequence[int],
+    summaries: Sequence[RunSummary],
+    per_row: bool = False,
+) -> None:
+    """One greedy episode per agent, all in one batch: u = clip(π(x), ±u_max) with the final actor
+    weights ``actors`` (K, P), no exploration noise and no learning, from the paper's start state,
+    until termination or ``task.max_steps``. Each agent's episode goes to its recorder as stream
+    ``evaluation`` (steps ``first_steps[k]`` onwards, episode ``episodes[k]``) and into its summary."""
+    k, hidden = len(configs), configs[0].hidden
+    n = task.max_steps
+    states, actions = np.empty((n, k, STATE_DIM)), np.empty((n, k, ACTION_DIM))
+    costs, errors, rates = np.empty((n, k)), np.empty((n, k)), np.empty((n, k))
+    terminal, length = np.zeros((n, k), bool), np.full(k, n)
+    active = np.arange(k)  # rows still in their episode; the batch shrinks as they terminate
+    weights = np.ascontiguousarray(actors, dtype=np.float32)
+    scale = np.array([c.actor_scale for c in configs])
+    env = SpacecraftBatch(k, task, per_row=per_row)
+    x = env.reset()
+    mean = np.empty((k, ACTION_DIM), np.float32)
+    for t in range(n):
+        kernels.actor_means(hidden, weights, scale, np.ascontiguousarray(x, dtype=np.float32), mean)
+        x_next, cost, terminated, _, info = env.step(mean.astype(np.float64))
+        states[t, active], actions[t, active], costs[t, active] = x, info["applied_torque"], cost
+        errors[t, active], terminal[t, active] = info["attitude_error"], terminated
+        rates[t, active] = np.linalg.norm(x_next[:, STATE_DIM - 3 :], axis=1)
+        if terminated.any():
+            length[active[terminated]] = t + 1
+            keep = np.flatnonzero(~terminated)
+            if len(keep) == 0:
+                break
+            active, env, x_next = active[keep], env.select(keep), x_next[keep]
+            weights, scale, mean = np.ascontiguousarray(weights[keep]), scale[keep], mean[keep]
+        x = x_next
+    limit = task.max_torque * SATURATION_THRESHOLD
+    for row, (rec, summary) in enumerate(zip(recorders, summaries)):
+        m = int(length[row])
+        steps = first_steps[row] + np.arange(m)
+        rec.record_steps(
+            "evaluation", steps, np.full(m, episodes[row]), np.arange(m) * task.dt, np.full(m, rec.now_ns()),
+            dict(state=states[:m, row], action=actions[:m, row], cost=costs[:m, row],
+                 attitude_error=errors[:m, row], angular_rate=rates[:m, row], terminal=terminal[:m, row]),
+        )  # fmt: skip
+        summary.evaluation = dict(
+            steps=m,
+            terminated=bool(terminal[m - 1, row]),
+            final_attitude_error=float(errors[m - 1, row]),
+            final_angular_rate=float(rates[m - 1, row]),
+            saturation_fraction=float((np.abs(actions[:m, row]) >= limit).mean()),
+        )
 
 
 def format_summary(summaries: Sequence[RunSummary]) -> str:
@@ -507,6 +616,21 @@ def format_summary(summaries: Sequence[RunSummary]) -> str:
             f"{s.label:<24} {s.episodes:>8} {np.rad2deg(s.final_attitude_error):>15.2f} "
             f"{s.saturation_fraction:>10.1%} {s.mean_abs_td:>10.4f} {state:>10} {rate:>9,.0f}"
         )
+    evaluated = [s for s in summaries if s.evaluation is not None]
+    if evaluated:
+        lines.append("")
+        head = (
+            f"{'greedy evaluation':<24} {'steps':>8} {'final err [deg]':>15} {'|w| [rad/s]':>11} "
+            f"{'saturation':>10}"
+        )
+        lines += [head, "-" * len(head)]
+        for s in evaluated:
+            e = s.evaluation
+            lines.append(
+                f"{s.label:<24} {e['steps']:>8} {np.rad2deg(e['final_attitude_error']):>15.2f} "
+                f"{e['final_angular_rate']:>11.4f} {e['saturation_fraction']:>10.1%}"
+                + ("  terminated" if e["terminated"] else "")
+            )
     lines.append("steps/s is per agent; agents train in lockstep. Recordings:")
     lines += [f"  {s.path}" for s in summaries]
     return "\n".join(lines)

@@ -39,10 +39,12 @@ def _norms(networks: Sequence[str]) -> tuple[Plot, dict[str, tuple[str, ...]]]:
     return Plot("Weight norms ‖w‖", norms), {norm_entity(n): (f"‖{n}‖",) for n in networks}
 
 
-def adhdp_views(max_torque: float, networks: Sequence[str]) -> RunViews:
+def adhdp_views(max_torque: float, networks: Sequence[str], evaluation_steps: int | None = None) -> RunViews:
     """The layout of a ``landscape train`` run (the fields of :data:`agents.train.TRAIN_FIELDS` and
-    ``EPISODE_FIELDS``): the state split into quaternion and angular velocity (their scales differ
-    by orders of magnitude), the torque with its ±``max_torque`` limit."""
+    ``EPISODE_FIELDS``, and with ``evaluation_steps`` (the evaluation episode's longest length) those
+    of ``EVALUATION_FIELDS``, drawn over the last that many steps): the state split into quaternion
+    and angular velocity (their scales differ by orders of magnitude), the torque with its
+    ±``max_torque`` limit."""
     weights, weight_names = _norms(networks)
     rows = (
         PlotRow(
@@ -78,7 +80,35 @@ def adhdp_views(max_torque: float, networks: Sequence[str]) -> RunViews:
             ),
         ),
     )
+    evaluation_row = PlotRow(
+        "Greedy evaluation after training (no noise, no learning)",
+        (
+            Plot("Evaluation: quaternion q", ("evaluation/state/quaternion",), window=evaluation_steps),
+            Plot(
+                "Evaluation: angular velocity ω [rad/s]",
+                ("evaluation/state/angular_velocity",),
+                window=evaluation_steps,
+            ),
+            Plot(
+                f"Evaluation: torque [N·m], limit ±{max_torque:g}",
+                ("evaluation/action",),
+                _limits("limit", -max_torque, max_torque),
+                window=evaluation_steps,
+            ),
+            Plot("Evaluation: attitude error [rad]", ("evaluation/attitude_error",), window=evaluation_steps),
+        ),
+    )
+    evaluation = evaluation_steps is not None
+    if evaluation:
+        rows += (evaluation_row,)
+    evaluation_names = {
+        "evaluation/state/quaternion": ("q0", "q1", "q2", "q3"),
+        "evaluation/state/angular_velocity": ("ω1", "ω2", "ω3"),
+        "evaluation/action": ("M1", "M2", "M3"),
+        "evaluation/attitude_error": ("attitude error",),
+    }
     names = {
+        **(evaluation_names if evaluation else {}),
         "train/state/quaternion": ("q0", "q1", "q2", "q3"),
         "train/state/angular_velocity": ("ω1", "ω2", "ω3"),
         "train/action": ("M1", "M2", "M3"),
@@ -92,7 +122,8 @@ def adhdp_views(max_torque: float, networks: Sequence[str]) -> RunViews:
         **_EPISODE_TD_NAMES,
         **weight_names,
     }
-    parts = {"train/state": {"quaternion": (0, 4), "angular_velocity": (4, 7)}}
+    state_parts = {"quaternion": (0, 4), "angular_velocity": (4, 7)}
+    parts = {"train/state": state_parts} | ({"evaluation/state": state_parts} if evaluation else {})
     return RunViews(rows, parts=parts, names=names)
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from analysis.errors import AnalysisError
 from analysis.grids import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, check_resolution
 from analysis.networks import DEVICES
-from landscape_args import positive_int
+from landscape_args import UsageError, positive_int
 
 
 def resolution_arg(text: str) -> int:
@@ -109,11 +109,31 @@ def add_analyze(sub: argparse._SubParsersAction):
         help="the Hessian's λ_max, λ_min, λ_min/λ_max and trace (Lanczos, Hutchinson) at the final "
         "checkpoints, and with --timeline at each of its checkpoints",
     )
+    p.add_argument(
+        "--checkpoints",
+        default="all",
+        choices=("all", "episode-ends"),
+        help="which recorded weights make the trajectories and planes: all (default) or the paper's set, "
+        "the weights at each episode's end",
+    )
+    p.add_argument(
+        "--ray",
+        action="store_true",
+        help="the grids, timeline surfaces and Hessians as Ray tasks of one thread each (the numbers of "
+        "OMP_NUM_THREADS=1 landscape analyze, to the bit), on a local Ray cluster started for it, or on "
+        "--address's",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="with --ray: join this Ray cluster (auto or HOST:PORT); default: a local cluster for this run",
+    )
     add_output_options(p)
     return run_analyze
 
 
 def run_analyze(args: argparse.Namespace) -> int:
+    import functools
     import time
 
     from analysis.run import AnalysisOptions, analyse_file, summary_lines
@@ -131,9 +151,17 @@ def run_analyze(args: argparse.Namespace) -> int:
         directions=args.directions,
         hessian=args.hessian,
         progress=not args.no_progress,
+        checkpoints=args.checkpoints,
     )
+    if args.address is not None and not args.ray:
+        raise UsageError("--address joins a Ray cluster for --ray: add --ray")
+    analyse = analyse_file
+    if args.ray:  # the same call, its grids, timeline and Hessians as Ray tasks
+        from analysis.distributed import analyse_file_on_ray
+
+        analyse = functools.partial(analyse_file_on_ray, address=args.address)
     t0 = time.perf_counter()
-    result, out = analyse_file(args.run, args.output, options, force=args.force)
+    result, out = analyse(args.run, args.output, options, force=args.force)
     print(f"analysed {args.run} in {time.perf_counter() - t0:.1f} s")
     for line in summary_lines(result):
         print(line)

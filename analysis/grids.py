@@ -18,6 +18,7 @@ import torch
 
 from analysis import fastgrid
 from analysis.errors import AnalysisError
+from analysis.executor import INLINE, Executor
 from analysis.losses import (
     WeightLoss,
     actor_entropy_loss,
@@ -143,16 +144,54 @@ def grid_chunk(point_bytes: int, memory_budget: int = GRID_MEMORY_BUDGET) -> int
     return max(1, memory_budget // max(point_bytes, 1))
 
 
-def evaluate_rows(rows, n: int, loss: WeightLoss, *, memory_budget: int = GRID_MEMORY_BUDGET) -> np.ndarray:
-    """``loss`` on ``rows(start, stop)`` (a (G, D) float32 weight tensor) for all ``n`` rows, in
-    chunks of :func:`grid_chunk` rows."""
-    chunk = grid_chunk(loss.point_bytes, memory_budget)
-    out = np.empty(n)
+def grid_spans(n: int, chunk: int, parts: int) -> list[tuple[int, int]]:
+    """[0, ``n``) cut into at most ``parts`` spans (start, stop) of whole ``chunk``-row chunks (the
+    last one may be short), as equal as whole chunks allow: each span is chunked as the whole is."""
+    chunks = -(-n // chunk)
+    per = -(-chunks // max(1, parts)) * chunk
+    return [(start, min(n, start + per)) for start in range(0, n, per)]
+
+
+def evaluate_span(rows, loss: WeightLoss, chunk: int, start: int, stop: int) -> np.ndarray:
+    """``loss`` on ``rows(a, b)`` for the rows [``start``, ``stop``), in chunks of ``chunk`` rows from
+    ``start``: the one loop every grid is evaluated by (here, or a span of it in a Ray task)."""
+    out = np.empty(stop - start)
     with torch.no_grad():
-        for start in range(0, n, chunk):
-            stop = min(n, start + chunk)
-            out[start:stop] = loss(rows(start, stop)).double().cpu().numpy()
+        for a in range(start, stop, chunk):
+            b = min(stop, a + chunk)
+            out[a - start : b - start] = loss(rows(a, b)).double().cpu().numpy()
     return out
+
+
+def evaluate_rows(
+    rows,
+    n: int,
+    loss: WeightLoss,
+    *,
+    memory_budget: int = GRID_MEMORY_BUDGET,
+    executor: Executor | None = None,
+) -> np.ndarray:
+    """``loss`` on ``rows(start, stop)`` (a (G, D) float32 weight tensor) for all ``n`` rows, in
+    chunks of :func:`grid_chunk` rows. ``executor`` (:mod:`analysis.executor`; default here): hands
+    out ``executor.parts`` spans of whole chunks (:func:`grid_spans`, ``rows`` and ``loss`` sent once),
+    each evaluated by :func:`evaluate_span` with the same chunks, so the values are the same to the bit."""
+    chunk = grid_chunk(loss.point_bytes, memory_budget)
+    executor = executor or INLINE
+    spans = executor.map(evaluate_span, (rows, loss, chunk), grid_spans(n, chunk, executor.parts))
+    return np.concatenate([np.empty(0), *spans])
+
+
+@dataclass
+class PlanePoints:
+    """Rows of the flattened (α, β) grid as weights: origin + α δ + β η for ``coords`` (N, 2) rows of
+    (α, β), built fresh in float64, then float32. A picklable ``rows`` of :func:`evaluate_rows`."""
+
+    coords: torch.Tensor
+    origin: torch.Tensor
+    directions: torch.Tensor
+
+    def __call__(self, start: int, stop: int) -> torch.Tensor:
+        return torch.addmm(self.origin, self.coords[start:stop], self.directions).float()
 
 
 def evaluate_plane(
@@ -164,9 +203,11 @@ def evaluate_plane(
     device: torch.device,
     memory_budget: int = GRID_MEMORY_BUDGET,
     algebra: bool = False,
+    executor: Executor | None = None,
 ) -> np.ndarray:
     """``loss`` on every (α, β) of the grid, in chunks whose activations fit ``memory_budget``: every
-    grid point's weights evaluated as they are.
+    grid point's weights evaluated as they are; ``executor``: where the chunks are evaluated
+    (:func:`evaluate_rows`).
 
     ``algebra=True``: a critic loss of a tanh MLP on the CPU uses the plane's algebra instead
     (:mod:`analysis.fastgrid`: the first layer from three products per sample). Off by default: on
@@ -181,14 +222,14 @@ def evaluate_plane(
             r.training_loss, chunk,
         )  # fmt: skip
         return values.reshape(aa.shape)
-    coords = torch.as_tensor(np.stack([aa.ravel(), bb.ravel()], axis=1), dtype=torch.float64, device=device)
-    origin = torch.as_tensor(plane.origin, dtype=torch.float64, device=device)
-    dirs = torch.as_tensor(plane.directions, dtype=torch.float64, device=device)
 
-    def grid_points(start: int, stop: int) -> torch.Tensor:  # origin + α δ + β η, fresh, in float64
-        return torch.addmm(origin, coords[start:stop], dirs).float()
+    def float64(x) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=torch.float64, device=device)
 
-    return evaluate_rows(grid_points, len(coords), loss, memory_budget=memory_budget).reshape(aa.shape)
+    points = PlanePoints(float64(np.stack([aa.ravel(), bb.ravel()], axis=1)), float64(plane.origin),
+                         float64(plane.directions))  # fmt: skip
+    values = evaluate_rows(points, aa.size, loss, memory_budget=memory_budget, executor=executor)
+    return values.reshape(aa.shape)
 
 
 #: Each landscape's name, by (network, loss choice).
@@ -243,6 +284,7 @@ def critic_landscape(
     plane: Plane | None = None,
     critic: str = "critic",
     output: int = 0,
+    executor: Executor | None = None,
 ) -> Landscape:
     """The critic's loss on the plane of its recorded weights, over ``samples`` recorded (state,
     action, TD target) triples spread evenly over the whole run. ``critic``: which recorded critic
@@ -251,10 +293,13 @@ def critic_landscape(
 
     ``loss="paper"``: the critic match loss L(α, β) = mean_t (J(x_t, u_t; w_r + αδ + βη) − y_t)²;
     ``"trained"``: the critic's training loss as its layout records it (Huber or ½e²). ``plane``:
-    evaluate on this plane (e.g. another critic landscape's) instead of the trajectory's."""
+    evaluate on this plane (e.g. another critic landscape's) instead of the trajectory's.
+    ``executor``: where the grid is evaluated (:func:`evaluate_rows`; default here)."""
     grid = grid or GridOptions()
     data = LossData.read(recording, critic, samples, grid, loss, output)
-    return landscape_on_plane(data, critic_weight_loss(data), role="critic", grid=grid, plane=plane)
+    return landscape_on_plane(
+        data, critic_weight_loss(data), role="critic", grid=grid, plane=plane, executor=executor
+    )
 
 
 def critic_weight_loss(data: LossData) -> WeightLoss:
@@ -275,6 +320,7 @@ def actor_landscape(
     critic: str = "critic",
     critic_output: int = 0,
     entropy: bool = False,
+    executor: Executor | None = None,
 ) -> Landscape:
     """The actor's loss on the plane of its recorded weights, with the final recorded critic frozen,
     over ``probes`` recorded states D spread evenly over the run (``critic``, ``critic_output``: which
@@ -284,7 +330,8 @@ def actor_landscape(
     loss as its layout records it (that plus ½ λ ‖w_a‖²). ``plane``: as in :func:`critic_landscape`.
     ``entropy`` (a stochastic actor recorded with its distribution, e.g. SAC): the paper's loss with
     SAC's entropy term, mean α log π(ã|x) − Q(x, ã) (:func:`analysis.losses.actor_entropy_loss`; α
-    the last recorded, one fixed noise draw per probe state from ``grid.seed``) on the same plane."""
+    the last recorded, one fixed noise draw per probe state from ``grid.seed``) on the same plane.
+    ``executor``: as in :func:`critic_landscape`."""
     grid = grid or GridOptions()
     if entropy and loss != "paper":
         raise AnalysisError("the entropy term applies to the paper's actor loss only")
@@ -292,7 +339,7 @@ def actor_landscape(
     judge = checkpoints(recording, critic, critic_output)
     dist = policy_distribution(recording) if entropy else None
     weight_loss = actor_weight_loss(data, judge, len(judge.steps) - 1, distribution=dist, seed=grid.seed)
-    land = landscape_on_plane(data, weight_loss, role="actor", grid=grid, plane=plane)
+    land = landscape_on_plane(data, weight_loss, role="actor", grid=grid, plane=plane, executor=executor)
     if dist is not None:
         land.info["entropy_coef"] = dist.alpha
     return land
@@ -334,14 +381,18 @@ def landscape_on_plane(
     grid: GridOptions,
     plane: Plane | None,
     at: np.ndarray | None = None,
+    executor: Executor | None = None,
 ) -> Landscape:
     """Evaluate ``loss`` on the grid of ``plane`` (default: the trajectory plane of the checkpoints),
-    at the checkpoints and at their projections (``at``: only at these checkpoint indices)."""
+    at the checkpoints and at their projections (``at``: only at these checkpoint indices). The grid
+    is evaluated on ``executor`` (:func:`evaluate_rows`; default here), the few checkpoints here."""
     dev, ckpt = data.device, data.ckpt
     if plane is None:
         plane = trajectory_plane(ckpt, directions=grid.directions, seed=grid.seed)
     alphas, betas = grid_axes(plane.coords, grid.resolution, grid.margin)
-    values = evaluate_plane(plane, alphas, betas, loss, device=dev, memory_budget=grid.memory_budget)
+    values = evaluate_plane(
+        plane, alphas, betas, loss, device=dev, memory_budget=grid.memory_budget, executor=executor
+    )
     at = np.arange(len(ckpt.steps)) if at is None else np.asarray(at)
     matrix, coords = ckpt.weights[at], plane.coords[at]
     true = evaluate_rows(

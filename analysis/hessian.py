@@ -27,6 +27,7 @@ import torch
 from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
 
 from analysis.errors import AnalysisError
+from analysis.executor import INLINE, Executor
 from analysis.grids import DEFAULT_PROBES, DEFAULT_SAMPLES, LossData, actor_weight_loss, critic_weight_loss
 from analysis.losses import WeightLoss
 from analysis.planes import Plane, _project
@@ -247,6 +248,17 @@ def _float64(recording: Recording, ckpt: Checkpoints, train: dict, rows: np.ndar
     return LossData(recording, ckpt, train, rows, torch.device("cpu"), "paper", None, torch.float64)
 
 
+@dataclass(frozen=True)
+class OneRow:
+    """A batched :class:`analysis.losses.WeightLoss` as the scalar function of one flat weight vector
+    (D,) that :func:`curvature` differentiates; picklable (a Hessian handed to an executor)."""
+
+    loss: WeightLoss
+
+    def __call__(self, w: torch.Tensor) -> torch.Tensor:
+        return self.loss(w[None])[0]
+
+
 @dataclass
 class _Point:
     """One network's loss at one recorded checkpoint, ready to differentiate."""
@@ -258,8 +270,9 @@ class _Point:
     description: str
     critic_step: int | None
 
-    def f(self, w: torch.Tensor) -> torch.Tensor:
-        return self.loss(w[None])[0]
+    @property
+    def f(self) -> OneRow:
+        return OneRow(self.loss)
 
 
 def _point(
@@ -320,6 +333,7 @@ def hessian_spectrum(
     trace_probes: int = DEFAULT_TRACE_PROBES,
     seed: int = 0,
     tol: float = LANCZOS_TOL,
+    executor: Executor | None = None,
 ) -> HessianSpectrum:
     """The Hessian (float64, by Hessian-vector products) of the paper's loss of ``network`` at one
     recorded checkpoint: its ``k`` largest eigenvalues and eigenvectors, λ_min, and its trace.
@@ -339,7 +353,8 @@ def hessian_spectrum(
 
     The weights, samples and frozen critic are converted to float64 and the network evaluated with
     autograd through the same code as the landscapes (:class:`analysis.networks.MLPSpec` or the
-    recorded program). ``trace_probes``, ``seed``, ``tol``: as :func:`curvature`."""
+    recorded program). ``trace_probes``, ``seed``, ``tol``: as :func:`curvature`. ``executor``: where
+    the products and Lanczos run (:mod:`analysis.executor`, e.g. a Ray task; default here), waited for."""
     point = _point(
         recording,
         network,
@@ -350,9 +365,9 @@ def hessian_spectrum(
         critic_output=critic_output,
         sample_rows=sample_rows,
     )
-    result = curvature(
-        point.f, point.ckpt.weights[point.index], k, trace_probes=trace_probes, seed=seed, tol=tol
-    )
+    weights, run = point.ckpt.weights[point.index], executor or INLINE
+    pending = run.submit(curvature, point.f, weights, k, trace_probes=trace_probes, seed=seed, tol=tol)
+    result = pending.result()
     top = float(result.eigenvalues[0])
     return HessianSpectrum(
         network=network,
@@ -373,6 +388,11 @@ def hessian_spectrum(
     )
 
 
+def _top_eigenpairs(f, w0: np.ndarray, k: int, tol: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` largest eigenpairs of the Hessian of ``f`` at ``w0`` (:func:`extreme_eigenpairs`)."""
+    return extreme_eigenpairs(HessianOperator(f, w0), k, "LA", tol=tol, seed=seed)
+
+
 def hessian_plane(
     recording: Recording,
     network: str = "critic",
@@ -385,6 +405,7 @@ def hessian_plane(
     sample_rows=None,
     seed: int = 0,
     tol: float = LANCZOS_TOL,
+    executor: Executor | None = None,
 ) -> Plane:
     """The plane through the checkpoint of :func:`hessian_spectrum` (same arguments) spanned by the
     unit eigenvectors of the two largest algebraic eigenvalues of its Hessian (orthonormal), with
@@ -392,7 +413,8 @@ def hessian_plane(
     ``residuals`` ‖d − P d‖ / ‖d‖ as for a PCA plane (the checkpoint itself sits at (0, 0)), and
     ``explained_variance_ratio`` the share of the centred trajectory's variance along each direction
     (what it is for a PCA plane; NaN if the network never moved). ``kind`` is ``"hessian"``; pass it
-    as ``plane=`` to :func:`analysis.critic_landscape` / :func:`analysis.actor_landscape`."""
+    as ``plane=`` to :func:`analysis.critic_landscape` / :func:`analysis.actor_landscape`.
+    ``executor``: where the Lanczos runs, as in :func:`hessian_spectrum`."""
     point = _point(
         recording,
         network,
@@ -404,7 +426,7 @@ def hessian_plane(
         sample_rows=sample_rows,
     )
     origin = point.ckpt.weights[point.index].astype(np.float64)
-    _, vectors = extreme_eigenpairs(HessianOperator(point.f, origin), 2, "LA", tol=tol, seed=seed)
+    _, vectors = (executor or INLINE).submit(_top_eigenpairs, point.f, origin, 2, tol, seed).result()
     # orthonormal to round-off already; made exact so that coordinates are plain dot products
     q, r = np.linalg.qr(vectors.T)
     directions = _sign_fixed((q * np.sign(np.diag(r))).T)

@@ -55,6 +55,43 @@ class Checkpoints:
         return bool(np.any(self.weights != self.weights[-1]))
 
 
+#: Which recorded checkpoints the analyzers use: every one, or the paper's set, the weights at the
+#: end of each episode (the trainer also records every ``weights_every`` steps).
+CHECKPOINT_SETS = ("all", "episode-ends")
+
+
+class EpisodeEndCheckpoints:
+    """A recording whose vector streams hold only the checkpoints recorded at an episode's last step
+    (the steps of the ``episodes`` stream): the paper's checkpoint set. Everything else is the
+    recording's own."""
+
+    def __init__(self, recording: Recording) -> None:
+        if EPISODE_STREAM not in recording.step_streams:
+            raise AnalysisError(
+                f"{recording.path}: --checkpoints episode-ends needs the {EPISODE_STREAM!r} stream, "
+                "which this recording does not have"
+            )
+        self._recording = recording
+        self.episode_end_steps = recording.scalars(EPISODE_STREAM)["step"]
+
+    def __getattr__(self, name):
+        return getattr(self._recording, name)
+
+    def vectors(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        steps, weights = self._recording.vectors(name)
+        keep = np.isin(steps, self.episode_end_steps)
+        return steps[keep], weights[keep]
+
+
+def with_checkpoints(recording: Recording, which: str) -> Recording:
+    """``recording`` with the checkpoint set ``which`` (one of :data:`CHECKPOINT_SETS`)."""
+    if which == "all":
+        return recording
+    if which == "episode-ends":
+        return EpisodeEndCheckpoints(recording)  # type: ignore[return-value]
+    raise AnalysisError(f"unknown checkpoint set {which!r}; choose from {', '.join(CHECKPOINT_SETS)}")
+
+
 def checkpoints(recording: Recording, network: str, output: int = 0) -> Checkpoints:
     """The ``network`` vector stream, with at least :data:`MIN_CHECKPOINTS` checkpoints (``output``:
     which output of a multi-output network the evaluator shows, see :func:`network_of`)."""

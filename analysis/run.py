@@ -10,6 +10,7 @@ import rerun as rr
 
 from analysis import rerun_log, trajectories
 from analysis.errors import AnalysisError
+from analysis.executor import Executor
 from analysis.grids import (
     DEFAULT_PROBES,
     DEFAULT_RESOLUTION,
@@ -25,7 +26,14 @@ from analysis.hessian import HessianSpectrum, hessian_plane, hessian_spectrum
 from analysis.indices import BASIN_LEVEL, landscape_indices
 from analysis.interpolation import Interpolation, first_to_last, interpolation_t, paper_loss
 from analysis.networks import check_device
-from analysis.recorded import RecordedTask, objective, policy_distribution, training_loss
+from analysis.recorded import (
+    CHECKPOINT_SETS,
+    RecordedTask,
+    objective,
+    policy_distribution,
+    training_loss,
+    with_checkpoints,
+)
 from analysis.timeline import (
     HESSIAN_K,
     HESSIAN_SAMPLES,
@@ -74,6 +82,9 @@ class AnalysisOptions:
         hessian: the Hessian's λ_max, λ_min, ratio and trace at the final checkpoint of each network
             (and with ``timeline``, at each of its checkpoints).
         progress: a progress bar (stderr) for the timeline's surfaces.
+        checkpoints: which recorded weight vectors make the trajectories, planes and timelines:
+            "all", or "episode-ends", the paper's set (the weights at the end of each episode; the
+            trainer also records every ``weights_every`` steps).
     """
 
     resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
@@ -88,9 +99,14 @@ class AnalysisOptions:
     directions: str = "pca"
     hessian: bool = False
     progress: bool = False
+    checkpoints: str = "all"
 
     def __post_init__(self) -> None:
         check_resolution(self.resolution)
+        if self.checkpoints not in CHECKPOINT_SETS:
+            raise AnalysisError(
+                f"checkpoints must be one of {', '.join(CHECKPOINT_SETS)}, got {self.checkpoints!r}"
+            )
         check_device(self.device)
         if self.directions not in DIRECTIONS:
             raise AnalysisError(f"directions must be one of {', '.join(DIRECTIONS)}, got {self.directions!r}")
@@ -137,6 +153,10 @@ class RunAnalysis:
     curvature: dict[str, HessianSpectrum] | None = None
     # the paper's loss along the straight line from each network's first checkpoint to its last
     interpolations: dict[str, Interpolation] | None = None
+    # the greedy evaluation episode recorded after training (None if the run recorded none)
+    evaluation: dict | None = None
+    # the recorded cost scaling α_cost of an ADHDP run (TD is in units of c / α_cost; 1 otherwise)
+    cost_scale: float = 1.0
 
     def timelines(self) -> list[Timeline]:
         return [t for t in (self.critic_timeline, self.actor_timeline) if t is not None]
@@ -152,9 +172,14 @@ class RunAnalysis:
         return out
 
 
-def analyse(recording: Recording, options: AnalysisOptions | None = None) -> RunAnalysis:
-    """Compute everything for one recording (no files written)."""
+def analyse(
+    recording: Recording, options: AnalysisOptions | None = None, *, executor: Executor | None = None
+) -> RunAnalysis:
+    """Compute everything for one recording (no files written). ``executor`` (:mod:`analysis.executor`;
+    default here): where the landscapes' grids, the timeline's surfaces and the Hessians are computed,
+    e.g. as Ray tasks (:mod:`analysis.distributed`); at the same thread count, the same to the bit."""
     options = options or AnalysisOptions()
+    recording = with_checkpoints(recording, options.checkpoints)
     grid = options.grid
     if options.trained_loss:  # refuse before the long work if the recording does not state them
         for network in ("critic", "actor"):
@@ -165,13 +190,14 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
     planes = dict.fromkeys(("critic", "actor"))
     if options.directions == "hessian":
         planes = {
-            network: hessian_plane(recording, network, **_HESSIAN_AT_FINAL, **judge) for network in planes
+            network: hessian_plane(recording, network, **_HESSIAN_AT_FINAL, **judge, executor=executor)
+            for network in planes
         }
     critic = critic_landscape(recording, grid, samples=options.samples, critic=options.critic,
-                              output=options.critic_output, plane=planes["critic"])  # fmt: skip
-    actor = actor_landscape(
-        recording, grid, probes=options.probes, entropy=options.entropy, plane=planes["actor"], **judge
-    )
+                              output=options.critic_output, plane=planes["critic"],
+                              executor=executor)  # fmt: skip
+    actor = actor_landscape(recording, grid, probes=options.probes, entropy=options.entropy,
+                            plane=planes["actor"], executor=executor, **judge)  # fmt: skip
     trained = {}
     if options.hessian:
         trained["curvature"] = {
@@ -180,6 +206,7 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
                 network,
                 k=HESSIAN_K,
                 trace_probes=HESSIAN_TRACE_PROBES,
+                executor=executor,
                 **_HESSIAN_AT_FINAL,
                 **judge,
             )
@@ -188,19 +215,20 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
     if options.trained_loss:
         critic_trained = critic_landscape(
             recording, grid, samples=options.samples, loss="trained", plane=critic.plane,
-            critic=options.critic, output=options.critic_output,
+            critic=options.critic, output=options.critic_output, executor=executor,
         )  # fmt: skip
         actor_trained = actor_landscape(
-            recording, grid, probes=options.probes, loss="trained", plane=actor.plane, **judge
-        )
-        trained = dict(
+            recording, grid, probes=options.probes, loss="trained", plane=actor.plane, executor=executor,
+            **judge,
+        )  # fmt: skip
+        trained.update(  # beside --hessian's curvature, not instead of it
             critic_trained=critic_trained,
             actor_trained=actor_trained,
             critic_trained_indices=landscape_indices(critic_trained),
             actor_trained_indices=landscape_indices(actor_trained),
         )
     if options.timeline:
-        trained.update(_timelines(recording, options, grid, critic, actor))
+        trained.update(_timelines(recording, options, grid, critic, actor, executor))
     sizes = dict(samples=options.samples, probes=options.probes, device=options.device)
     trained["interpolations"] = {
         network: first_to_last(paper_loss(recording, network, **sizes, **judge), interpolation_t())
@@ -224,6 +252,8 @@ def analyse(recording: Recording, options: AnalysisOptions | None = None) -> Run
         td_by_episode=trajectories.td_by_episode(recording),
         traces=trajectories.last_episode_traces(recording),
         objective=objective(recording),
+        evaluation=trajectories.evaluation_outcome(recording),
+        cost_scale=float(((recording.config or {}).get("agent") or {}).get("cost_scale", 1.0)),
         **trained,
     )
 
@@ -241,14 +271,19 @@ def run_label(recording: Recording) -> str:
 
 
 def _timelines(
-    recording: Recording, options: AnalysisOptions, grid: GridOptions, critic: Landscape, actor: Landscape
+    recording: Recording,
+    options: AnalysisOptions,
+    grid: GridOptions,
+    critic: Landscape,
+    actor: Landscape,
+    executor: Executor | None,
 ) -> dict:
     """The critic's and the actor's timelines, on the planes of their landscapes, with one progress
     bar for all their surfaces."""
     from tqdm import tqdm
 
     count = sum(min(options.timeline, len(land.checkpoint_steps)) for land in (critic, actor))
-    judge = dict(critic=options.critic, critic_output=options.critic_output)
+    judge = dict(critic=options.critic, critic_output=options.critic_output, executor=executor)
     with tqdm(total=count, desc="timeline surfaces", unit="surface", disable=not options.progress) as bar:
         return {
             "critic_timeline": timeline(recording, "critic", options.timeline, grid, plane=critic.plane,
@@ -473,6 +508,8 @@ def report_markdown(a: RunAnalysis) -> str:
         "",
         _task_line(a.task),
         "",
+        f"Checkpoints: {_checkpoint_set_text(a)}.",
+        "",
     ]
     for key, land, idx in a.surfaces():
         lines += _surface_lines(key, land, idx)
@@ -492,9 +529,33 @@ def report_markdown(a: RunAnalysis) -> str:
         f"- TD by episode: first {fmt(td['mean_td'][0])} ± {fmt(td['std_td'][0])}, "
         f"last {fmt(td['mean_td'][-1])} ± {fmt(td['std_td'][-1])} over {len(td['episode'])} episodes",
         _last_episode_line(a, last_time),
+        *([_evaluation_line(a.evaluation)] if a.evaluation else []),
         "",
     ]
     return "\n".join(lines)
+
+
+def _checkpoint_set_text(a: RunAnalysis) -> str:
+    n = {"critic": len(a.critic.checkpoint_steps), "actor": len(a.actor.checkpoint_steps)}
+    which = "every recorded one"
+    if a.options.checkpoints != "all":
+        which = "the episode ends only (the paper's set)"
+    return f"{which}: {n['critic']} of the critic, {n['actor']} of the actor"
+
+
+def _evaluation_line(e: dict) -> str:
+    """The greedy evaluation episode's outcome, against issue #15's success criteria."""
+    c = trajectories.SuccessCriteria()
+    ended = "terminated" if e["terminated"] else "not terminated"
+    return (
+        f"- greedy evaluation episode (no noise, no learning; {e['steps']} steps): final attitude error "
+        f"{fmt(np.rad2deg(e['final_attitude_error']))}°, ‖ω‖ {fmt(e['final_angular_rate'])} rad/s, torque "
+        f"saturation {_percent(e['saturation_fraction'], 'n/a')}, {ended}: "
+        + ("**success**" if e["success"] else "not a success")
+        + f" (< {c.attitude_error_deg:g}°, < {c.angular_rate:g} rad/s, "
+        f"< {c.saturation_fraction:.0%} saturated, "
+        "no termination)"
+    )
 
 
 def _last_episode_line(a: RunAnalysis, last_time: float) -> str:
@@ -525,7 +586,7 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
     """The results as ``.npz`` for scripts: per surface (prefix ``critic``, ``actor``, and with the
     trained loss ``critic_trained``, ``actor_trained``) its grid, plane (``_plane_kind`` "pca" or
     "random"), checkpoints and ``_loss`` (what it shows); then ``actor_td_``, ``state_td_``,
-    ``td_by_episode_`` and ``last_episode_`` arrays."""
+    ``td_by_episode_``, ``last_episode_`` and (when recorded) ``evaluation_`` arrays."""
     arrays = {}
     for prefix, land, _ in a.surfaces():
         arrays.update(
@@ -578,6 +639,7 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
     arrays.update({f"state_td_{k}": np.asarray(v) for k, v in vars(a.state_td).items()})
     arrays.update({f"td_by_episode_{k}": np.asarray(v) for k, v in a.td_by_episode.items()})
     arrays.update({f"last_episode_{k}": np.asarray(v) for k, v in a.traces.items()})
+    arrays.update({f"evaluation_{k}": np.asarray(v) for k, v in (a.evaluation or {}).items()})
     np.savez_compressed(path, **arrays)
 
 
@@ -587,17 +649,19 @@ def analyse_file(
     options: AnalysisOptions | None = None,
     *,
     force: bool = False,
+    executor: Executor | None = None,
 ) -> tuple[RunAnalysis, Path]:
     """``landscape analyze``: write OUT.rrd (same application and recording id as the training run),
     OUT.npz and OUT.md (default OUT: RUN.analysis.rrd); returns the analysis and the .rrd path.
-    Refuses (before any work) to replace an existing output unless ``force``."""
+    Refuses (before any work) to replace an existing output unless ``force``. ``executor``: as in
+    :func:`analyse` (``landscape analyze --ray``: :func:`analysis.distributed.analyse_file_on_ray`)."""
     options = options or AnalysisOptions()
     mcap = Path(mcap)
     out = Path(out) if out is not None else mcap.with_suffix(".analysis.rrd")
     for path in (out, out.with_suffix(".npz"), out.with_suffix(".md")):
         refuse_existing(path, force)
     with open_recording(mcap) as recording:
-        result = analyse(recording, options)
+        result = analyse(recording, options, executor=executor)
     rec = rr.RecordingStream(result.application_id, recording_id=result.run_id)
     with replaced_whole(out) as tmp:  # an interrupted analysis leaves no half file
         timeline = tuple(rerun_log.timeline_series(result.critic_timeline)) if result.critic_timeline else ()

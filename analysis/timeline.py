@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from analysis.errors import AnalysisError
+from analysis.executor import INLINE, Executor, Pending
 from analysis.grids import (
     GridOptions,
     Landscape,
@@ -32,8 +33,9 @@ from analysis.grids import (
     critic_weight_loss,
     landscape_on_plane,
 )
-from analysis.hessian import curvature
+from analysis.hessian import OneRow, curvature
 from analysis.indices import landscape_indices
+from analysis.losses import WeightLoss
 from analysis.planes import Plane
 from analysis.recorded import checkpoints
 from telemetry import Recording
@@ -129,11 +131,14 @@ def timeline(
     critic_output: int = 0,
     progress=None,
     hessian: bool = False,
+    executor: Executor | None = None,
 ) -> Timeline:
     """``count`` landscapes of ``network`` ("critic" or "actor") along the run, on ``plane`` (the
     run's own landscape's plane: pass ``critic_landscape(...).plane``). ``samples``: samples (critic)
     or probe states (actor) per window. ``critic``/``critic_output``: which critic (the critic's own
-    surfaces, or the actor's judge). ``progress``: called once per surface (e.g. a tqdm update)."""
+    surfaces, or the actor's judge). ``progress``: called once per surface (e.g. a tqdm update).
+    ``executor`` (:mod:`analysis.executor`; default here): evaluates each surface's grid, and each
+    checkpoint's Hessian, begun before its surface and collected at the end."""
     grid = grid or GridOptions()
     if network not in ("critic", "actor"):
         raise AnalysisError(f"a timeline is of the 'critic' or the 'actor', not {network!r}")
@@ -157,9 +162,11 @@ def timeline(
             weight_loss = actor_weight_loss(window_data, judge, j)
         if hessian:
             spectra.append(_curvature(replace(data, rows=_window_rows(train, wins[k], HESSIAN_SAMPLES)), row,
-                                      judge, j, seed=grid.seed))  # fmt: skip
+                                      judge, j, seed=grid.seed, executor=executor or INLINE))  # fmt: skip
         at = np.array([row])
-        land = landscape_on_plane(window_data, weight_loss, role=network, grid=grid, plane=plane, at=at)
+        land = landscape_on_plane(
+            window_data, weight_loss, role=network, grid=grid, plane=plane, at=at, executor=executor
+        )
         if judge is not None:  # the judge is the critic of that moment, not the final one
             land.loss = land.loss.replace("final critic frozen", "the critic of that moment frozen")
         land.info.update(timeline_step=int(steps[k]), timeline_row=int(row), window=wins[k].tolist())
@@ -167,6 +174,7 @@ def timeline(
         indices.append(landscape_indices(land))
         if progress is not None:
             progress()
+    spectra = [pending.result() for pending in spectra]
     series = {}
     if spectra:
         series = {name: np.array([sp[name] for sp in spectra], dtype=np.float64) for name in spectra[0]}
@@ -175,15 +183,20 @@ def timeline(
     )
 
 
-def _curvature(data: LossData, row: int, judge, judge_row: int | None, *, seed: int) -> dict[str, float]:
+def _curvature(
+    data: LossData, row: int, judge, judge_row: int | None, *, seed: int, executor: Executor
+) -> Pending:
     """The Hessian's extremes and trace of the paper's loss at checkpoint ``row``, on ``data``'s rows,
     in float64 (the surface's own loss, built by the same functions: :func:`critic_weight_loss` or
-    :func:`actor_weight_loss`)."""
+    :func:`actor_weight_loss`), computed on ``executor``."""
     data = replace(data, dtype=torch.float64, device=torch.device("cpu"))  # where the HVPs run
     loss = critic_weight_loss(data) if judge is None else actor_weight_loss(data, judge, judge_row)
-    weights = data.ckpt.weights[row]
+    return executor.submit(_curvature_numbers, loss, data.ckpt.weights[row], seed)
+
+
+def _curvature_numbers(loss: WeightLoss, weights: np.ndarray, seed: int) -> dict[str, float]:
     c = curvature(
-        lambda w: loss(w[None])[0],
+        OneRow(loss),
         weights,
         HESSIAN_K,
         trace_probes=HESSIAN_TRACE_PROBES,

@@ -167,3 +167,51 @@ def last_episode_traces(recording: Recording) -> dict[str, np.ndarray]:
     else:
         out.update(state=train["state"][last], action=train["action"][last])
     return out
+
+
+#: The stream of the greedy evaluation episode a training run records after training (agents.train).
+EVALUATION_STREAM = "evaluation"
+
+
+@dataclass(frozen=True)
+class SuccessCriteria:
+    """When a greedy evaluation episode counts as a success (issue #15): at its end the attitude error
+    and ‖ω‖ are below these, it did not terminate, and fewer than this fraction of its torque
+    components were at the limit (|u| ≥ the recorded saturation threshold × the limit)."""
+
+    attitude_error_deg: float = 1.0
+    angular_rate: float = 0.01  # rad/s
+    saturation_fraction: float = 0.05
+
+
+def evaluation_outcome(recording: Recording, criteria: SuccessCriteria = SuccessCriteria()) -> dict | None:
+    """The recorded greedy evaluation episode's outcome (None when the run recorded none): its steps,
+    final attitude error (rad) and ‖ω‖ (rad/s), whether it terminated, its saturation fraction, total
+    cost, and ``success`` against ``criteria``."""
+    if EVALUATION_STREAM not in recording.step_streams:
+        return None
+    ev = recording.scalars(EVALUATION_STREAM)
+    if len(ev["step"]) == 0:
+        return None
+    task = RecordedTask.from_recording(recording)
+    if task.max_torque is None or task.saturation_threshold is None:
+        raise AnalysisError(
+            f"{recording.path}: an evaluation stream but no task.max_torque and "
+            "saturation_threshold in its config"
+        )
+    saturated = np.abs(ev["action"]) >= task.max_torque * task.saturation_threshold
+    out = dict(
+        steps=len(ev["step"]),
+        final_attitude_error=float(ev["attitude_error"][-1]),
+        final_angular_rate=float(ev["angular_rate"][-1]),
+        terminated=bool(ev["terminal"][-1]),
+        saturation_fraction=float(saturated.mean()),
+        total_cost=float(ev["cost"].sum()),
+    )
+    out["success"] = bool(
+        np.rad2deg(out["final_attitude_error"]) < criteria.attitude_error_deg
+        and out["final_angular_rate"] < criteria.angular_rate
+        and not out["terminated"]
+        and out["saturation_fraction"] < criteria.saturation_fraction
+    )
+    return out

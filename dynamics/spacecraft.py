@@ -127,12 +127,17 @@ class SpacecraftBatch:
 
     There is no auto-reset: after a row terminates or truncates, ``reset(mask=...)`` it before
     stepping it again (stepping a finished row raises ``ValueError``).
+
+    Up to :data:`SCALAR_PATH_MAX_ENVS` rows are stepped on plain floats, more with numpy, which sums
+    in another order (the last bit apart). ``per_row=True`` steps every row on the float path, as a
+    batch of one steps it, so that each row's numbers do not depend on the batch it is in.
     """
 
-    def __init__(self, num_envs: int, task: AttitudeTask | None = None) -> None:
+    def __init__(self, num_envs: int, task: AttitudeTask | None = None, *, per_row: bool = False) -> None:
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.num_envs = int(num_envs)
+        self.per_row = per_row
         self.task = task if task is not None else AttitudeTask()
         self._inertia = np.array(self.task.inertia)
         self._inertia_rows = self._inertia.tolist()
@@ -145,7 +150,7 @@ class SpacecraftBatch:
     def select(self, rows) -> SpacecraftBatch:
         """A batch of just the spacecraft ``rows`` (in that order), each in its current state."""
         rows = np.asarray(rows, dtype=np.int64)
-        out = SpacecraftBatch(len(rows), self.task)
+        out = SpacecraftBatch(len(rows), self.task, per_row=self.per_row)
         out.q, out.omega = self.q[rows].copy(), self.omega[rows].copy()
         out.steps, out.done = self.steps[rows].copy(), self.done[rows].copy()
         return out
@@ -205,7 +210,7 @@ class SpacecraftBatch:
         task = self.task
         # minimum/maximum, not np.clip: the same values at a fraction of the call overhead
         torque = np.minimum(np.maximum(actions, -task.max_torque), task.max_torque)
-        if self.num_envs <= SCALAR_PATH_MAX_ENVS:
+        if self.per_row or self.num_envs <= SCALAR_PATH_MAX_ENVS:
             # Float arithmetic beats numpy's per-call overhead for one or two spacecraft.
             states = [
                 rk4_step_single(q + w, m, task.dt, self._inertia_rows, self._inertia_inv_rows)

@@ -44,6 +44,17 @@ def add_study(sub: argparse._SubParsersAction):
         default=51,
         help="landscape grid points per axis, odd (default 51)",
     )
+    p.add_argument(
+        "--hessian",
+        action="store_true",
+        help="also each network's Hessian λ_max, λ_min and trace at its final checkpoint",
+    )
+    p.add_argument(
+        "--checkpoints",
+        default="all",
+        choices=("all", "episode-ends"),
+        help="the checkpoints of trajectories and planes: all (default) or the paper's episode ends",
+    )
     p.add_argument("--force", action="store_true", help="replace a previous study in OUT")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return run_study_command
@@ -65,7 +76,9 @@ def run_study_command(args: argparse.Namespace) -> int:
         episodes=episodes,
         steps=steps,
         out=args.out,
-        analysis=AnalysisOptions(resolution=args.resolution),
+        analysis=AnalysisOptions(
+            resolution=args.resolution, hessian=args.hessian, checkpoints=args.checkpoints
+        ),
         force=args.force,
         spawn=args.spawn,
         progress=not args.no_progress,

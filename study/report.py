@@ -6,6 +6,8 @@ import numpy as np
 
 from study.run import StudyResult, StudyRun
 
+#: The variants of the paper's Table 2 (the others, e.g. ``remedy``, are ours).
+PAPER_VARIANTS = ("basic", "target", "stabilized-tps", "stabilized")
 #: Share of the weight variance the actor's PC1 explains in the paper (Section 3), where it says.
 PAPER_ACTOR_PC1 = {"basic": 0.972, "target": 0.97, "stabilized-tps": 0.86}
 #: Our reading of "fails": the last episode terminated or ended more than this far from the target.
@@ -61,6 +63,130 @@ def _actor_pc1(runs: list[StudyRun]) -> list[float | None]:
     return [None if r.analysis.actor_td.frozen else r.analysis.actor_td.explained_variance for r in runs]
 
 
+#: The state–TD "peak": this percentile of |TD| over the recorded states (in the cost's own units).
+TD_PEAK_PERCENTILE = 99
+
+
+def _td_peak(run: StudyRun) -> float:
+    td = np.abs(run.analysis.state_td.td_error[np.isfinite(run.analysis.state_td.td_error)])
+    return float(np.percentile(td, TD_PEAK_PERCENTILE)) * run.analysis.cost_scale if len(td) else float("nan")
+
+
+def _lambda_max(runs: list[StudyRun], network: str) -> list[float | None]:
+    return [r.analysis.curvature[network].lambda_max if r.analysis.curvature else None for r in runs]
+
+
+def _landscape_lines(result: StudyResult) -> list[str]:
+    """The landscape indices of every variant side by side, and a test of the paper's explanation
+    (an anisotropic, wedge-shaped actor valley goes with saturated torques) across all runs."""
+    from scipy.stats import spearmanr
+
+    hessian = any(r.analysis.curvature for runs in result.runs.values() for r in runs)
+    head = (
+        "| variant | greedy successes | critic sharpness | critic anisotropy | actor anisotropy | "
+        f"critic basin | actor basin | actor PC1 var. | state–TD peak abs TD (p{TD_PEAK_PERCENTILE}, cost) |"
+        + (" critic λ_max | actor λ_max |" if hessian else "")
+    )
+    lines = ["", "## The landscapes side by side", "", head, "|" + "---|" * (head.count("|") - 1)]
+    for variant, runs in result.runs.items():
+        evals = [r.analysis.evaluation for r in runs if r.analysis.evaluation is not None]
+        row = (
+            f"| {variant} | {sum(e['success'] for e in evals)}/{len(runs)} | "
+            f"{_stat(_index(runs, 'critic', 'sharpness'), '.3g')} | {_anisotropy(runs, 'critic')} | "
+            f"{_anisotropy(runs, 'actor')} | {_stat(_index(runs, 'critic', 'basin_fraction'), '.2f')} | "
+            f"{_stat(_index(runs, 'actor', 'basin_fraction'), '.2f')} | {_stat(_actor_pc1(runs), '.1%')} | "
+            f"{_stat([_td_peak(r) for r in runs], '.3g')} |"
+        )
+        if hessian:
+            row += (
+                f" {_stat(_lambda_max(runs, 'critic'), '.3g')} | {_stat(_lambda_max(runs, 'actor'), '.3g')} |"
+            )
+        lines.append(row)
+    ours = [v for v in result.runs if v not in PAPER_VARIANTS]
+    paper = [r for v, runs in result.runs.items() if v in PAPER_VARIANTS for r in runs]
+    for variant in ours if paper else ():
+        runs = result.runs[variant]
+        evals = [r.analysis.evaluation for r in runs if r.analysis.evaluation]
+        paper_evals = [r.analysis.evaluation for r in paper if r.analysis.evaluation]
+
+        def mean(values):
+            finite = [v for v in values if v is not None and np.isfinite(v)]
+            return f"{np.mean(finite):.3g}" if finite else "–"
+
+        lines += [
+            "",
+            f"**{variant} against the paper's variants** (mean over its runs vs over theirs): greedy "
+            f"episodes not terminated {sum(not e['terminated'] for e in evals)}/{len(runs)} vs "
+            f"{sum(not e['terminated'] for e in paper_evals)}/{len(paper)}; last-episode saturation "
+            f"{mean([_last(r, 'saturation_fraction') for r in runs])} vs "
+            f"{mean([_last(r, 'saturation_fraction') for r in paper])}; actor anisotropy "
+            f"{mean(_index(runs, 'actor', 'anisotropy'))} vs {mean(_index(paper, 'actor', 'anisotropy'))}; "
+            f"critic sharpness {mean(_index(runs, 'critic', 'sharpness'))} vs "
+            f"{mean(_index(paper, 'critic', 'sharpness'))}; actor basin "
+            f"{mean(_index(runs, 'actor', 'basin_fraction'))} vs "
+            f"{mean(_index(paper, 'actor', 'basin_fraction'))}.",
+        ]
+    pairs = [
+        (a, _last(r, "saturation_fraction"))
+        for runs in result.runs.values()
+        for r, a in zip(runs, _index(runs, "actor", "anisotropy"))
+        if a is not None and np.isfinite(a) and np.isfinite(_last(r, "saturation_fraction"))
+    ]
+    lines.append("")
+    if len(pairs) >= 4 and len({p[1] for p in pairs}) > 1 and len({p[0] for p in pairs}) > 1:
+        rho, p_value = spearmanr([p[0] for p in pairs], [p[1] for p in pairs])
+        verdict = (
+            "supports" if rho > 0 and p_value < 0.05 else "contradicts" if rho < 0 and p_value < 0.05 else
+            "neither supports nor contradicts"
+        )  # fmt: skip
+        lines.append(
+            f"The paper's explanation, an anisotropic (wedge-shaped) actor valley that drives torques to "
+            f"saturation, tested across all {len(pairs)} runs with a finite actor anisotropy: Spearman "
+            f"ρ(actor anisotropy, last-episode saturation) = {rho:.2f} (p = {p_value:.2g}) — the data "
+            f"{verdict} it."
+        )
+    else:
+        lines.append(
+            "Too few runs with a finite actor anisotropy and varying saturation to test the paper's "
+            "explanation (an anisotropic actor valley goes with saturation) across runs."
+        )
+    return lines
+
+
+def _evaluation_lines(result: StudyResult) -> list[str]:
+    """The greedy evaluation episode of every run (recorded after training: no noise, no learning),
+    its success count per variant computed from the evaluation streams."""
+    from analysis.trajectories import SuccessCriteria
+
+    c = SuccessCriteria()
+    lines = [
+        "",
+        "## Greedy evaluation after training",
+        "",
+        "One episode per run from the paper's start state with the final actor: no exploration noise, no "
+        f"learning. Success: final attitude error < {c.attitude_error_deg:g}°, ‖ω‖ < {c.angular_rate:g} "
+        f"rad/s, no termination and < {c.saturation_fraction:.0%} of its torque components at the limit.",
+        "",
+        "| variant | successes | terminated | final error [deg] | final ‖ω‖ [rad/s] | torque saturation | "
+        "last training episode: final error [deg] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for variant, runs in result.runs.items():
+        evals = [r.analysis.evaluation for r in runs if r.analysis.evaluation is not None]
+        if not evals:
+            lines.append(f"| {variant} | not recorded (diverged or stopped early) | | | | | |")
+            continue
+        lines.append(
+            f"| {variant} | {sum(e['success'] for e in evals)}/{len(runs)} | "
+            f"{sum(e['terminated'] for e in evals)}/{len(evals)} | "
+            f"{_stat([np.rad2deg(e['final_attitude_error']) for e in evals], '.3g')} | "
+            f"{_stat([e['final_angular_rate'] for e in evals], '.3g')} | "
+            f"{_stat([e['saturation_fraction'] for e in evals], '.1%')} | "
+            f"{_stat([np.rad2deg(_last(r, 'final_attitude_error')) for r in runs], '.1f')} |"
+        )
+    return lines
+
+
 def report(result: StudyResult) -> str:
     task = next(iter(result.runs.values()))[0].analysis.task  # all runs of a study share the task
     seeds = result.seeds
@@ -93,8 +219,22 @@ def report(result: StudyResult) -> str:
             f"{_stat(_index(runs, 'critic', 'sharpness'), '.3g')} | {_anisotropy(runs, 'critic')} | "
             f"{_stat(_index(runs, 'actor', 'sharpness'), '.3g')} | {_anisotropy(runs, 'actor')} |"
         )
+    lines += [
+        "",
+        "TD in the recorded (scaled) units: a variant with cost scaling α_cost trains on c / α_cost. "
+        "In the cost's own units, mean abs TD of the last episode: "
+        + "; ".join(
+            f"{variant} {_stat([_last(r, 'mean_abs_td') * r.analysis.cost_scale for r in runs], '.3g')}"
+            for variant, runs in result.runs.items()
+        )
+        + ".",
+    ]
+    lines += _evaluation_lines(result)
+    lines += _landscape_lines(result)
     lines += ["", "## Against the paper", ""]
     for variant, runs in result.runs.items():
+        if variant not in PAPER_VARIANTS:  # ours (remedy): the paper has nothing to set it beside
+            continue
         failed = sum(_failed(r) for r in runs)
         saturation = [_last(r, "saturation_fraction") for r in runs]
         saturating = sum(s >= SATURATION_SHARE for s in saturation)

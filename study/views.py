@@ -36,12 +36,36 @@ VALUE_ABOVE = 0.14
 #: The bar plots' frame is wider than a plain plot's (3:1): their views are, and the variant names
 #: under the bars need the room.
 BAR_PLOT_WIDTH = 3.0
+#: Bar plots side by side in a row of the comparison tab (more squeeze the variants' names).
+BARS_PER_ROW = 3
 #: The comparison tab's plots: key → (entity, view title).
 COMPARISON = {
     "td": ("comparison/td_plot", "Mean |TD| by episode, all variants, log scale"),
-    "final": ("comparison/final_attitude_error_deg", "Final attitude error, last episode"),
-    "saturation": ("comparison/torque_saturation", "Torque saturation, last episode"),
+    "final": ("comparison/final_attitude_error_deg", "Final attitude error, last training episode"),
+    "saturation": ("comparison/torque_saturation", "Torque saturation, last training episode"),
+    "evaluation": ("comparison/evaluation_error_deg", "Final attitude error, greedy evaluation"),
 }
+
+
+def _index(network: str, name: str):
+    return lambda a: (a.critic_indices if network == "critic" else a.actor_indices).get(name)
+
+
+def _lambda_max(network: str):
+    return lambda a: a.curvature[network].lambda_max if a.curvature else None
+
+
+#: The landscape indices the comparison shows as bars, a row under the outcomes: (key, title,
+#: y-axis name, value format, the value of one run's analysis or None).
+INDEX_BARS = (
+    ("critic_sharpness", "Critic sharpness", "critic sharpness", "{:.3g}", _index("critic", "sharpness")),
+    ("critic_anisotropy", "Critic anisotropy", "critic anisotropy", "{:.3g}", _index("critic", "anisotropy")),
+    ("actor_anisotropy", "Actor anisotropy", "actor anisotropy", "{:.3g}", _index("actor", "anisotropy")),
+    ("critic_basin", "Critic basin area", "critic basin", "{:.2f}", _index("critic", "basin_fraction")),
+    ("actor_pc1", "Actor PC1 variance", "actor PC1 [share of variance]", "{:.2f}",
+     lambda a: None if a.actor_td.frozen else a.actor_td.explained_variance),
+    ("critic_lambda_max", "Critic λ_max (--hessian)", "critic λ_max", "{:.3g}", _lambda_max("critic")),
+)  # fmt: skip
 
 
 def run_root(variant: str, seed: int) -> str:
@@ -189,6 +213,29 @@ def log_comparison(rec: rr.RecordingStream, result: StudyResult) -> None:
     }
     log_bars(rec, COMPARISON["final"][0], finals, "final attitude error [deg]", "{:.1f}°")
     log_bars(rec, COMPARISON["saturation"][0], saturations, "saturated steps [%]", "{:.1f} %")
+    evaluations = {
+        v: np.array([_evaluation_error_deg(r.analysis) for r in runs]) for v, runs in result.runs.items()
+    }
+    log_bars(rec, COMPARISON["evaluation"][0], evaluations, "final attitude error [deg]", "{:.1f}°")
+    for key, _, y_name, fmt, value in _index_bars(result):
+        per_seed = {
+            v: np.array([_number(value(r.analysis)) for r in runs]) for v, runs in result.runs.items()
+        }
+        log_bars(rec, f"comparison/{key}", per_seed, y_name, fmt)
+
+
+def _evaluation_error_deg(a) -> float:
+    return float(np.rad2deg(a.evaluation["final_attitude_error"])) if a.evaluation else float("nan")
+
+
+def _number(x) -> float:
+    return float(x) if isinstance(x, (int, float, np.floating)) and x is not None else float("nan")
+
+
+def _index_bars(result: StudyResult) -> list[tuple]:
+    """The bars of :data:`INDEX_BARS` that some run of the study has a value for."""
+    analyses = [r.analysis for runs in result.runs.values() for r in runs]
+    return [bar for bar in INDEX_BARS if any(np.isfinite(_number(bar[4](a))) for a in analyses)]
 
 
 def study_blueprint(result: StudyResult) -> rrb.Blueprint:
@@ -200,15 +247,20 @@ def study_blueprint(result: StudyResult) -> rrb.Blueprint:
     spread = " (faint: ± std over seeds)" if len(result.seeds) > 1 else ""
     dots = ", dots: seeds" if len(result.seeds) > 1 else ""
     td_path, td_title = COMPARISON["td"]
+    bars = [
+        plot_view(f"comparison/{key}", title + dots, BAR_PLOT_WIDTH) for key, title, *_ in _index_bars(result)
+    ]
+    index_rows = [rrb.Horizontal(*bars[i : i + BARS_PER_ROW]) for i in range(0, len(bars), BARS_PER_ROW)]
     comparison = rrb.Vertical(
         plot_view(td_path, td_title + spread, WIDE_PLOT_WIDTH),
         rrb.Horizontal(
             *(
                 plot_view(COMPARISON[key][0], COMPARISON[key][1] + dots, BAR_PLOT_WIDTH)
-                for key in ("final", "saturation")
+                for key in ("final", "evaluation", "saturation")
             )
         ),
-        row_shares=[3, 2],
+        *index_rows,
+        row_shares=[3, 2] + [2] * len(index_rows),
         name="comparison",
     )
     return rrb.Blueprint(

@@ -28,8 +28,9 @@ A sweep file is TOML. Every key is optional except that there must be at least o
     tau = 0.01              # any ADHDPConfig field, scalar values only
 
     [resources]
-    cpus_per_trial = 1      # CPUs each trial declares to Ray (and the torch/OpenMP threads it uses)
+    cpus_per_trial = 1      # CPUs each Ray task declares (and the torch/OpenMP threads it uses)
     max_retries = 2         # Ray retries of a trial whose worker process died (SIGKILL, OOM kill)
+    lockstep = 8            # at most this many trials per Ray task, trained in lockstep (1: one each)
 
 A configuration is one variant with its overrides; a trial is one configuration with one seed. Its
 id, ``<variant>-<hash>-seed<N>``, is stable: the hash covers the full configuration and the training
@@ -61,6 +62,9 @@ else:  # pragma: no cover (tomli, its backport, is a dependency for Python < 3.1
 CONFIG_FIELDS = {f.name: f for f in dataclasses.fields(ADHDPConfig) if f.name != "name"}
 _HINTS = typing.get_type_hints(ADHDPConfig)
 TOP_KEYS = {"variants", "seeds", "train", "analysis", "grid", "trial", "resources"}
+#: Trials one Ray task trains in lockstep at most, by default: the learner's agent-steps/s on one CPU
+#: grow with K up to about here, not beyond (benchmarks/sweep_bench.py measures K = 1, 2, 4, 8).
+LOCKSTEP = 8
 #: Study-like default stride: about this many strided checkpoints per run, at most every 500 steps.
 _CHECKPOINTS_PER_RUN, _MAX_WEIGHTS_EVERY = 1000, 500
 
@@ -101,10 +105,14 @@ class AnalysisSettings:
 class Resources:
     """What each trial asks of Ray."""
 
-    #: CPUs each trial declares (and the torch / OpenMP threads it runs with).
+    #: CPUs each task (one trial, or a lockstep group of them) declares (and the torch / OpenMP
+    #: threads it runs with).
     cpus_per_trial: int = 1
     #: Ray retries of a trial whose worker died (the trial runs at most 1 + max_retries times).
     max_retries: int = 2
+    #: At most this many trials per Ray task, trained in one lockstep (1: one trial per task); fewer
+    #: where the sweep has too few trials to keep every worker busy (``sweep.run.lockstep_size``).
+    lockstep: int = LOCKSTEP
 
 
 @dataclass(frozen=True)

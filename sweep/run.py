@@ -1,13 +1,21 @@
-"""Run a sweep on Ray: one task per trial (train one configuration with one seed, then analyse it).
+"""Run a sweep on Ray: trials (one configuration with one seed each) trained in lockstep groups, one
+Ray task per group (train the group's agents with one ``train_agents`` call, then analyse each).
 
 Layout of the output folder ``DIR``::
 
     DIR/manifest.json           one record per trial, replaced atomically as each trial finishes
     DIR/sweep.md                a row per configuration: outcomes, indices with 95 % bootstrap CIs
+    DIR/sweep.rrd               a tab per configuration and a comparison (mean ± 95 % bootstrap band)
     DIR/<trial-id>/run.mcap     the run (+ run.rrd), as `landscape train` writes it
     DIR/<trial-id>/run.analysis.rrd, .npz, .md    as `landscape analyze` writes them
     DIR/<trial-id>/attempts     one line per attempt (so attempts are counted across worker deaths)
     DIR/<trial-id>/partial-N/   files an earlier, unfinished attempt left (its MCAP recovered beside)
+
+A group is up to ``[resources] lockstep`` trials that can share a lockstep (the same network size and
+torque limit; the training settings are the sweep's), fewer where that keeps every worker busy
+(:func:`lockstep_size`). Each trial's files and numbers are those it gets trained alone; its manifest
+record names the trials it shared its lockstep with (``lockstep_with``). A worker killed mid-group
+retries the whole group, each trial's partial files set aside in its own ``partial-N/``.
 
 DIR must be on a file system every worker sees (always true on the local cluster).
 """
@@ -16,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -25,19 +34,17 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from landscape_args import UsageError
+from ray_cluster import start_ray
 from sweep.config import Sweep, Trial
 from telemetry.files import replaced_whole
 
 MANIFEST = "manifest.json"
 REPORT = "sweep.md"
-#: Object store of the local cluster: trials pass only small records, so a small one that always fits
-#: in /dev/shm (Ray falls back to slow disk, with a warning, when /dev/shm is smaller than asked).
-OBJECT_STORE_BYTES = 128 * 2**20
 #: The landscape indices the report and the manifest carry, per network.
 INDICES = ("sharpness", "anisotropy", "basin_fraction")
 #: How often the driver wakes to refresh the bar while no trial finishes.
 POLL_S = 0.5
-#: ``crash_first_attempt`` kills the worker at this step of the first attempt.
+#: ``crash_first_attempt`` kills the worker at this step of a group's first attempt.
 CRASH_AT_STEP = 20
 INSTALL_HINT = 'landscape sweep needs Ray: pip install "rl-landscape[ray]"'
 
@@ -53,7 +60,42 @@ class SweepResult:
 
 
 # --------------------------------------------------------------------------------------------------
-# One trial (runs in a Ray worker; also callable in-process)
+# Lockstep groups
+
+
+def lockstep_key(trial: Trial) -> tuple:
+    """Trials with the same key can train in one lockstep (``StackedADHDP`` needs one network size
+    and one torque limit, the simulator one torque limit; episodes, steps, stride and rrd are the
+    sweep's, the same for every trial)."""
+    config = trial.configuration.config
+    return config.hidden, config.max_torque
+
+
+def lockstep_size(sweep: Sweep, trials: int, slots: int) -> int:
+    """How many trials one task trains in lockstep: at most ``[resources] lockstep`` (default: the
+    measured best, :data:`sweep.config.LOCKSTEP`), and as many groups as fill every worker in every
+    round (a multiple of ``slots``), so that no worker idles while another trains: on 2 workers, 8
+    trials are 2 groups of 4, and 20 are 4 groups of 5 (not 8 + 8 + 4: a last round of one group)."""
+    slots = max(slots, 1)
+    groups = slots * math.ceil(trials / (slots * sweep.resources.lockstep))
+    return max(1, math.ceil(trials / max(groups, 1)))
+
+
+def lockstep_groups(trials: list[Trial], size: int) -> list[list[Trial]]:
+    """``trials`` in groups of at most ``size`` that can share a lockstep, in the sweep's order; each
+    key's trials are split into groups as even as can be (5 at size 4: 2 + 3, not 4 + 1)."""
+    by_key: dict[tuple, list[Trial]] = {}
+    for trial in trials:
+        by_key.setdefault(lockstep_key(trial), []).append(trial)
+    groups = []
+    for members in by_key.values():
+        n = math.ceil(len(members) / size)
+        groups += [members[i * len(members) // n : (i + 1) * len(members) // n] for i in range(n)]
+    return groups
+
+
+# --------------------------------------------------------------------------------------------------
+# One group of trials (runs in a Ray worker; also callable in-process)
 
 
 def trial_spec(sweep: Sweep, trial: Trial, out: Path) -> dict:
@@ -88,32 +130,37 @@ def _set_aside(trial_dir: Path, attempt: int) -> Path | None:
 
 
 def run_trial(spec: dict) -> dict:
-    """Train and analyse one trial into ``spec["dir"]``; returns its manifest record. A failure in the
-    trial's own code is returned as ``status: failed`` with its reason (Ray does not retry those)."""
+    """Train and analyse one trial alone; its manifest record (see :func:`run_group`)."""
+    (record,) = run_group([spec])
+    return record
+
+
+def run_group(specs: list[dict]) -> list[dict]:
+    """Train the trials ``specs`` (:func:`trial_spec`, one training and analysis setting) in one
+    lockstep, each into its ``dir``, then analyse each; returns their manifest records, in order. A
+    failure in the trials' own code is returned as ``status: failed`` with its reason (Ray does not
+    retry those): in training, for every trial of the group; in an analysis, for that trial only."""
     import torch
     from threadpoolctl import threadpool_limits
 
     from agents.config import ADHDPConfig
-    from agents.train import AgentSpec, train_agents
-    from analysis.run import AnalysisOptions, analyse_file
+    from agents.train import AgentSpec
 
-    trial_dir = Path(spec["dir"])
-    trial_dir.mkdir(parents=True, exist_ok=True)
-    with open(trial_dir / "attempts", "a") as log:  # appended before any work: counts killed attempts
-        log.write(f"{time.time():.3f} pid {os.getpid()}\n")
-    attempts = len((trial_dir / "attempts").read_text().splitlines())
-    record = {"id": spec["id"], "attempts": attempts, "started": time.time(), "pid": os.getpid()}
-    partial = _set_aside(trial_dir, attempts - 1)
-    if partial is not None:
-        record["partial"] = partial.name
+    first = specs[0]
+    ids = [spec["id"] for spec in specs]
+    records = [_start_attempt(spec) | {"lockstep_with": ids} for spec in specs]
     # The CPUs the task declared, not the machine's: torch, and the BLAS that numpy, scipy and
     # scikit-learn call (its idle threads spin, so two trials with two threads each on two cores run
     # at a third of their speed).
-    torch.set_num_threads(spec["cpus"])
-    threadpool_limits(spec["cpus"])
-    mcap = trial_dir / "run.mcap"
+    torch.set_num_threads(first["cpus"])
+    threadpool_limits(first["cpus"])
+    mcaps = [Path(spec["dir"]) / "run.mcap" for spec in specs]
+    agents = [
+        AgentSpec(ADHDPConfig(**spec["config"]), spec["seed"], mcap) for spec, mcap in zip(specs, mcaps)
+    ]
     on_step = None
-    if spec.get("crash_first_attempt") and attempts == 1:  # fault injection (tests): a worker death
+    # fault injection (tests): a worker death in the group's first attempt
+    if any(spec.get("crash_first_attempt") for spec in specs) and min(r["attempts"] for r in records) == 1:
 
         def on_step(step: int) -> None:
             if step == CRASH_AT_STEP:
@@ -121,24 +168,65 @@ def run_trial(spec: dict) -> dict:
 
     try:
         t0 = time.perf_counter()
-        (summary,) = train_agents(
-            [AgentSpec(ADHDPConfig(**spec["config"]), spec["seed"], mcap)],
-            episodes=spec["train"]["episodes"],
-            steps=spec["train"]["steps"],
-            weights_every=spec["train"]["weights_every"],
-            rrd=spec["train"]["rrd"],
-            progress=False,
-            on_step=on_step,
-        )
-        t1 = time.perf_counter()
+        summaries = train_lockstep(agents, first["train"], on_step=on_step)
+        train_s = time.perf_counter() - t0
+    except Exception as exc:  # the trials' own failure: recorded, the sweep goes on
+        return [record | _failure(exc) for record in records]
+    return [
+        record | _analysed(spec, mcap, summary, train_s)
+        for record, spec, mcap, summary in zip(records, specs, mcaps, summaries)
+    ]
+
+
+def train_lockstep(agents: list, train: dict, **options) -> list:
+    """``train_agents`` of ``agents`` (:class:`agents.train.AgentSpec`) in one lockstep, with a trial
+    spec's ``train`` settings and ``options`` (more of its keywords), each spacecraft stepped as it is
+    stepped alone (``per_row``: the simulator's batched numpy path sums in another order, the last bit
+    apart, and training carries that on), so each trial's numbers are those it gets alone (the
+    learner's rows are independent already; tests/test_sweep.py checks the whole)."""
+    from agents.train import train_agents
+
+    return train_agents(
+        agents,
+        episodes=train["episodes"],
+        steps=train["steps"],
+        weights_every=train["weights_every"],
+        rrd=train["rrd"],
+        progress=False,
+        per_row=True,
+        **options,
+    )
+
+
+def _start_attempt(spec: dict) -> dict:
+    """Count this attempt in the trial's ``attempts`` log (appended before any work, so killed
+    attempts count too) and set aside what an earlier one left; the record so far."""
+    trial_dir = Path(spec["dir"])
+    trial_dir.mkdir(parents=True, exist_ok=True)
+    with open(trial_dir / "attempts", "a") as log:
+        log.write(f"{time.time():.3f} pid {os.getpid()}\n")
+    attempts = _attempts(trial_dir)
+    record = {"id": spec["id"], "attempts": attempts, "started": time.time(), "pid": os.getpid()}
+    partial = _set_aside(trial_dir, attempts - 1)
+    if partial is not None:
+        record["partial"] = partial.name
+    return record
+
+
+def _failure(exc: Exception) -> dict:
+    return {"status": "failed", "reason": f"{type(exc).__name__}: {exc}", "finished": time.time()}
+
+
+def _analysed(spec: dict, mcap: Path, summary, train_s: float) -> dict:
+    """Analyse one trained trial; the rest of its record (or its failure)."""
+    from analysis.run import AnalysisOptions, analyse_file
+
+    try:
+        t0 = time.perf_counter()
         result, analysis_rrd = analyse_file(mcap, options=AnalysisOptions(**spec["analysis"]))
-        t2 = time.perf_counter()
-    except Exception as exc:  # the trial's own failure: recorded, the sweep goes on
-        return record | {
-            "status": "failed",
-            "reason": f"{type(exc).__name__}: {exc}",
-            "finished": time.time(),
-        }
+        analysis_s = time.perf_counter() - t0
+    except Exception as exc:  # this trial's failure: the group's other trials go on
+        return _failure(exc)
     indices = {
         network: {k: _number(getattr(result, f"{network}_indices").get(k)) for k in INDICES}
         for network in ("critic", "actor")
@@ -146,11 +234,12 @@ def run_trial(spec: dict) -> dict:
     paths = [mcap, analysis_rrd, analysis_rrd.with_suffix(".npz"), analysis_rrd.with_suffix(".md")]
     if spec["train"]["rrd"]:
         paths.insert(1, mcap.with_suffix(".rrd"))
-    return record | {
+    return {
         "status": "finished",
         "diverged": summary.diverged,
         "finished": time.time(),
-        "timings": {"train_s": t1 - t0, "analysis_s": t2 - t1},
+        # train_s: the group's training (shared by its lockstep); analysis_s: this trial's own
+        "timings": {"train_s": train_s, "analysis_s": analysis_s},
         "summary": {
             "episodes": summary.episodes,
             "steps": summary.steps,
@@ -159,7 +248,7 @@ def run_trial(spec: dict) -> dict:
             "mean_abs_td": _number(summary.mean_abs_td),
         },
         "indices": indices,
-        "paths": [str(p.relative_to(trial_dir.parent)) for p in paths],
+        "paths": [str(p.relative_to(mcap.parent.parent)) for p in paths],
     }
 
 
@@ -232,7 +321,9 @@ def _prepare_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict:
         for trial_id in manifest["trials"]:
             if trial_id and "/" not in trial_id and (out / trial_id).is_dir():
                 shutil.rmtree(out / trial_id)
-        for name in (MANIFEST, REPORT):
+        from sweep.views import SWEEP_RRD
+
+        for name in (MANIFEST, REPORT, SWEEP_RRD):
             (out / name).unlink(missing_ok=True)
         manifest = None
     elif manifest is not None:
@@ -249,28 +340,6 @@ def _prepare_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict:
     return manifest or {"sweep_hash": sweep.hash, "sweep": sweep.canonical, "trials": {}}
 
 
-def _start_ray(address: str | None, num_cpus: int | None):
-    """Join ``address``, or start a local cluster on loopback sized to the machine (torn down by the
-    caller). Returns the ray module."""
-    try:
-        import ray
-    except ImportError:
-        raise UsageError(INSTALL_HINT) from None
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage reports leave the machine
-    common = dict(log_to_driver=False, configure_logging=True, logging_level="warning")
-    if address is not None:
-        ray.init(address=address, **common)
-    else:
-        ray.init(
-            num_cpus=num_cpus or os.cpu_count() or 1,
-            include_dashboard=False,
-            _node_ip_address="127.0.0.1",
-            object_store_memory=OBJECT_STORE_BYTES,
-            **common,
-        )
-    return ray
-
-
 def run_sweep(
     sweep: Sweep,
     out: Path,
@@ -283,12 +352,13 @@ def run_sweep(
     progress: bool = True,
     crash_first_attempt: bool = False,
 ) -> SweepResult:
-    """Run every trial of ``sweep`` not yet finished in ``out`` as Ray tasks, write the manifest as
-    they finish and the report at the end. ``num_cpus`` sizes a local cluster (default: the
-    machine's); ``crash_first_attempt`` makes each trial's first attempt kill its worker (tests)."""
+    """Run every trial of ``sweep`` not yet finished in ``out`` as Ray tasks of lockstep groups
+    (:func:`lockstep_groups`), write the manifest as they finish and the report at the end.
+    ``num_cpus`` sizes a local cluster (default: the machine's); ``crash_first_attempt`` makes each
+    group's first attempt kill its worker (tests)."""
     t_start = time.perf_counter()
     manifest = _prepare_out(sweep, out, resume, force)
-    ray = _start_ray(address, num_cpus)
+    ray = start_ray(address, num_cpus, hint=INSTALL_HINT)  # trials pass small records: the default store
     try:
         todo = []
         for trial in sweep.trials:
@@ -302,9 +372,13 @@ def run_sweep(
         if address is None:
             ray.shutdown()
     from sweep.report import report
+    from sweep.views import SWEEP_RRD, write_sweep_rrd
 
+    markdown = report(sweep, manifest["trials"])
     with replaced_whole(out / REPORT) as tmp:
-        tmp.write_text(report(sweep, manifest["trials"]))
+        tmp.write_text(markdown)
+    # also when --resume found nothing to do: written whole, beside sweep.md
+    write_sweep_rrd(out / SWEEP_RRD, sweep, manifest["trials"], out, markdown)
     return SweepResult(out, manifest["trials"], [t.id for t in todo], time.perf_counter() - t_start)
 
 
@@ -329,42 +403,62 @@ def _run_tasks(ray, sweep, out, manifest, todo, max_parallel, progress, crash_fi
     from tqdm import tqdm
 
     cpus = sweep.resources.cpus_per_trial
-    remote = ray.remote(num_cpus=cpus, max_retries=sweep.resources.max_retries)(run_trial)
+    remote = ray.remote(num_cpus=cpus, max_retries=sweep.resources.max_retries)(run_group)
     slots = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)) // cpus)
-    queue = list(todo)
-    running: dict = {}  # object ref -> trial
+    queue = lockstep_groups(todo, lockstep_size(sweep, len(todo), slots))
+    running: dict = {}  # object ref -> its group of trials
     failed = 0
     bar = tqdm(total=len(todo), unit="trial", desc="sweep", disable=not progress, file=sys.stderr)
     try:
         while queue or running:
             while queue and len(running) < slots:
-                trial = queue.pop(0)
-                spec = trial_spec(sweep, trial, out) | {"crash_first_attempt": crash_first_attempt}
-                running[remote.remote(spec)] = trial
-                manifest["trials"][trial.id]["status"] = "running"
-            bar.set_postfix_str(f"running {len(running)}, failed {failed}")
+                group = queue.pop(0)
+                specs = [
+                    trial_spec(sweep, t, out) | {"crash_first_attempt": crash_first_attempt} for t in group
+                ]
+                running[remote.remote(specs)] = group
+                for trial in group:
+                    manifest["trials"][trial.id]["status"] = "running"
+            bar.set_postfix_str(f"running {sum(map(len, running.values()))}, failed {failed}")
             done, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
             for ref in done:
-                trial = running.pop(ref)
-                record = _outcome(ray, ref, out / trial.id)
-                manifest["trials"][trial.id].update(record)
-                failed += record["status"] == "failed"
+                group = running.pop(ref)
+                for trial, record in zip(group, _outcome(ray, ref, out, group)):
+                    manifest["trials"][trial.id].update(record)
+                    failed += record["status"] == "failed"
                 write_manifest(out, manifest)
-                bar.update(1)
+                bar.update(len(group))
         bar.set_postfix_str(f"running 0, failed {failed}")
     finally:
         bar.close()
 
 
-def _outcome(ray, ref, trial_dir: Path) -> dict:
-    """The trial's record; a worker that died on every attempt is a failure with Ray's reason."""
+def _outcome(ray, ref, out: Path, group: list[Trial]) -> list[dict]:
+    """The group's records; a worker that died on every attempt fails each of its trials with Ray's
+    reason."""
     try:
         return ray.get(ref)
     except ray.exceptions.RayError as exc:
-        log = trial_dir / "attempts"
-        attempts = len(log.read_text().splitlines()) if log.exists() else 0
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        return {"status": "failed", "reason": f"{type(exc).__name__}: {reason}", "attempts": attempts}
+        failure = {"status": "failed", "reason": f"{type(exc).__name__}: {reason}"}
+        lockstep = [t.id for t in group]
+        return [failure | {"attempts": _attempts(out / t.id), "lockstep_with": lockstep} for t in group]
 
 
-__all__ = ["SweepResult", "read_manifest", "run_sweep", "run_trial", "trial_spec", "verify_trial"]
+def _attempts(trial_dir: Path) -> int:
+    log = trial_dir / "attempts"
+    return len(log.read_text().splitlines()) if log.exists() else 0
+
+
+__all__ = [
+    "SweepResult",
+    "lockstep_groups",
+    "lockstep_size",
+    "read_manifest",
+    "run_group",
+    "run_sweep",
+    "run_trial",
+    "train_lockstep",
+    "trial_spec",
+    "verify_trial",
+]

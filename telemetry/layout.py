@@ -28,6 +28,9 @@ class Plot:
     title: str
     entities: tuple[str, ...]
     lines: tuple[tuple[str, float], ...] = ()
+    #: The x axis: the last ``window`` steps up to the time cursor (None: the whole run). A file opens
+    #: with the cursor at its end, so e.g. an episode recorded last fills the plot.
+    window: int | None = None
 
 
 @dataclass(frozen=True)

@@ -64,13 +64,19 @@ def metadata_markdown(run: RunSpec) -> str:
     return "\n".join(lines)
 
 
-def _whole_run():
-    """The x axis of a plot: the whole recorded range (the viewer's default follows the cursor)."""
+def _x_axis(window: int | None):
+    """The x axis of a plot: the whole recorded range (the viewer's default follows the cursor), or
+    the last ``window`` steps up to the cursor."""
     import rerun as rr
     import rerun.blueprint as rrb
 
-    inf = rrb.TimeRangeBoundary.infinite()
-    return rrb.TimeAxis(view_range=rr.TimeRange(start=inf, end=inf))
+    if window is None:
+        inf = rrb.TimeRangeBoundary.infinite()
+        return rrb.TimeAxis(view_range=rr.TimeRange(start=inf, end=inf))
+    start = rrb.TimeRangeBoundary.cursor_relative(seq=-int(window))
+    return rrb.TimeAxis(
+        view_range=rr.TimeRange(start=start, end=rrb.TimeRangeBoundary.cursor_relative(seq=0))
+    )
 
 
 def other_plots(run: RunSpec, views: RunViews) -> list[Plot]:
@@ -97,7 +103,7 @@ def plot_view(plot: Plot):
     import rerun.blueprint as rrb
 
     contents = [f"+ /{e}" for e in plot.entities] + ([f"+ /{lines_entity(plot)}"] if plot.lines else [])
-    return rrb.TimeSeriesView(origin="/", contents=contents, name=plot.title, axis_x=_whole_run())
+    return rrb.TimeSeriesView(origin="/", contents=contents, name=plot.title, axis_x=_x_axis(plot.window))
 
 
 def blueprint(run: RunSpec):

@@ -31,9 +31,12 @@ def _torch_settings():
 
 
 def _quick(config):
-    """The variant with its actor schedule shortened so a few hundred steps exercise every branch."""
+    """The variant with its actor schedule shortened so a few hundred steps exercise every branch (and
+    an actor learning rate of at least 1e-4, so that its weights move measurably in them)."""
     return config.replace(
-        actor_freeze_steps=min(config.actor_freeze_steps, 40), actor_every=min(config.actor_every, 3)
+        actor_freeze_steps=min(config.actor_freeze_steps, 40),
+        actor_every=min(config.actor_every, 3),
+        actor_lr=max(config.actor_lr, 1e-4),
     )
 
 
@@ -59,6 +62,53 @@ def test_fast_update_equals_the_autograd_reference(variant):
 def test_fast_update_equals_the_autograd_reference_at_another_hidden_size():
     # Other sizes run a second compilation of the kernel (the paper's 64 is a compile-time constant).
     _assert_fast_equals_reference(_quick(VARIANTS["stabilized-tps"]).replace(hidden=24))
+
+
+#: Issue #15's options of the actor's objective, each on a variant whose actor trains early.
+ACTOR_OPTIONS = {
+    "decoupled_l2": dict(actor_l2_mode="decoupled", actor_l2=0.5),
+    "effort_penalty": dict(effort_penalty=2.0),
+    "saturation_barrier": dict(saturation_penalty=5.0, saturation_margin=0.05),
+    "output_fraction": dict(actor_output_fraction=0.3),
+    "output_init": dict(actor_output_init=0.02),
+    "all_at_once": dict(
+        actor_l2_mode="decoupled",
+        effort_penalty=1.0,
+        saturation_penalty=3.0,
+        saturation_margin=0.1,
+        actor_output_fraction=0.6,
+        gamma=0.99,
+    ),
+}
+
+
+@pytest.mark.parametrize("option", list(ACTOR_OPTIONS))
+def test_actor_objective_options_equal_the_autograd_reference(option):
+    base = _quick(VARIANTS["stabilized"])
+    config = base.replace(**ACTOR_OPTIONS[option])
+    fast = _assert_fast_equals_reference(config)
+    without = _assert_fast_equals_reference(base)
+    # the option changed the learner beyond the tolerance of the comparison, so the test could fail
+    assert np.abs(fast["actor"] - without["actor"]).max() > 1e-3
+
+
+def test_actor_output_init_scales_only_the_last_layer_of_the_same_draws():
+    from agents.networks import initial_parameters
+
+    default = initial_parameters("actor", 64, torch.Generator().manual_seed(1))
+    small = initial_parameters("actor", 64, torch.Generator().manual_seed(1), output_scale=0.02)
+    last = 3 * 64 + 3  # W3 (3, 64) and b3 (3): the end of the flat vector
+    torch.testing.assert_close(small[:-last], default[:-last], rtol=0, atol=0)
+    torch.testing.assert_close(small[-last:], default[-last:] * 0.02, rtol=1e-6, atol=0)
+    assert default[-last:].abs().max() > 0.05  # PyTorch's bound 1/√64 = 0.125
+
+
+def test_actor_output_fraction_bounds_the_greedy_torque():
+    config = VARIANTS["basic"].replace(actor_output_fraction=0.25)
+    learner = StackedADHDP([config], [0])
+    learner.state.actor[0, -3:] = 50.0  # output biases deep in saturation
+    means = learner._means(np.tile([1.0, 0, 0, 0, 0.1, 0.1, 0.1], (1, 1)))
+    np.testing.assert_allclose(np.abs(means), 0.25 * config.max_torque, rtol=1e-6)
 
 
 def _assert_fast_equals_reference(config):
@@ -92,6 +142,7 @@ def _assert_fast_equals_reference(config):
         moved = np.abs(ref_vectors[name] - StackedADHDP([config], [5]).vectors(0)[name]).max()
         assert moved > 1e-3, name  # training really changed the weights
         np.testing.assert_allclose(fast_vectors[name], ref_vectors[name], rtol=0, atol=1e-5)
+    return fast_vectors
 
 
 def test_compiled_tanh_is_within_8_ulp_of_the_exact_value():
@@ -321,7 +372,7 @@ def test_a_recorded_run_reads_back_with_every_stream(tmp_path):
 def test_divergence_ends_that_run_cleanly_and_the_others_go_on(tmp_path):
     broken = VARIANTS["basic"].replace(name="broken", critic_lr=1e30)
     agents = output_paths(tmp_path / "div", [broken, VARIANTS["basic"]], [0])
-    # Learning rates are shared in lockstep, so these two train separately (lockstep: next test).
+    # Trained separately: one run alone diverges and ends cleanly (in lockstep: the next test).
     summaries = train_agents(agents[:1], episodes=2, steps=200, weights_every=50, progress=False, rrd=False)
     healthy = train_agents(agents[1:], episodes=2, steps=200, weights_every=50, progress=False, rrd=False)
     assert summaries[0].diverged and "non-finite" in summaries[0].diverged
@@ -426,3 +477,44 @@ def test_train_refuses_to_overwrite_without_force(tmp_path):
         "--force",
     )
     assert forced.returncode == 0
+
+
+def test_the_greedy_evaluation_episode_is_noise_free_and_does_not_learn(tmp_path):
+    config = VARIANTS["target"].replace(actor_freeze_steps=0, actor_every=1, actor_output_fraction=0.8)
+    agents = output_paths(tmp_path / "ev", [config, VARIANTS["basic"]], [3])
+    summaries = train_agents(agents, episodes=2, steps=200, weights_every=50, progress=False, rrd=False)
+    for agent, summary in zip(agents, summaries):
+        c = agent.config
+        with open_recording(agent.path) as rec:
+            train, ev = rec.scalars("train"), rec.scalars("evaluation")
+            _, actors = rec.vectors("actor")
+        n = len(ev["step"])
+        assert n == summary.evaluation["steps"] and 0 < n <= 200
+        np.testing.assert_array_equal(ev["step"], train["step"][-1] + 1 + np.arange(n))
+        assert (ev["episode"] == 2).all() and ev["sim_time"][0] == 0.0
+        # every torque is the final actor's own, clipped: no noise, and the weights never change
+        actor = Actor(c.hidden, c.actor_scale)
+        torch.nn.utils.vector_to_parameters(torch.from_numpy(actors[-1]), actor.parameters())
+        with torch.no_grad():
+            greedy = actor(torch.as_tensor(ev["state"], dtype=torch.float32)).double().numpy()
+        np.testing.assert_allclose(ev["action"], np.clip(greedy, -c.max_torque, c.max_torque), atol=2e-6)
+        # a real episode of the simulator from the paper's start, driven by those torques
+        env = SpacecraftAttitudeEnv()
+        x, _ = env.reset()
+        for t in range(n):
+            np.testing.assert_allclose(ev["state"][t], x, atol=1e-9)
+            x, _, terminated, _, info = env.step(ev["action"][t])
+            assert ev["cost"][t] == pytest.approx(info["cost"], rel=1e-12)
+            assert ev["attitude_error"][t] == pytest.approx(info["attitude_error"], rel=1e-12)
+            assert ev["angular_rate"][t] == pytest.approx(np.linalg.norm(x[4:]), rel=1e-12)
+            assert ev["terminal"][t] == terminated
+        assert ev["terminal"][-1] or n == 200
+        assert summary.evaluation["final_attitude_error"] == ev["attitude_error"][-1]
+
+
+def test_without_evaluation_no_evaluation_stream_is_recorded(tmp_path):
+    agents = output_paths(tmp_path / "noev", [VARIANTS["basic"]], [0])
+    (summary,) = train_agents(agents, episodes=1, steps=50, progress=False, rrd=True, evaluate=False)
+    assert summary.evaluation is None
+    with open_recording(agents[0].path) as rec:
+        assert "evaluation" not in rec.step_streams

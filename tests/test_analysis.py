@@ -748,3 +748,95 @@ def test_the_fast_grid_equals_a_per_point_evaluation_with_and_without_the_algebr
             expected = _plain_mlp_loss(spec, w, x, y, kind, kappa)
             assert fast[i, j] == pytest.approx(expected, rel=2e-5), (kind, i, j)
             assert plain[i, j] == pytest.approx(expected, rel=2e-5), (kind, i, j)
+
+
+def _evaluation_recording(path, final_error_deg, final_rate, terminated, saturated_steps, n=100):
+    """A run with only a greedy evaluation episode, whose outcome is known by construction."""
+    from agents.train import EVALUATION_FIELDS
+
+    config = {"task": {"dt": 0.01, "max_torque": 0.5}, "saturation_threshold": 0.99}
+    rec = Recorder(path, config=config)
+    rec.add_step_stream("evaluation", EVALUATION_FIELDS)
+    rec.start()
+    action = np.full((n, 3), 0.1)
+    action[:saturated_steps, 0] = -0.5  # one component of each of these steps at the limit
+    terminal = np.zeros(n, bool)
+    terminal[-1] = terminated
+    values = dict(
+        state=np.zeros((n, 7)),
+        action=action,
+        cost=np.ones(n),
+        attitude_error=np.linspace(1.0, np.deg2rad(final_error_deg), n),
+        angular_rate=np.linspace(0.5, final_rate, n),
+        terminal=terminal,
+    )
+    steps = np.arange(1000, 1000 + n)
+    times = np.arange(n) * 0.01
+    rec.record_steps("evaluation", steps, np.full(n, 7), times, np.full(n, rec.now_ns()), values)
+    rec.close()
+
+
+def test_evaluation_success_is_computed_from_the_recorded_stream(tmp_path):
+    from types import SimpleNamespace
+
+    from analysis.trajectories import evaluation_outcome
+    from study.report import _evaluation_lines
+
+    # (final error °, final ‖ω‖, terminated, saturated steps of 100 → 1/3 of their components) → success
+    cases = {
+        "success": ((0.5, 0.005, False, 14), True),  # 14/300 = 4.7 % saturated
+        "error": ((1.5, 0.005, False, 0), False),
+        "rate": ((0.5, 0.02, False, 0), False),
+        "terminated": ((0.5, 0.005, True, 0), False),
+        "saturated": ((0.5, 0.005, False, 15), False),  # 5 %: not below 5 %
+        "success2": ((0.9, 0.0099, False, 0), True),
+    }
+    outcomes = {}
+    for name, (args, expected) in cases.items():
+        _evaluation_recording(tmp_path / f"{name}.mcap", *args)
+        with open_recording(tmp_path / f"{name}.mcap") as rec:
+            outcomes[name] = evaluation_outcome(rec)
+        assert outcomes[name]["success"] is expected, name
+        assert outcomes[name]["steps"] == 100
+    assert outcomes["saturated"]["saturation_fraction"] == pytest.approx(15 / 300)
+    assert outcomes["error"]["final_attitude_error"] == pytest.approx(np.deg2rad(1.5))
+    # the study's report counts those successes per variant
+    td = {"final_attitude_error": np.array([0.1]), "terminated": np.array([False])}
+    runs = [
+        SimpleNamespace(analysis=SimpleNamespace(evaluation=o, td_by_episode=td)) for o in outcomes.values()
+    ]
+    result = SimpleNamespace(runs={"remedy": runs})
+    (row,) = [line for line in _evaluation_lines(result) if line.startswith("| remedy |")]
+    assert row.startswith("| remedy | 2/6 | 1/6 |")
+
+
+def test_a_run_without_an_evaluation_stream_has_no_outcome(tmp_path):
+    from analysis.trajectories import evaluation_outcome
+
+    rec = Recorder(tmp_path / "plain.mcap", config={})
+    rec.add_step_stream("train", [FieldSpec("x")])
+    rec.start()
+    rec.close()
+    with open_recording(tmp_path / "plain.mcap") as r:
+        assert evaluation_outcome(r) is None
+
+
+def test_the_episode_end_checkpoint_set_is_the_papers(tmp_path):
+    agents = output_paths(tmp_path / "ck", [VARIANTS["basic"]], [2])
+    train_agents(agents, episodes=5, steps=120, weights_every=40, progress=False, rrd=False)
+    options = AnalysisOptions(resolution=5, samples=64, probes=16, checkpoints="episode-ends")
+    with open_recording(agents[0].path) as rec:
+        ends = rec.scalars("episodes")["step"]
+        all_steps, critic_weights = rec.vectors("critic")
+        a = analyse(rec, options)
+        everything = analyse(rec, AnalysisOptions(resolution=5, samples=64, probes=16))
+    assert len(all_steps) > len(ends) >= 3  # the stride adds checkpoints the paper's set leaves out
+    np.testing.assert_array_equal(a.critic.checkpoint_steps, ends)
+    np.testing.assert_array_equal(everything.critic.checkpoint_steps, all_steps)
+    # the plane is the PCA of the episode-end weights alone (sklearn on the rows, relative to the last)
+    rows = critic_weights[np.isin(all_steps, ends)].astype(np.float64)
+    ref = PCA(2, svd_solver="full").fit(rows - rows[-1])
+    ratio = a.critic.plane.explained_variance_ratio
+    np.testing.assert_allclose(ratio, ref.explained_variance_ratio_, rtol=1e-9)
+    with pytest.raises(AnalysisError, match="checkpoints must be one of"):
+        AnalysisOptions(checkpoints="every-other")

@@ -423,3 +423,24 @@ def test_a_selected_batch_continues_exactly_like_its_rows():
     np.testing.assert_allclose(obs, full[[3, 1]], rtol=0, atol=1e-13)  # (two rows step on floats)
     np.testing.assert_array_equal(kept.steps, [6, 6])
     assert not np.shares_memory(kept.q, batch.q)
+
+
+def test_per_row_batches_step_each_row_to_the_bit_as_a_batch_of_one():
+    rng = np.random.default_rng(3)
+    k, task = 6, AttitudeTask(max_steps=50)
+    q = np.array([1.0, 0, 0, 0]) + rng.normal(scale=0.2, size=(k, 4))  # well inside the attitude limit
+    w = rng.normal(scale=0.3, size=(k, 3))
+    per_row, numpy_path = SpacecraftBatch(k, task, per_row=True), SpacecraftBatch(k, task)
+    alone = [SpacecraftBatch(1, task) for _ in range(k)]
+    per_row.reset(q, w), numpy_path.reset(q, w)
+    for i, env in enumerate(alone):
+        env.reset(q[i], w[i])
+    differs = False
+    for _ in range(40):
+        torque = rng.uniform(-0.5, 0.5, size=(k, 3))
+        obs = per_row.step(torque)[0]
+        differs |= not np.array_equal(obs, numpy_path.step(torque)[0])
+        for i, env in enumerate(alone):
+            np.testing.assert_array_equal(obs[i], env.step(torque[i : i + 1])[0][0])
+    assert differs  # the batched numpy path does round differently: per_row is what makes them equal
+    assert per_row.select([4, 1]).per_row

@@ -6,6 +6,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import landscape_cli
@@ -55,7 +56,7 @@ def test_tiny_study_writes_a_verified_recording_with_every_surface(study):
     assert not list(study.parent.glob("study.partial-*"))
 
 
-VARIANTS = ["basic", "target", "stabilized-tps", "stabilized"]
+VARIANTS = ["basic", "target", "stabilized-tps", "stabilized", "remedy"]  # agents.VARIANTS, in order
 
 
 def _static(rrd, entity: str, column: str) -> list:
@@ -80,12 +81,14 @@ def _view_names(rrd) -> set[str]:
 
 def test_comparison_names_its_bars_by_variant_and_every_2d_plot_names_its_axes(study):
     rrd = study / "study.rrd"
-    for bars in ("final_attitude_error_deg", "torque_saturation"):
+    bar_plots = ("final_attitude_error_deg", "torque_saturation", "evaluation_error_deg", "critic_sharpness",
+                 "critic_anisotropy", "critic_basin")  # fmt: skip
+    for bars in bar_plots:
         # The x tick labels: one per bar, the variant's name under it.
         assert _static(rrd, f"/comparison/{bars}/axes/x_ticks", "Points2D:labels") == VARIANTS
         values = _static(rrd, f"/comparison/{bars}/values", "Points2D:labels")
-        assert len(values) == 4 and all(v[0].isdigit() for v in values)
-        assert len(_static(rrd, f"/comparison/{bars}/seeds", "Points2D:positions")) == 4 * 2  # 2 seeds
+        assert len(values) == 5 and all(v[0].isdigit() for v in values)
+        assert len(_static(rrd, f"/comparison/{bars}/seeds", "Points2D:positions")) == 5 * 2  # 2 seeds
     td = "/comparison/td_plot"
     assert _static(rrd, f"{td}/axes/names", "Points2D:labels") == ["episode", "mean |TD| (log scale)"]
     assert _static(rrd, f"{td}/axes/legend", "Points2D:labels") == VARIANTS
@@ -101,7 +104,21 @@ def test_comparison_names_its_bars_by_variant_and_every_2d_plot_names_its_axes(s
         x_name, y_name = _static(rrd, f"{root}/state_td/axes/names", "Points2D:labels")
         assert x_name.startswith("state PC1") and y_name == "TD error"
     names = _view_names(rrd)
-    assert "Final attitude error, last episode, dots: seeds" in names
+    assert {
+        "Final attitude error, last training episode, dots: seeds",
+        "Final attitude error, greedy evaluation, dots: seeds",
+        "Critic sharpness, dots: seeds",
+    } <= names
+    # the greedy evaluation's bars: the mean over seeds of each run's recorded evaluation episode
+    from telemetry import open_recording
+
+    labels = _static(rrd, "/comparison/evaluation_error_deg/values", "Points2D:labels")
+    for variant, label in zip(VARIANTS, labels):
+        errors = []
+        for seed in (0, 1):
+            with open_recording(study / f"{variant}-seed{seed}.mcap") as rec:
+                errors.append(np.rad2deg(rec.scalars("evaluation")["attitude_error"][-1]))
+        assert label == f"{np.mean(errors):.1f}°"
     assert "Mean |TD| by episode, all variants, log scale (faint: ± std over seeds)" in names
     assert "Legend" not in names  # the bars name themselves
 
@@ -132,9 +149,12 @@ def test_a_trained_run_opens_on_grouped_plots_with_the_torque_limit(study):
     limit, td = table("/lines/train/action"), table("/train/td_error")
     assert all(v == [0.5, -0.5] for v in limit.column("Scalars:scalars").to_pylist())
     steps = td.column("step").to_pylist()
+    evaluation = table("/evaluation/attitude_error").column("step").to_pylist()  # recorded after training
+    assert min(evaluation) == max(steps) + 1
+    # the limit is drawn over the whole run, the greedy evaluation episode included
     assert (min(limit.column("step").to_pylist()), max(limit.column("step").to_pylist())) == (
         min(steps),
-        max(steps),
+        max(evaluation),
     )
     quaternion = table("/train/state/quaternion").column("Scalars:scalars").to_pylist()
     assert len(quaternion) == len(steps) and all(len(q) == 4 for q in quaternion)
@@ -143,8 +163,15 @@ def test_a_trained_run_opens_on_grouped_plots_with_the_torque_limit(study):
 
 def test_report_has_a_row_per_variant_with_finite_numbers(study):
     report = (study / "report.md").read_text()
-    for variant in ("basic", "target", "stabilized-tps", "stabilized"):
-        rows = [line for line in report.splitlines() if line.startswith(f"| {variant} |")]
+    main = report.split("## Greedy evaluation")[0]
+    evaluation = report.split("## Greedy evaluation")[1].split("## The landscapes side by side")[0]
+    side_by_side = report.split("## The landscapes side by side")[1].split("## Against the paper")[0]
+    for variant in VARIANTS:
+        for section, width in ((evaluation, 7), (side_by_side, 9)):
+            (row,) = [line for line in section.splitlines() if line.startswith(f"| {variant} |")]
+            assert len(row.strip("|").split("|")) == width, (variant, row)
+            assert re.search(r"\| \d/2 \|", row)  # greedy successes of the 2 seeds, from the streams
+        rows = [line for line in main.splitlines() if line.startswith(f"| {variant} |")]
         assert len(rows) == 1, variant
         cells = [c.strip() for c in rows[0].strip("|").split("|")]
         assert len(cells) == 10

@@ -32,9 +32,11 @@ def test_every_imported_third_party_module_is_a_declared_dependency():
     import sys
     from importlib.metadata import packages_distributions
 
-    ours = {p.name for p in ROOT.iterdir() if (p / "__init__.py").exists()} | {
-        p.stem for p in ROOT.glob("*.py")
-    }
+    ours = (
+        {p.name for p in ROOT.iterdir() if (p / "__init__.py").exists()}
+        | {p.stem for p in ROOT.glob("*.py")}
+        | {p.stem for p in (ROOT / "tests").glob("*.py")}  # one test module's helpers in another
+    )
     distributions = packages_distributions()
     declared = _declared_distributions()
     undeclared = []

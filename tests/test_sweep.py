@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 
 import landscape_cli
-from sweep.config import load_sweep
-from sweep.run import MANIFEST, run_sweep
+from sweep.config import load_sweep, parse_sweep
+from sweep.run import MANIFEST, lockstep_groups, lockstep_size, run_sweep, train_lockstep
 from telemetry import open_recording
 
 pytest.importorskip("ray")
 
-#: 2 configurations × 2 seeds at a tiny budget.
+#: 2 configurations × 2 seeds at a tiny budget, trained 2 trials to a lockstep.
 SWEEP = """
 variants = ["target"]
 seeds = [0, 1]
@@ -33,6 +33,8 @@ samples = 64
 probes = 64
 [grid]
 critic_lr = [1e-3, 3e-3]
+[resources]
+lockstep = 2
 """
 
 
@@ -69,9 +71,17 @@ def test_sweep_end_to_end_writes_every_trial_the_manifest_and_the_report(swept):
         with open_recording(out / record["id"] / "run.mcap", salvage=False) as rec:
             assert rec.verify() > 0
         assert np.isfinite(record["indices"]["critic"]["sharpness"])
+        # two trials to a task, trained in one lockstep: the record and the recording name them
+        group = record["lockstep_with"]
+        assert len(group) == 2 and record["id"] in group
+        assert all(trials[other]["lockstep_with"] == group for other in group)
+        with open_recording(out / record["id"] / "run.mcap", salvage=False) as rec:
+            assert rec.config["lockstep_with"] == group
+    assert len({tuple(r["lockstep_with"]) for r in trials.values()}) == 2
     rows = [line for line in (out / "sweep.md").read_text().splitlines() if line.startswith("| target")]
     assert len(rows) == 2
     assert all("| 2/2 |" in row for row in rows)
+    assert subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", out / "sweep.rrd"]).returncode == 0
 
 
 def test_a_trial_equals_training_and_analysing_it_alone(swept, tmp_path):
@@ -106,19 +116,24 @@ analyse_file({str(mcap)!r}, options=AnalysisOptions(resolution=5, samples=64, pr
             np.testing.assert_array_equal(alone[key], swept_npz[key], err_msg=key)
 
 
-def test_resume_reruns_only_the_trial_whose_files_are_gone(swept):
+def test_resume_reruns_only_the_trials_whose_files_are_gone_grouped_anew(swept):
     path, out = swept
     before = _manifest(out)["trials"]
-    victim = sorted(before)[0]
-    (out / victim / "run.analysis.npz").unlink()
-    assert _sweep(str(path), "--out", str(out), "--resume") == 0
+    victims = [sorted(before)[0], sorted(before)[-1]]  # one trial of each lockstep group
+    assert before[victims[0]]["lockstep_with"] != before[victims[1]]["lockstep_with"]
+    (out / victims[0] / "run.analysis.npz").unlink()
+    (out / victims[1] / "run.mcap").unlink()
+    # one worker: the two left train as one new group (of two configurations)
+    assert _sweep(str(path), "--out", str(out), "--resume", "--max-parallel", "1") == 0
     after = _manifest(out)["trials"]
-    assert after[victim]["status"] == "finished"
-    assert after[victim]["attempts"] == 2  # one more line in its attempts log
-    assert (out / victim / "partial-1" / "run.mcap").is_file()  # the old files kept, not overwritten
-    assert (out / victim / "run.analysis.npz").is_file()
+    for victim in victims:
+        assert after[victim]["status"] == "finished"
+        assert after[victim]["attempts"] == 2  # one more line in its attempts log
+        assert sorted(after[victim]["lockstep_with"]) == sorted(victims)
+        assert (out / victim / "partial-1" / "run.analysis.rrd").is_file()  # the old files kept
+        assert (out / victim / "run.analysis.npz").is_file()
     for trial_id in before:
-        if trial_id != victim:
+        if trial_id not in victims:
             assert after[trial_id]["started"] == before[trial_id]["started"], trial_id
             assert after[trial_id]["attempts"] == 1
 
@@ -152,6 +167,8 @@ def test_a_changed_sweep_file_or_a_rerun_without_resume_is_refused(swept, capsys
         ("variants = ['basic']\n[train]\nepisodes = 0", "train.episodes"),
         ("variants = ['basic']\n[train]\nepochs = 3", "train.epochs"),
         ("variants = ['basic']\nseeds = [0, 0]", "seeds"),
+        ("variants = ['basic']\n[resources]\nlockstep = 0", "resources.lockstep"),
+        ("variants = ['basic']\n[resources]\nlockstep = 'auto'", "resources.lockstep"),
         ("[[trial]]\ntau = 0.1", "trial[0].variant"),
         ("[[trial]]\nvariant = 'basic'\ntau = [0.1, 0.2]", "trial[0].tau"),
         ("variants = ['basic'", "not valid TOML"),
@@ -187,18 +204,58 @@ def test_without_ray_the_sweep_says_how_to_install_it(tmp_path):
     ]
 
 
-def test_a_worker_killed_mid_trial_is_retried_and_its_partial_recording_kept(tmp_path):
+def test_a_worker_killed_mid_group_retries_the_group_and_keeps_each_partial_recording(tmp_path):
     path = tmp_path / "one.toml"
-    path.write_text(SWEEP.replace("seeds = [0, 1]", "seeds = [0]").replace("[1e-3, 3e-3]", "3e-3"))
+    path.write_text(SWEEP.replace("[1e-3, 3e-3]", "3e-3"))  # 1 configuration x 2 seeds: one group
     out = tmp_path / "out"
     result = run_sweep(load_sweep(path), out, num_cpus=1, progress=False, crash_first_attempt=True)
-    (record,) = result.records.values()
-    assert record["status"] == "finished" and record["attempts"] == 2, record
-    partial = out / record["id"] / "partial-1"
-    assert (partial / "run.mcap").is_file()
-    # Killed before its first chunk was flushed: the recovery is the header and what it states, complete.
-    with open_recording(partial / "run.recovered.mcap", salvage=False) as rec:
-        assert rec.verify() >= 0  # opening without salvage is the check: it raises on a torn file
+    assert len(result.records) == 2
+    for record in result.records.values():
+        assert record["status"] == "finished" and record["attempts"] == 2, record
+        assert sorted(record["lockstep_with"]) == sorted(result.records)
+        partial = out / record["id"] / "partial-1"
+        assert record["partial"] == "partial-1" and (partial / "run.mcap").is_file()
+        # Killed before its first chunk was flushed: the recovery is the header and what it states.
+        with open_recording(partial / "run.recovered.mcap", salvage=False) as rec:
+            assert rec.verify() >= 0  # opening without salvage is the check: it raises on a torn file
+
+
+def test_lockstep_groups_share_a_network_size_and_keep_every_worker_busy():
+    sweep = parse_sweep(
+        {"variants": ["target"], "seeds": "0-4", "grid": {"hidden": [16, 32]}, "resources": {"lockstep": 4}}
+    )
+    groups = lockstep_groups(sweep.trials, 4)
+    assert [len(g) for g in groups] == [2, 3, 2, 3]  # 5 of each size: as even as can be, in order
+    assert all(len({t.configuration.config.hidden for t in g}) == 1 for g in groups)
+    assert [t for g in groups for t in g] == sweep.trials
+    assert all(len(g) == 1 for g in lockstep_groups(sweep.trials, 1))
+    # at most [resources] lockstep, in rounds that fill every worker
+    assert [lockstep_size(sweep, n, 2) for n in (1, 3, 4, 8, 9, 20)] == [1, 2, 2, 4, 3, 4]
+    assert lockstep_size(sweep, 8, 1) == 4 and lockstep_size(sweep, 2, 8) == 1
+
+
+def test_a_trial_in_a_lockstep_of_three_records_what_it_records_alone(tmp_path):
+    # Above two spacecraft the simulator's batched path sums in another order; a sweep's lockstep keeps
+    # every trial's numbers those of the trial alone, to the bit.
+    from agents.train import AgentSpec
+
+    path = tmp_path / "three.toml"
+    path.write_text(SWEEP.replace("seeds = [0, 1]", "seeds = [0, 1, 2]"))
+    sweep = load_sweep(path)
+    train = {"episodes": 2, "steps": 100, "weights_every": 10, "rrd": False}
+    trials = sweep.trials[1:4]  # both configurations
+    together = [AgentSpec(t.configuration.config, t.seed, tmp_path / f"{t.id}.mcap") for t in trials]
+    train_lockstep(together, train)
+    for trial, grouped in zip(trials, together):
+        alone = AgentSpec(trial.configuration.config, trial.seed, tmp_path / f"{trial.id}-alone.mcap")
+        train_lockstep([alone], train)
+        with open_recording(alone.path) as a, open_recording(grouped.path) as g:
+            for stream in ("train", "episodes", "evaluation"):
+                solo, shared = a.scalars(stream), g.scalars(stream)
+                for field in solo.keys() - {"wall_time"}:
+                    np.testing.assert_array_equal(solo[field], shared[field], err_msg=f"{stream}.{field}")
+            for name in a.vector_streams:
+                np.testing.assert_array_equal(a.vectors(name)[1], g.vectors(name)[1], err_msg=name)
 
 
 def test_sigterm_finishes_a_training_runs_files_as_ctrl_c_does(tmp_path):

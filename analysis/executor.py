@@ -1,0 +1,62 @@
+"""Where the analyzer's independent pieces of work run: here, one after another (:data:`INLINE`, what
+every function does by default), or handed out by an executor (:mod:`analysis.distributed`: Ray tasks).
+
+An executor has
+
+* ``parts``: how many spans a grid is cut into (:func:`analysis.grids.grid_spans`; 1 here);
+* ``map(fn, shared, items)``: ``[fn(*shared, *item) for item in items]``, with ``shared`` (e.g. a
+  loss and its samples) sent once for all items;
+* ``submit(fn, *args, **kwargs)``: ``fn(*args, **kwargs)``, begun now; ``.result()`` of what it
+  returns waits for the value.
+
+The functions handed out are module-level (importable where they run) and deterministic, and each
+piece is computed by the same code as here, so where it runs changes no bit of the result.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+__all__ = ["INLINE", "Done", "Executor", "Inline", "Pending"]
+
+
+class Pending(Protocol):
+    """A value being computed: :meth:`result` waits for it (and raises what computing it raised)."""
+
+    def result(self) -> Any: ...
+
+
+class Executor(Protocol):
+    parts: int
+
+    def map(self, fn: Callable, shared: tuple, items: Sequence[tuple]) -> list: ...
+
+    def submit(self, fn: Callable, *args, **kwargs) -> Pending: ...
+
+
+@dataclass(frozen=True)
+class Done:
+    """A value computed already."""
+
+    value: Any
+
+    def result(self) -> Any:
+        return self.value
+
+
+class Inline:
+    """Everything here and now, in order: the grid as one span."""
+
+    parts = 1
+
+    def map(self, fn: Callable, shared: tuple, items: Sequence[tuple]) -> list:
+        return [fn(*shared, *item) for item in items]
+
+    def submit(self, fn: Callable, *args, **kwargs) -> Done:
+        return Done(fn(*args, **kwargs))
+
+
+#: The default executor.
+INLINE = Inline()
