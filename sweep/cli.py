@@ -26,7 +26,10 @@ def add_sweep(sub: argparse._SubParsersAction):
     p.add_argument("--resume", action="store_true", help="re-run only the trials not finished in --out")
     p.add_argument("--force", action="store_true", help="delete a previous sweep in --out and start over")
     p.add_argument(
-        "--max-parallel", type=positive_int, default=None, help="at most N tasks (lockstep groups of trials) at once"
+        "--max-parallel",
+        type=positive_int,
+        default=None,
+        help="at most N tasks (lockstep groups of trials) at once",
     )
     p.add_argument(
         "--num-cpus", type=positive_int, default=None, help="CPUs of the local cluster (default: all)"
