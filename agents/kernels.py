@@ -12,7 +12,7 @@ to a tight tolerance. The networks compute in float32 like the torch ones (state
 come in as float64 and are rounded where torch would round them). ``fastmath`` allows only
 reassociation and fused multiply-add, so that dot products vectorise; one compiled function gives
 the same bits on every run. numba caches the compiled code beside this file (the first run on a
-machine compiles for ~20 s; :func:`agents.stacked.compile_kernels` does it up front).
+machine compiles for ~35 s; :func:`agents.stacked.compile_kernels` does it up front).
 
 Flat parameter vectors are in torch ``parameters_to_vector`` order (see :mod:`agents.networks`):
 ``W1 (H, n_in), b1 (H), W2 (H, H), b2 (H), W3 (n_out, H), b3 (n_out)``, row-major.

@@ -290,7 +290,7 @@ def _prepare_kernels(config: ADHDPConfig) -> None:
     notice = threading.Timer(
         1.0,
         lambda: print(
-            "compiling the learner's kernels for this machine (first run only, ~20 s) ...", file=sys.stderr
+            "compiling the learner's kernels for this machine (first run only, ~35 s) ...", file=sys.stderr
         ),
     )
     notice.start()

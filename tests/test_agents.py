@@ -365,7 +365,7 @@ def test_a_recorded_run_reads_back_with_every_stream(tmp_path):
             assert rec.config["agent"] == agent.config.to_dict()
         assert agent.path.with_suffix(".rrd").exists()
     # Agents dropping out of the lockstep (K = 4, 3, ...) reuse the one compiled specialisation: a
-    # second one would cost a user ~20 s of compiling in the middle of training.
+    # second one would cost a user ~35 s of compiling in the middle of training.
     assert len(kernels._adhdp_update_paper.signatures) == 1
 
 
