@@ -125,6 +125,8 @@ class StackedADHDP:
         self.noise = noise if noise is not None else StackedNoise.from_seeds(seeds)
         # Per-agent constants, derived from the configs.
         self.hyper = _hyperparameters(configs)
+        # contiguous, as the greedy evaluation passes it: one compiled specialisation serves both
+        self._actor_scale = np.ascontiguousarray(self.hyper[:, kernels.ACTOR_SCALE])
         self.tps_sigma = np.array([c.tps_sigma_fraction * c.max_torque if c.tps else 0.0 for c in configs])
         self._tps = bool(self.tps_sigma.any())
         self._sigma_start = np.array([c.exploration_sigma_start for c in configs])
@@ -154,8 +156,7 @@ class StackedADHDP:
             self._mean_at is states or (self._mean_at is not None and np.array_equal(self._mean_at, states))
         ):
             x = np.ascontiguousarray(states, dtype=np.float32).reshape(self.k, STATE_DIM)
-            scale = self.hyper[:, kernels.ACTOR_SCALE]
-            kernels.actor_means(self.hidden, self.state.actor, scale, x, self._mean)
+            kernels.actor_means(self.hidden, self.state.actor, self._actor_scale, x, self._mean)
             self._mean_at = states
         return self._mean
 

@@ -367,6 +367,7 @@ def test_a_recorded_run_reads_back_with_every_stream(tmp_path):
     # Agents dropping out of the lockstep (K = 4, 3, ...) reuse the one compiled specialisation: a
     # second one would cost a user ~35 s of compiling in the middle of training.
     assert len(kernels._adhdp_update_paper.signatures) == 1
+    assert len(kernels._actor_means_paper.signatures) == 1  # acting and the greedy evaluation share it
 
 
 def test_divergence_ends_that_run_cleanly_and_the_others_go_on(tmp_path):
