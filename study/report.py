@@ -18,14 +18,29 @@ SATURATION_SHARE = 0.5
 PC1_TOLERANCE = 0.05
 
 
+def _finite(values: list[float | None]) -> list[float]:
+    return [v for v in values if v is not None and np.isfinite(v)]
+
+
 def _stat(values: list[float], fmt: str) -> str:
     """Mean ± spread over seeds (one value alone as it is); non-finite values are left out."""
-    values = [v for v in values if v is not None and np.isfinite(v)]
+    values = _finite(values)
     if not values:
         return "–"
     if len(values) == 1:
         return format(values[0], fmt)
     return f"{format(float(np.mean(values)), fmt)} ± {format(float(np.std(values)), fmt)}"
+
+
+def _mean(values: list[float | None]) -> str:
+    """The mean of the finite values, "–" for none."""
+    finite = _finite(values)
+    return f"{np.mean(finite):.3g}" if finite else "–"
+
+
+def _evaluations(runs: list[StudyRun]) -> list[dict]:
+    """The greedy evaluation outcomes of the runs that recorded one."""
+    return [r.analysis.evaluation for r in runs if r.analysis.evaluation is not None]
 
 
 def _agreement(hits: int, total: int) -> str:
@@ -89,7 +104,7 @@ def _landscape_lines(result: StudyResult) -> list[str]:
     )
     lines = ["", "## The landscapes side by side", "", head, "|" + "---|" * (head.count("|") - 1)]
     for variant, runs in result.runs.items():
-        evals = [r.analysis.evaluation for r in runs if r.analysis.evaluation is not None]
+        evals = _evaluations(runs)
         row = (
             f"| {variant} | {sum(e['success'] for e in evals)}/{len(runs)} | "
             f"{_stat(_index(runs, 'critic', 'sharpness'), '.3g')} | {_anisotropy(runs, 'critic')} | "
@@ -104,27 +119,22 @@ def _landscape_lines(result: StudyResult) -> list[str]:
         lines.append(row)
     ours = [v for v in result.runs if v not in PAPER_VARIANTS]
     paper = [r for v, runs in result.runs.items() if v in PAPER_VARIANTS for r in runs]
+    paper_evals = _evaluations(paper)
     for variant in ours if paper else ():
         runs = result.runs[variant]
-        evals = [r.analysis.evaluation for r in runs if r.analysis.evaluation]
-        paper_evals = [r.analysis.evaluation for r in paper if r.analysis.evaluation]
-
-        def mean(values):
-            finite = [v for v in values if v is not None and np.isfinite(v)]
-            return f"{np.mean(finite):.3g}" if finite else "–"
-
+        evals = _evaluations(runs)
         lines += [
             "",
             f"**{variant} against the paper's variants** (mean over its runs vs over theirs): greedy "
             f"episodes not terminated {sum(not e['terminated'] for e in evals)}/{len(runs)} vs "
             f"{sum(not e['terminated'] for e in paper_evals)}/{len(paper)}; last-episode saturation "
-            f"{mean([_last(r, 'saturation_fraction') for r in runs])} vs "
-            f"{mean([_last(r, 'saturation_fraction') for r in paper])}; actor anisotropy "
-            f"{mean(_index(runs, 'actor', 'anisotropy'))} vs {mean(_index(paper, 'actor', 'anisotropy'))}; "
-            f"critic sharpness {mean(_index(runs, 'critic', 'sharpness'))} vs "
-            f"{mean(_index(paper, 'critic', 'sharpness'))}; actor basin "
-            f"{mean(_index(runs, 'actor', 'basin_fraction'))} vs "
-            f"{mean(_index(paper, 'actor', 'basin_fraction'))}.",
+            f"{_mean([_last(r, 'saturation_fraction') for r in runs])} vs "
+            f"{_mean([_last(r, 'saturation_fraction') for r in paper])}; actor anisotropy "
+            f"{_mean(_index(runs, 'actor', 'anisotropy'))} vs {_mean(_index(paper, 'actor', 'anisotropy'))}; "
+            f"critic sharpness {_mean(_index(runs, 'critic', 'sharpness'))} vs "
+            f"{_mean(_index(paper, 'critic', 'sharpness'))}; actor basin "
+            f"{_mean(_index(runs, 'actor', 'basin_fraction'))} vs "
+            f"{_mean(_index(paper, 'actor', 'basin_fraction'))}.",
         ]
     pairs = [
         (a, _last(r, "saturation_fraction"))
@@ -172,7 +182,7 @@ def _evaluation_lines(result: StudyResult) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for variant, runs in result.runs.items():
-        evals = [r.analysis.evaluation for r in runs if r.analysis.evaluation is not None]
+        evals = _evaluations(runs)
         if not evals:
             lines.append(f"| {variant} | not recorded (diverged or stopped early) | | | | | |")
             continue

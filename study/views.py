@@ -229,7 +229,8 @@ def _evaluation_error_deg(a) -> float:
 
 
 def _number(x) -> float:
-    return float(x) if isinstance(x, (int, float, np.floating)) and x is not None else float("nan")
+    """An index as a float: NaN where it is not a number (None, e.g. a flat anisotropy)."""
+    return float(x) if isinstance(x, (int, float, np.floating)) else float("nan")
 
 
 def _index_bars(result: StudyResult) -> list[tuple]:
