@@ -138,6 +138,8 @@ class TrainOptions:
     live_url: str | None = None
     #: Called with the number of steps done after every lockstep step.
     on_step: Callable[[int], None] | None = None
+    #: Called after every agent's episode end (progress shown by another process: ``landscape study``).
+    on_episode: Callable[[], None] | None = None
     #: Record one greedy evaluation episode per agent after its training (stream ``evaluation``).
     evaluate: bool = True
     #: Step each spacecraft as it is stepped alone (:class:`dynamics.SpacecraftBatch` ``per_row``), so
@@ -227,6 +229,7 @@ def train_agents(
     force: bool = False,
     progress: bool = True,
     on_step: Callable[[int], None] | None = None,
+    on_episode: Callable[[], None] | None = None,
     step_limit: int | None = None,
     live_url: str | None = None,
     evaluate: bool = True,
@@ -243,6 +246,7 @@ def train_agents(
         step_limit=step_limit,
         live_url=live_url,
         on_step=on_step,
+        on_episode=on_episode,
         evaluate=evaluate,
         per_row=per_row,
     )
@@ -251,7 +255,7 @@ def train_agents(
     # training, then restore the default (the flag is per thread and affects numpy and numba too).
     torch.set_flush_denormal(True)
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             return _train(agents, options)
     finally:
         torch.set_flush_denormal(False)
@@ -263,7 +267,7 @@ class Terminated(KeyboardInterrupt):
 
 
 @contextlib.contextmanager
-def _sigterm_as_interrupt():
+def sigterm_as_interrupt():
     """While training, SIGTERM (what Ray, SLURM and Kubernetes send before SIGKILL) raises
     :class:`Terminated`; a second one is ignored so the files can finish. The previous handler is
     restored after. Signal handlers live in the main thread only: elsewhere this does nothing."""
@@ -517,6 +521,8 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
                     )
                 pop.end_episode(row, step, terminated[row], info["attitude_error"][row], diverged)
                 bar.update(1)
+                if options.on_episode is not None:
+                    options.on_episode()
                 if pop.episode[row] >= options.episodes or diverged:
                     finished.append(int(row))
                     summary = pop.summaries[row]

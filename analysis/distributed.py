@@ -38,10 +38,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
-from threadpoolctl import threadpool_limits
 
 from analysis.errors import AnalysisError
+from analysis.executor import hold_threads
 from ray_cluster import import_ray, install_hint, start_ray
+from telemetry import open_recording
 
 if TYPE_CHECKING:  # analysis.run loads Rerun, which the workers do not need
     from analysis.run import RunAnalysis
@@ -62,10 +63,9 @@ def _aten_op(name: str) -> torch._ops.OpOverload:
 
 
 def _one_thread(fn: Callable, *args, **kwargs) -> Any:
-    """``fn(*args, **kwargs)`` with torch and BLAS held to one thread (what a task declares)."""
-    torch.set_num_threads(1)
-    with threadpool_limits(1):
-        return fn(*args, **kwargs)
+    """``fn(*args, **kwargs)`` on one thread (what a task declares)."""
+    hold_threads(1)
+    return fn(*args, **kwargs)
 
 
 class RayExecutor:
@@ -127,10 +127,13 @@ def analyse_file_on_ray(
 ) -> tuple[RunAnalysis, Path]:
     """:func:`analysis.run.analyse_file` (same arguments, same files, same numbers) with its grids,
     timeline and Hessians as Ray tasks on :func:`ray_executor`'s cluster (``address``, ``num_cpus``)."""
-    from analysis.run import AnalysisOptions, analyse_file
+    from analysis.run import AnalysisOptions, analyse_file, analysis_outputs
 
     options = options or AnalysisOptions()
     if options.device != "cpu":
         raise AnalysisError("--ray evaluates on the cluster's CPUs: leave out --device cuda")
+    analysis_outputs(Path(mcap), out, force)  # refuse an existing output or a bad file before Ray starts
+    with open_recording(mcap):
+        pass
     with ray_executor(address, num_cpus) as executor:
         return analyse_file(mcap, out, options, force=force, executor=executor)

@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-__all__ = ["INLINE", "Done", "Executor", "Inline", "Pending"]
+__all__ = ["INLINE", "Done", "Executor", "Inline", "Pending", "hold_threads"]
 
 
 class Pending(Protocol):
@@ -60,3 +60,17 @@ class Inline:
 
 #: The default executor.
 INLINE = Inline()
+
+
+def hold_threads(n: int) -> None:
+    """Hold this process's thread pools to ``n`` threads, the CPUs a task declared: torch's intra-op
+    pool, the BLAS that numpy and scikit-learn call, and numba's parallel loops (the grid's kernels),
+    whose pool is sized to the machine whatever ``OMP_NUM_THREADS`` says. A pool left at the machine's
+    size makes a 1-CPU task use every core, and two such tasks on two cores slow each other down."""
+    import numba
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(n)
+    threadpool_limits(n)
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))

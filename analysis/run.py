@@ -643,6 +643,15 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
     np.savez_compressed(path, **arrays)
 
 
+def analysis_outputs(mcap: Path, out: str | Path | None, force: bool) -> Path:
+    """OUT.rrd of :func:`analyse_file` (default RUN.analysis.rrd); refuses, before any work, an
+    existing OUT.rrd, OUT.npz or OUT.md unless ``force``."""
+    out = Path(out) if out is not None else mcap.with_suffix(".analysis.rrd")
+    for path in (out, out.with_suffix(".npz"), out.with_suffix(".md")):
+        refuse_existing(path, force)
+    return out
+
+
 def analyse_file(
     mcap: str | Path,
     out: str | Path | None = None,
@@ -657,9 +666,7 @@ def analyse_file(
     :func:`analyse` (``landscape analyze --ray``: :func:`analysis.distributed.analyse_file_on_ray`)."""
     options = options or AnalysisOptions()
     mcap = Path(mcap)
-    out = Path(out) if out is not None else mcap.with_suffix(".analysis.rrd")
-    for path in (out, out.with_suffix(".npz"), out.with_suffix(".md")):
-        refuse_existing(path, force)
+    out = analysis_outputs(mcap, out, force)
     with open_recording(mcap) as recording:
         result = analyse(recording, options, executor=executor)
     rec = rr.RecordingStream(result.application_id, recording_id=result.run_id)

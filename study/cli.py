@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -55,9 +56,22 @@ def add_study(sub: argparse._SubParsersAction):
         choices=("all", "episode-ends"),
         help="the checkpoints of trajectories and planes: all (default) or the paper's episode ends",
     )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes that train lockstep groups and analyse in parallel, one thread each "
+        "(default: the CPUs this process may use; 1: everything in this process)",
+    )
     p.add_argument("--force", action="store_true", help="replace a previous study in OUT")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return run_study_command
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the OS has one, e.g. under taskset)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity else os.cpu_count() or 1
 
 
 def run_study_command(args: argparse.Namespace) -> int:
@@ -82,6 +96,7 @@ def run_study_command(args: argparse.Namespace) -> int:
         force=args.force,
         spawn=args.spawn,
         progress=not args.no_progress,
+        workers=args.workers or usable_cpus(),
     )
     total = time.perf_counter() - t0
     print(

@@ -89,8 +89,10 @@ def run_study(
     force: bool = False,
     spawn: bool = False,
     progress: bool = True,
+    workers: int = 1,
 ) -> StudyResult:
-    """Train, analyse and report into ``out``; returns where everything went."""
+    """Train, analyse and report into ``out``; returns where everything went. ``workers``: processes
+    that train lockstep groups and analyse in parallel (:func:`lockstep_groups`; 1: all here)."""
     if out.exists() and not out.is_dir():
         raise RecordingExistsError(out, "exists and is not a directory")
     if previous_study(out) and not force:
@@ -100,7 +102,7 @@ def run_study(
     work = Path(tempfile.mkdtemp(prefix=out.name + ".partial-", dir=out.parent))
     try:
         options = analysis or AnalysisOptions()
-        result = _build(variants, seeds, episodes, steps, work, out, options, progress, live_url)
+        result = _build(variants, seeds, episodes, steps, work, out, options, progress, live_url, workers)
         if out.exists():  # replace the previous study only now that the new one is complete
             old = out.with_name(out.name + ".old")
             shutil.rmtree(old, ignore_errors=True)
@@ -134,40 +136,170 @@ def _spawn_viewer() -> str:
 
 
 def _build(
-    variants, seeds, episodes, steps, work: Path, out: Path, options, progress, live_url
+    variants, seeds, episodes, steps, work: Path, out: Path, options, progress, live_url, workers
 ) -> StudyResult:
-    from tqdm import tqdm
-
     from study.report import report
     from study.views import write_study_rrd
 
     agents = output_paths(work, [VARIANTS[v] for v in variants], seeds)
+    groups = lockstep_groups(len(variants), len(seeds), workers)
     print(
         f"[1/3] training {len(agents)} runs in lockstep ({len(variants)} variants × {len(seeds)} seeds, "
-        f"{episodes} episodes × {steps} steps)",
+        f"{episodes} episodes × {steps} steps"
+        + (
+            f"; {len(groups)} groups in parallel processes); [2/3] analysing each group's recordings as its "
+            "training ends"
+            if len(groups) > 1
+            else ")"
+        ),
         file=sys.stderr,
     )
-    t0 = time.perf_counter()
-    summaries = train_agents(
-        agents,
-        episodes=episodes,
-        steps=steps,
-        weights_every=weights_every(episodes, steps),
-        progress=progress,
-        live_url=live_url,
+    train = dict(
+        episodes=episodes, steps=steps, weights_every=weights_every(episodes, steps), live_url=live_url
     )
-    train_s = time.perf_counter() - t0
-    print(format_summary(summaries).replace(str(work), str(out)), file=sys.stderr)
-    print(f"[2/3] analysing {len(agents)} recordings", file=sys.stderr)
-    t0 = time.perf_counter()
+    if len(groups) == 1:
+        analyses, train_s, analysis_s = _in_process(agents, train, options, progress)
+    else:
+        analyses, train_s, analysis_s = _in_processes(agents, groups, train, options, progress)
     runs: dict[str, list[StudyRun]] = {v: [] for v in variants}
-    for agent in tqdm(agents, disable=not progress, file=sys.stderr, unit="run", desc="analysing"):
-        with open_recording(agent.path) as rec:
-            runs[agent.config.name].append(StudyRun(agent.config.name, agent.seed, analyse(rec, options)))
-    analysis_s = time.perf_counter() - t0
+    for agent, analysis in zip(agents, analyses):
+        runs[agent.config.name].append(StudyRun(agent.config.name, agent.seed, analysis))
     print("[3/3] writing study.rrd and report.md", file=sys.stderr)
     result = StudyResult(work, runs, episodes, steps, list(seeds), train_s, analysis_s)
     markdown = report(result)
     write_study_rrd(result, work / "study.rrd", markdown, live_url)
     (work / "report.md").write_text(markdown)
     return result
+
+
+def lockstep_groups(variants: int, seeds: int, workers: int) -> list[list[int]]:
+    """The study's runs (variant-major, as :func:`agents.train.output_paths` orders them) in at most
+    ``workers`` lockstep groups, trained in parallel: run (variant i, seed j) goes to group
+    (i + j) mod workers, so each group mixes variants and seeds and the long runs (``remedy`` never
+    terminates) spread evenly. Each group is one lockstep (the learner's rows are independent, but the
+    simulator steps one or two spacecraft on floats and more with numpy, the last bit apart: the runs'
+    numbers are reproducible for the same variants, seeds and workers)."""
+    count = max(1, min(workers, variants * seeds))
+    groups: list[list[int]] = [[] for _ in range(count)]
+    for i in range(variants):
+        for j in range(seeds):
+            groups[(i + j) % count].append(i * seeds + j)
+    return [g for g in groups if g]
+
+
+def _in_process(agents, train: dict, options, progress: bool):
+    """Train all ``agents`` in one lockstep here, then analyse each recording in turn; returns the
+    analyses (in ``agents``' order), the training's and the analysis' seconds."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    summaries = train_agents(agents, progress=progress, **train)
+    train_s = time.perf_counter() - t0
+    _print_summaries(summaries, agents)
+    print(f"[2/3] analysing {len(agents)} recordings", file=sys.stderr)
+    t0 = time.perf_counter()
+    analyses = [
+        _analyse_run(agent.path, options)
+        for agent in tqdm(agents, disable=not progress, file=sys.stderr, unit="run", desc="analysing")
+    ]
+    return analyses, train_s, time.perf_counter() - t0
+
+
+def _in_processes(agents, groups: list[list[int]], train: dict, options, progress: bool):
+    """Train each group in its own process (one thread each), and analyse each group's recordings in
+    the same pool as soon as that group's training ends, while the others still train. Returns what
+    :func:`_in_process` returns; the analysis time is what remains after the last training ends. A
+    Ctrl-C or SIGTERM here ends every worker's training as it ends a lone one (files complete)."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from tqdm import tqdm
+
+    from agents.train import sigterm_as_interrupt
+
+    context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
+    episodes_done = context.Queue()
+    total_episodes = len(agents) * train["episodes"]
+    bars = dict(disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    training = tqdm(total=total_episodes, unit="episode", desc="training", position=0, **bars)
+    analysing = tqdm(total=len(agents), unit="run", desc="analysing", position=1, **bars)
+    summaries: list = [None] * len(agents)
+    analyses: list = [None] * len(agents)
+    t0 = time.perf_counter()
+    train_s = 0.0
+    pool = ProcessPoolExecutor(
+        len(groups), mp_context=context, initializer=_worker, initargs=(episodes_done,)
+    )
+    try:
+        with sigterm_as_interrupt():
+            pending = {
+                pool.submit(_train_group, [agents[i] for i in group], train): ("train", group)
+                for group in groups
+            }
+            while pending:
+                done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                training.update(_drain(episodes_done))
+                for future in done:
+                    kind, what = pending.pop(future)
+                    if kind == "train":
+                        for i, summary in zip(what, future.result()):
+                            summaries[i] = summary
+                            pending[pool.submit(_analyse_run, agents[i].path, options)] = ("analyse", i)
+                        if all(s is not None for s in summaries):
+                            train_s = time.perf_counter() - t0
+                    else:
+                        analyses[what] = future.result()
+                        analysing.update(1)
+    except BaseException:
+        for process in list(getattr(pool, "_processes", {}).values()):
+            process.terminate()  # SIGTERM: a worker's training finishes its files, as Ctrl-C does
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        training.close()
+        analysing.close()
+    pool.shutdown()
+    _print_summaries(summaries, agents)
+    return analyses, train_s, time.perf_counter() - t0 - train_s
+
+
+def _print_summaries(summaries, agents) -> None:
+    work = str(agents[0].path.parent)
+    out = work.rsplit(".partial-", 1)[0]
+    print(format_summary(summaries).replace(work, out), file=sys.stderr)
+
+
+def _drain(queue) -> int:
+    import queue as queues
+
+    n = 0
+    while True:
+        try:
+            n += queue.get_nowait()
+        except queues.Empty:
+            return n
+
+
+_episodes_done = None  # a worker process's queue of episode ends (see _worker)
+
+
+def _worker(episodes_done) -> None:
+    """A study worker process: one thread (it is one of ``workers`` processes), progress to the driver."""
+    from analysis.executor import hold_threads
+
+    global _episodes_done
+    _episodes_done = episodes_done
+    hold_threads(1)
+
+
+def _episode_ended() -> None:
+    _episodes_done.put(1)
+
+
+def _train_group(agents, train: dict) -> list:
+    return train_agents(agents, progress=False, on_episode=_episode_ended, **train)
+
+
+def _analyse_run(path: Path, options) -> RunAnalysis:
+    with open_recording(path) as rec:
+        return analyse(rec, options)

@@ -140,20 +140,14 @@ def run_group(specs: list[dict]) -> list[dict]:
     lockstep, each into its ``dir``, then analyse each; returns their manifest records, in order. A
     failure in the trials' own code is returned as ``status: failed`` with its reason (Ray does not
     retry those): in training, for every trial of the group; in an analysis, for that trial only."""
-    import torch
-    from threadpoolctl import threadpool_limits
-
     from agents.config import ADHDPConfig
     from agents.train import AgentSpec
+    from analysis.executor import hold_threads
 
     first = specs[0]
     ids = [spec["id"] for spec in specs]
     records = [_start_attempt(spec) | {"lockstep_with": ids} for spec in specs]
-    # The CPUs the task declared, not the machine's: torch, and the BLAS that numpy, scipy and
-    # scikit-learn call (its idle threads spin, so two trials with two threads each on two cores run
-    # at a third of their speed).
-    torch.set_num_threads(first["cpus"])
-    threadpool_limits(first["cpus"])
+    hold_threads(first["cpus"])  # the CPUs the task declared, not the machine's
     mcaps = [Path(spec["dir"]) / "run.mcap" for spec in specs]
     agents = [
         AgentSpec(ADHDPConfig(**spec["config"]), spec["seed"], mcap) for spec, mcap in zip(specs, mcaps)

@@ -173,3 +173,26 @@ def test_bad_ray_flags_are_one_line_usage_errors(run, tmp_path, capsys, flags, t
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("landscape analyze: error:") and text in err[0], err
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("bad", ["existing output", "damaged recording"])
+def test_bad_input_is_refused_before_ray_is_reached(run, tmp_path, monkeypatch, capsys, bad):
+    import analysis.distributed
+
+    def no_ray(*args, **kwargs):
+        raise AssertionError("Ray was reached before the input was checked")
+
+    monkeypatch.setattr(analysis.distributed, "ray_executor", no_ray)
+    mcap, out = run, tmp_path / "x.rrd"
+    if bad == "existing output":
+        out.with_suffix(".md").write_text("an earlier analysis\n")
+    else:
+        mcap = tmp_path / "damaged.mcap"
+        mcap.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    assert landscape_cli.main(["analyze", str(mcap), "-o", str(out), "--ray"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("landscape analyze: error:"), err
+    assert (out.with_suffix(".md").name if bad == "existing output" else mcap.name) in err[0]
+    if bad == "existing output":
+        assert out.with_suffix(".md").read_text() == "an earlier analysis\n"
+    assert not out.exists()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import landscape_cli
+from study import run
 
 RERUN = [sys.executable, "-m", "rerun"]
 
@@ -30,11 +31,82 @@ def study(tmp_path_factory):
             str(out),
             "--resolution",
             "11",
+            "--workers",
+            "2",
             "--no-progress",
         ]
     )
     assert code == 0
     return out
+
+
+def test_lockstep_groups_hold_every_run_once_and_spread_each_variants_seeds():
+    groups = run.lockstep_groups(5, 8, 2)
+    assert sorted(i for g in groups for i in g) == list(range(40))
+    for i in range(5):  # variant i's 8 seeds: 4 in each group
+        assert [sum(i * 8 <= r < (i + 1) * 8 for r in g) for g in groups] == [4, 4]
+    assert run.lockstep_groups(5, 1, 2) == [[0, 2, 4], [1, 3]]
+    assert run.lockstep_groups(2, 1, 8) == [[0], [1]]  # never an empty group
+    assert run.lockstep_groups(3, 2, 1) == [list(range(6))]
+
+
+def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(study, tmp_path):
+    """The study trained 2 groups in 2 processes: each run's recording equals training its group in
+    this process, so no run was mixed up with another between processes."""
+    from agents.config import VARIANTS
+    from agents.train import output_paths, train_agents
+    from telemetry import open_recording
+
+    variants, seeds = list(VARIANTS), [0, 1]
+    agents = output_paths(tmp_path, [VARIANTS[v] for v in variants], seeds)
+    for group in run.lockstep_groups(len(variants), len(seeds), 2):
+        mine = [agents[i] for i in group]
+        train_agents(mine, episodes=2, steps=150, weights_every=run.weights_every(2, 150), progress=False)
+        for agent in mine:
+            with open_recording(agent.path) as here, open_recording(study / agent.path.name) as there:
+                for stream in ("train", "episodes", "evaluation"):
+                    a, b = here.scalars(stream), there.scalars(stream)
+                    assert len(a["step"]) > 0
+                    for field in set(a) - {"wall_time"}:
+                        np.testing.assert_array_equal(
+                            a[field], b[field], err_msg=f"{agent.path} {stream} {field}"
+                        )
+
+
+def test_each_parallel_analysis_is_its_own_recordings(tmp_path):
+    """run_study with 2 workers: each run's analysis equals analysing its recording here on one thread
+    (as the workers run), so no analysis was attached to another run."""
+    from analysis.executor import hold_threads
+    from analysis.run import AnalysisOptions, analyse
+    from telemetry import open_recording
+
+    options = AnalysisOptions(resolution=7, samples=64, probes=16)
+    result = run.run_study(
+        ["basic", "remedy"],
+        [0, 3],
+        episodes=2,
+        steps=100,
+        out=tmp_path / "s",
+        analysis=options,
+        progress=False,
+        workers=2,
+    )
+    import torch
+
+    threads = torch.get_num_threads()
+    hold_threads(1)
+    try:
+        for variant, runs in result.runs.items():
+            assert [r.seed for r in runs] == [0, 3]
+            for r in runs:
+                assert r.analysis.recording_path == tmp_path / "s" / f"{variant}-seed{r.seed}.mcap"
+                with open_recording(r.analysis.recording_path) as rec:
+                    here = analyse(rec, options)
+                np.testing.assert_array_equal(here.critic.values, r.analysis.critic.values)
+                np.testing.assert_array_equal(here.actor.values, r.analysis.actor.values)
+                assert here.evaluation == r.analysis.evaluation
+    finally:
+        hold_threads(threads)
 
 
 def test_tiny_study_writes_a_verified_recording_with_every_surface(study):
@@ -238,3 +310,39 @@ def test_a_viewer_that_does_not_come_up_is_a_viewer_error_not_an_existing_record
         ["study", "--spawn", "--episodes", "1", "--steps", "10", "--out", str(tmp_path / "s")]
     )
     assert code == 2
+
+
+def test_sigterm_ends_a_parallel_study_leaving_the_previous_one_and_no_worker(tmp_path):
+    """SIGTERM (as Ctrl-C) while 2 worker processes train: exit 130, the previous study in OUT is
+    untouched, no partial folder is left, and every worker process has exited."""
+    import signal
+    import time
+
+    import psutil
+
+    out = tmp_path / "study"
+    out.mkdir()
+    (out / "report.md").write_text("the previous study\n")
+    cmd = [sys.executable, "-m", "landscape_cli", "study", "--episodes", "1000", "--workers", "2"]
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(out), "--force", "--no-progress"], stderr=subprocess.PIPE, text=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(tmp_path.glob("study.partial-*/*.mcap"))) < 5:  # both groups recording
+            assert proc.poll() is None and time.monotonic() < deadline, "the study ended or never started"
+            time.sleep(0.2)
+        workers = psutil.Process(proc.pid).children(recursive=True)
+        assert len(workers) >= 2
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert (out / "report.md").read_text() == "the previous study\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study"]
+    _, alive = psutil.wait_procs(workers, timeout=30)
+    assert not alive
