@@ -24,6 +24,7 @@ from agents.config import VARIANTS
 from agents.train import output_paths, train_agents
 from analysis import AnalysisError, GridOptions, actor_landscape, check_resolution, critic_landscape
 from analysis.distributed import RayExecutor, ray_executor
+from analysis.executor import hold_threads
 from analysis.grids import grid_spans
 from analysis.run import AnalysisOptions, analyse_file
 from telemetry import open_recording
@@ -196,3 +197,20 @@ def test_bad_input_is_refused_before_ray_is_reached(run, tmp_path, monkeypatch, 
     if bad == "existing output":
         assert out.with_suffix(".md").read_text() == "an earlier analysis\n"
     assert not out.exists()
+
+
+def test_a_task_holds_torch_blas_and_numbas_pools_to_one_thread():
+    """A 1-CPU task must not run the grid kernels' parallel loops (numba) on every core."""
+    import numba
+    from threadpoolctl import threadpool_info
+
+    from analysis.distributed import _one_thread
+
+    def pools() -> tuple:
+        return torch.get_num_threads(), numba.get_num_threads(), {p["num_threads"] for p in threadpool_info()}
+
+    before = (torch.get_num_threads(), numba.get_num_threads())
+    try:
+        assert _one_thread(pools) == (1, 1, {1})
+    finally:
+        hold_threads(max(before))
