@@ -93,6 +93,11 @@ def trial_span(out: Path) -> float:
     return max(t["finished"] for t in trials) - min(t["started"] for t in trials)
 
 
+def first_start(out: Path) -> float:
+    """When the first trial started (the manifest's wall clock, ``time.time()``)."""
+    return min(t["started"] for t in json.loads((out / "manifest.json").read_text())["trials"].values())
+
+
 def training_share(out: Path) -> float:
     """Training's share of the time the tasks spent (a group's training counted once)."""
     trials = json.loads((out / "manifest.json").read_text())["trials"].values()
@@ -124,13 +129,14 @@ def main() -> None:
             assert record["status"] == "finished", record
             steps += record["summary"]["steps"]
         sequential = time.perf_counter() - t0
-        walls, spans, shares = {}, {}, {}
+        walls, spans, shares, startups = {}, {}, {}, {}
         for workers in (1, 2):  # each a fresh local cluster of that many CPUs
             for mode, each in sweeps.items():  # side by side: the machine drifts
                 out = tmp / f"sweep-{mode}-{workers}"
-                t0 = time.perf_counter()
+                t0, started = time.perf_counter(), time.time()
                 result = run_sweep(each, out, num_cpus=workers, progress=False)
                 walls[workers, mode] = time.perf_counter() - t0
+                startups[workers, mode] = first_start(out) - started
                 assert all(r["status"] == "finished" for r in result.records.values())
                 assert agent_steps(out) == steps
                 spans[workers, mode] = trial_span(out)
@@ -152,7 +158,8 @@ def main() -> None:
         print(
             f"  landscape sweep, {mode} (groups of {size}), {workers} worker(s): {wall:.1f} s "
             f"({steps / wall:,.0f} agent-steps/s); first trial's start to last trial's end "
-            f"{spans[workers, mode]:.1f} s, training {shares[workers, mode]:.0%} of the tasks' time"
+            f"{spans[workers, mode]:.1f} s, training {shares[workers, mode]:.0%} of the tasks' time; "
+            f"from the command's start to the first trial's {startups[workers, mode]:.1f} s"
         )
     for mode in sweeps:
         w1, w2 = walls[1, mode], walls[2, mode]
