@@ -288,7 +288,7 @@ def sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
-def _prepare_kernels(config: ADHDPConfig) -> None:
+def prepare_kernels(config: ADHDPConfig) -> None:
     """Compile the learner's kernels now (numba caches them: only a machine's first run waits), and
     say so if it takes a while."""
     notice = threading.Timer(
@@ -306,7 +306,7 @@ def _prepare_kernels(config: ADHDPConfig) -> None:
 
 def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
     task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
-    _prepare_kernels(agents[0].config)
+    prepare_kernels(agents[0].config)
     labels = [a.label for a in agents]
     summaries = [RunSummary(a.label, a.path) for a in agents]
     recorders: list[Recorder] = []

@@ -215,8 +215,11 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
 
     from tqdm import tqdm
 
-    from agents.train import sigterm_as_interrupt
+    from agents.train import prepare_kernels, sigterm_as_interrupt
 
+    # compiled here once, on a machine's first run, so that the workers load them from numba's cache
+    # (rather than each compiling them, and each saying so)
+    prepare_kernels(agents[0].config)
     context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
     episodes_done = context.Queue()
     total_episodes = len(agents) * train["episodes"]

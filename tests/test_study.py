@@ -73,9 +73,10 @@ def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(stu
                         )
 
 
-def test_each_parallel_analysis_is_its_own_recordings(tmp_path):
-    """run_study with 2 workers: each run's analysis equals analysing its recording here on one thread
-    (as the workers run), so no analysis was attached to another run."""
+@pytest.mark.parametrize("workers", [1, 2])
+def test_each_analysis_is_its_own_recordings(tmp_path, workers):
+    """run_study here (1 worker) and in 2 processes: each run's analysis equals analysing its
+    recording here on one thread, so no analysis was attached to another run."""
     from analysis.executor import hold_threads
     from analysis.run import AnalysisOptions, analyse
     from telemetry import open_recording
@@ -89,7 +90,7 @@ def test_each_parallel_analysis_is_its_own_recordings(tmp_path):
         out=tmp_path / "s",
         analysis=options,
         progress=False,
-        workers=2,
+        workers=workers,
     )
     import torch
 
