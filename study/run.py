@@ -217,6 +217,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
 
     from agents.train import prepare_kernels, sigterm_as_interrupt
 
+    t0 = time.perf_counter()  # training's time includes the compile, as in one process
     # compiled here once, on a machine's first run, so that the workers load them from numba's cache
     # (rather than each compiling them, and each saying so)
     prepare_kernels(agents[0].config)
@@ -228,7 +229,6 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     analysing = tqdm(total=len(agents), unit="run", desc="analysing", position=1, **bars)
     summaries: list = [None] * len(agents)
     analyses: list = [None] * len(agents)
-    t0 = time.perf_counter()
     train_s = 0.0
     pool = ProcessPoolExecutor(
         len(groups), mp_context=context, initializer=_worker, initargs=(episodes_done,)
