@@ -158,9 +158,9 @@ def _build(
         episodes=episodes, steps=steps, weights_every=weights_every(episodes, steps), live_url=live_url
     )
     if len(groups) == 1:
-        analyses, train_s, analysis_s = _in_process(agents, train, options, progress)
+        analyses, train_s, analysis_s = _in_process(agents, train, options, progress, out)
     else:
-        analyses, train_s, analysis_s = _in_processes(agents, groups, train, options, progress)
+        analyses, train_s, analysis_s = _in_processes(agents, groups, train, options, progress, out)
     runs: dict[str, list[StudyRun]] = {v: [] for v in variants}
     for agent, analysis in zip(agents, analyses):
         runs[agent.config.name].append(StudyRun(agent.config.name, agent.seed, analysis))
@@ -187,7 +187,7 @@ def lockstep_groups(variants: int, seeds: int, workers: int) -> list[list[int]]:
     return [g for g in groups if g]
 
 
-def _in_process(agents, train: dict, options, progress: bool):
+def _in_process(agents, train: dict, options, progress: bool, out: Path):
     """Train all ``agents`` in one lockstep here, then analyse each recording in turn; returns the
     analyses (in ``agents``' order), the training's and the analysis' seconds."""
     from tqdm import tqdm
@@ -195,7 +195,7 @@ def _in_process(agents, train: dict, options, progress: bool):
     t0 = time.perf_counter()
     summaries = train_agents(agents, progress=progress, **train)
     train_s = time.perf_counter() - t0
-    _print_summaries(summaries, agents)
+    _print_summaries(summaries, agents, out)
     print(f"[2/3] analysing {len(agents)} recordings", file=sys.stderr)
     t0 = time.perf_counter()
     analyses = [
@@ -205,7 +205,7 @@ def _in_process(agents, train: dict, options, progress: bool):
     return analyses, train_s, time.perf_counter() - t0
 
 
-def _in_processes(agents, groups: list[list[int]], train: dict, options, progress: bool):
+def _in_processes(agents, groups: list[list[int]], train: dict, options, progress: bool, out: Path):
     """Train each group in its own process (one thread each), and analyse each group's recordings in
     the same pool as soon as that group's training ends, while the others still train. Returns what
     :func:`_in_process` returns; the analysis time is what remains after the last training ends. A
@@ -262,14 +262,13 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
         training.close()
         analysing.close()
     pool.shutdown()
-    _print_summaries(summaries, agents)
+    _print_summaries(summaries, agents, out)
     return analyses, train_s, time.perf_counter() - t0 - train_s
 
 
-def _print_summaries(summaries, agents) -> None:
-    work = str(agents[0].path.parent)
-    out = work.rsplit(".partial-", 1)[0]
-    print(format_summary(summaries).replace(work, out), file=sys.stderr)
+def _print_summaries(summaries, agents, out: Path) -> None:
+    """The training table, with the study's final folder in place of the one being built."""
+    print(format_summary(summaries).replace(str(agents[0].path.parent), str(out)), file=sys.stderr)
 
 
 def _drain(queue) -> int:
