@@ -5,14 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from agents.config import VARIANTS
+from agents.config import DEFAULT_VARIANTS, VARIANTS
 from landscape_args import UsageError, parse_seeds, positive_int
 from telemetry import DEFAULT_WEIGHTS_EVERY
 
 
 def parse_variants(text: str) -> list[str]:
-    """``"all"`` or a comma list of :data:`agents.VARIANTS` names."""
-    names = list(VARIANTS) if text == "all" else [v.strip() for v in text.split(",") if v.strip()]
+    """``"all"`` (:data:`agents.config.DEFAULT_VARIANTS`) or a comma list of :data:`agents.VARIANTS` names."""
+    names = list(DEFAULT_VARIANTS) if text == "all" else [v.strip() for v in text.split(",") if v.strip()]
     unknown = [n for n in names if n not in VARIANTS]
     if unknown or not names:
         raise UsageError(
@@ -28,7 +28,11 @@ def add_train(sub: argparse._SubParsersAction):
         description="Train the paper's ADHDP variants on SpacecraftAttitude-v0. All "
         "(variant, seed) runs train in lockstep; each writes DIR/VARIANT-seedN.mcap (+ .rrd).",
     )
-    p.add_argument("--variant", default="basic", help=f"one of {', '.join(VARIANTS)}, a comma list, or all")
+    p.add_argument(
+        "--variant",
+        default="basic",
+        help=f"one of {', '.join(VARIANTS)}, a comma list, or all ({', '.join(DEFAULT_VARIANTS)})",
+    )
     p.add_argument("--episodes", type=positive_int, default=100, help="episodes per run (default 100)")
     p.add_argument("--steps", type=positive_int, default=5000, help="steps per episode (default 5000)")
     p.add_argument("--seed", type=int, default=None, help="one seed (default 0)")

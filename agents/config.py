@@ -80,6 +80,32 @@ class ADHDPConfig:
     actor_output_fraction: float = 1.0
     #: Actuator limit (N·m); the actor's tanh output is scaled to it and actions clipped to it.
     max_torque: float = 0.5
+    # --- the advantage-replay learner (issue #15, ``remedy``; agents.advantage) -----------------
+    #: What the critic is. "q": one MLP J(x, u) trained online on each step's transition (ADHDP, the
+    #: paper). "advantage": advantage updating (Tallec, Blier & Ollivier, ICML 2019),
+    #: J(x, u) = V(x) + dt·A(x, u) with A(x, u) = Â(x, u) − Â(x, 0), two MLPs (V: 7 → H → H → 1, Â:
+    #: 10 → H → H → 1), trained on minibatches from a replay buffer on the rate-form TD residual
+    #: δ = (y − J(x, u)) / dt, y = c' + γ J̄(x', π(x')); the actor descends Â(x, π(x)) on the same
+    #: minibatch. The fields below apply to this form only.
+    critic_form: Literal["q", "advantage"] = "q"
+    #: Control period dt (s) of the advantage split and of the OU noise; must equal the task's dt.
+    control_period: float = 0.01
+    #: Transitions the replay buffer holds (the oldest are overwritten).
+    replay_size: int = 100_000
+    #: Transitions per minibatch; one critic and one actor step per environment step.
+    batch_size: int = 64
+    #: Exploration noise correlation time θ⁻¹ (s): Ornstein–Uhlenbeck noise
+    #: n_{t+1} = a n_t + σ √(1 − a²) ε, a = exp(−dt / θ⁻¹), stationary σ the exploration σ above.
+    #: 0: independent draws each step.
+    exploration_correlation_time: float = 0.0
+    #: Per-feature scale of the state [q0, q1, q2, q3, ω1, ω2, ω3] before the networks (actor and
+    #: critic) see it; None: unscaled.
+    state_scale: tuple[float, ...] | None = None
+
+    @property
+    def advantage(self) -> bool:
+        """Is this the advantage-replay learner (:mod:`agents.advantage`)?"""
+        return self.critic_form == "advantage"
 
     def exploration_sigma(self, step: int) -> float:
         """σ of the exploration noise at global step ``step`` (linear decay, then constant)."""
@@ -132,6 +158,29 @@ class ADHDPConfig:
             raise ValueError("tau must be in (0, 1]")
         if self.actor_every < 1 or self.actor_freeze_steps < 0 or self.hidden < 1:
             raise ValueError("actor_every and hidden must be >= 1, actor_freeze_steps >= 0")
+        if self.critic_form not in ("q", "advantage"):
+            raise ValueError(f"critic_form must be 'q' or 'advantage', got {self.critic_form!r}")
+        if self.state_scale is not None:
+            object.__setattr__(self, "state_scale", tuple(float(v) for v in self.state_scale))
+            if len(self.state_scale) != 7:
+                raise ValueError("state_scale must have 7 entries (q0, q1, q2, q3, w1, w2, w3)")
+        if self.advantage:
+            if self.replay_size < 1 or self.batch_size < 1:
+                raise ValueError("replay_size and batch_size must be >= 1")
+            if not self.control_period > 0 or self.exploration_correlation_time < 0:
+                raise ValueError("control_period must be positive, exploration_correlation_time >= 0")
+            unsupported = [
+                name
+                for name in ("tps", "actor_l2", "effort_penalty", "saturation_penalty")
+                if getattr(self, name)
+            ]
+            if unsupported or self.critic_loss != "mse" or self.actor_output_fraction != 1:
+                raise ValueError(
+                    "critic_form 'advantage' trains on ½δ² with the full output range and without "
+                    f"TPS, L2 or penalties (set: {unsupported or 'critic_loss/actor_output_fraction'})"
+                )
+        elif self.state_scale is not None or self.exploration_correlation_time:
+            raise ValueError("state_scale and exploration_correlation_time need critic_form 'advantage'")
 
 
 _STABLE = dict(
@@ -176,6 +225,48 @@ _REMEDY = dict(
     actor_freeze_steps=50_000,
 )
 
+#: ``advantage-replay`` (issue #15): advantage updating with experience replay (:mod:`agents.advantage`),
+#: the package's form of the prototype that regulated on 5/8 seeds (docs/fidelity.md). It does NOT
+#: reproduce it: on the paper's protocol its actor saturates within a few thousand steps of its freeze
+#: and every greedy episode terminates (docs/fidelity.md has the measurements). The evidence for
+#: each field:
+_ADVANTAGE_REPLAY = dict(
+    # J = V(x) + dt·A(x, u): at dt = 0.01 s an MLP Q(x, u)'s action gradient is mostly its own error
+    # (an O(dt) signal); A makes it O(1).
+    critic_form="advantage",
+    # Replay: online, one transition per step, V's ω-gradient is not learned (prototype: V vs the true
+    # value, correlation −0.6…+0.67); with a 1e5 buffer and minibatches of 64 it is.
+    replay_size=100_000,
+    batch_size=64,
+    # γ = exp(−dt / 1 s): the manoeuvre takes seconds; the paper's 0.95 looks 0.2 s ahead.
+    gamma=0.99,
+    # c' = c · dt: the TD residual in rate form (y and J are time integrals of the cost, ~1).
+    cost_scale=100.0,
+    # Bootstrap from the online critic. With white noise of 0.15 N·m and the actor frozen, the
+    # critic's ∂J/∂u at the start state after 5,000 steps was at cosine −0.96…+0.55 to the truth with
+    # a Polyak target (τ = 0.005), −0.05…+1.0 without (by 20,000 steps −0.8…+0.96 for both).
+    target_network=False,
+    # White exploration noise, 0.05 → 0.02 N·m over 50k steps (the paper's stabilised schedule): it
+    # leaves the craft near its start (every frozen-actor episode ran its 5,000 steps), u ⊥ x, and the
+    # critic's ∂J/∂u at the start reached cosine 0.95–1.0 on 7/8 seeds by 50k steps (0.34 on one).
+    # OU noise of 0.15 N·m (0.3 s) tumbled the craft in ~1,000 steps.
+    exploration_sigma_start=0.05,
+    exploration_sigma_end=0.02,
+    exploration_decay_steps=50_000,
+    # Two timescales, as ``remedy``: the actor frozen until the critic has its action gradient (50k
+    # steps, 10 episodes), then one step per environment step at 3e-6; its last layer starts at 0 (no
+    # state-independent initial torque). At 1e-4 and 1e-5 it saturated within 5–25k steps of its start.
+    actor_lr=3e-6,
+    actor_freeze_steps=50_000,
+    actor_every=1,
+    actor_output_init=0.0,
+    # Inputs of order 1: the quaternion's vector part × 5 (0.17 at the 20° start), ω × 2; q0 (≈ 1, a
+    # constant in practice) left out.
+    state_scale=(0.0, 5.0, 5.0, 5.0, 2.0, 2.0, 2.0),
+    # Effectively no gradient clip (a norm of 1e6): Adam normalises the rate-form gradients anyway.
+    grad_clip=1e6,
+)
+
 #: The paper's Table 2. ``basic``: ADHDP as in Si & Wang (online critic bootstraps itself; actor every
 #: step; policy noise 0.02 → 0.005 over 50k steps). ``target``: + target critic (τ = 0.005), delayed
 #: and frozen actor, actor L2 0.1, exploration 0.05 → 0.02. ``stabilized-tps``: + cost scaling (10),
@@ -189,4 +280,9 @@ VARIANTS: dict[str, ADHDPConfig] = {
     ),
     "stabilized": ADHDPConfig(name="stabilized", cost_scale=10.0, critic_loss="huber", **_STABLE),
     "remedy": ADHDPConfig(name="remedy", critic_loss="huber", **_REMEDY),
+    "advantage-replay": ADHDPConfig(name="advantage-replay", **_ADVANTAGE_REPLAY),
 }
+
+#: What ``all`` trains (``landscape train --variant all``, ``landscape study``): the paper's four and
+#: ``remedy``. ``advantage-replay`` runs by name: it is ~30x slower per step and not a success.
+DEFAULT_VARIANTS: tuple[str, ...] = ("basic", "target", "stabilized-tps", "stabilized", "remedy")

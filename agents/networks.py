@@ -20,16 +20,19 @@ LAYERS = ("fc1", "fc2", "out")
 
 
 class Actor(nn.Module):
-    """π(x) = max_torque · tanh(W3 tanh(W2 tanh(W1 x + b1) + b2) + b3)."""
+    """π(x) = max_torque · tanh(W3 tanh(W2 tanh(W1 (s ⊙ x) + b1) + b2) + b3), s the state scale (1)."""
 
-    def __init__(self, hidden: int = 64, max_torque: float = 0.5) -> None:
+    def __init__(self, hidden: int = 64, max_torque: float = 0.5, state_scale=None) -> None:
         super().__init__()
         self.max_torque = max_torque
+        self.state_scale = None if state_scale is None else torch.tensor(state_scale, dtype=torch.float32)
         self.fc1 = nn.Linear(STATE_DIM, hidden)
         self.fc2 = nn.Linear(hidden, hidden)
         self.out = nn.Linear(hidden, ACTION_DIM)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.state_scale is not None:
+            x = x * self.state_scale
         return self.max_torque * torch.tanh(self.out(torch.tanh(self.fc2(torch.tanh(self.fc1(x))))))
 
 
@@ -48,13 +51,51 @@ class Critic(nn.Module):
         return self.out(torch.tanh(self.fc2(torch.tanh(self.fc1(z))))).squeeze(-1)
 
 
+class _MLP(nn.Module):
+    """W3 tanh(W2 tanh(W1 z + b1) + b2) + b3 (the layers of :data:`LAYERS`)."""
+
+    def __init__(self, sizes: list[int]) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(sizes[0], sizes[1])
+        self.fc2 = nn.Linear(sizes[1], sizes[2])
+        self.out = nn.Linear(sizes[2], sizes[3])
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.out(torch.tanh(self.fc2(torch.tanh(self.fc1(z)))))
+
+
+class AdvantageCritic(nn.Module):
+    """The advantage-form critic (advantage updating, Tallec et al. 2019):
+    J(x, u) = V(s ⊙ x) + dt · (Â([s ⊙ x, u / u_max]) − Â([s ⊙ x, 0])), s the state scale.
+
+    Its flat vector is V's parameters, then Â's (``named_parameters`` order). The recordings store
+    this module as a network program (:func:`analysis.programs.export_program`), so the analyzers
+    evaluate exactly this function."""
+
+    def __init__(self, hidden: int, max_torque: float, dt: float, state_scale=None) -> None:
+        super().__init__()
+        self.value = _MLP(layer_sizes("value", hidden))
+        self.advantage = _MLP(layer_sizes("critic", hidden))
+        scale = [1.0] * STATE_DIM if state_scale is None else list(state_scale)
+        self.register_buffer("state_scale", torch.tensor(scale, dtype=torch.float32))
+        self.register_buffer("inv_max_torque", torch.tensor(1.0 / max_torque, dtype=torch.float32))
+        self.register_buffer("dt", torch.tensor(dt, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        xs = x * self.state_scale
+        a = self.advantage(torch.cat([xs, u * self.inv_max_torque], dim=-1))
+        a0 = self.advantage(torch.cat([xs, torch.zeros_like(u)], dim=-1))
+        return (self.value(xs) + self.dt * (a - a0)).squeeze(-1)
+
+
 def layer_sizes(kind: str, hidden: int) -> list[int]:
-    """Widths from input to output of ``kind`` ("actor"; "critic" or "target_critic")."""
-    return (
-        [STATE_DIM, hidden, hidden, ACTION_DIM]
-        if kind == "actor"
-        else [STATE_DIM + ACTION_DIM, hidden, hidden, 1]
-    )
+    """Widths from input to output of ``kind`` ("actor"; "critic" or "target_critic"; "value", the
+    advantage form's V(x))."""
+    if kind == "actor":
+        return [STATE_DIM, hidden, hidden, ACTION_DIM]
+    if kind == "value":
+        return [STATE_DIM, hidden, hidden, 1]
+    return [STATE_DIM + ACTION_DIM, hidden, hidden, 1]
 
 
 def tensors(kind: str, hidden: int) -> list[dict]:
@@ -75,10 +116,17 @@ def num_params(kind: str, hidden: int) -> int:
     return last["offset"] + last["size"]
 
 
-def layout(kind: str, hidden: int, max_torque: float, actor_scale: float | None = None) -> dict:
+def layout(
+    kind: str,
+    hidden: int,
+    max_torque: float,
+    actor_scale: float | None = None,
+    state_scale: tuple[float, ...] | None = None,
+) -> dict:
     """What a flat vector of ``kind`` ("actor", "critic", "target_critic") holds and how to rebuild it
     (the JSON recorded beside the vector stream; docs/recording-format.md documents every key).
-    ``actor_scale``: the actor's output scale (default ``max_torque``)."""
+    ``actor_scale``: the actor's output scale (default ``max_torque``); ``state_scale``: the actor's
+    per-feature input scale (default 1)."""
     base = "actor" if kind == "actor" else "critic"
     mlp = {
         "sizes": layer_sizes(base, hidden),
@@ -92,6 +140,8 @@ def layout(kind: str, hidden: int, max_torque: float, actor_scale: float | None 
         mlp["input_scale"] = [1.0] * STATE_DIM + [1.0 / max_torque] * ACTION_DIM
     else:
         mlp["inputs"] = f"state[{STATE_DIM}] = [q0, q1, q2, q3, w1, w2, w3]"
+        if state_scale is not None:
+            mlp["input_scale"] = list(state_scale)
     return {
         "network": base,
         "order": "torch parameters_to_vector",

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
+import json
 import signal
 import sys
 import threading
@@ -29,8 +31,9 @@ import numpy as np
 import torch
 
 from agents import kernels
+from agents.advantage import StackedAdvantageReplay, lockstep_key
 from agents.config import ADHDPConfig
-from agents.networks import layout
+from agents.networks import AdvantageCritic, layout
 from agents.stacked import StackedADHDP, compile_kernels
 from agents.views import adhdp_views
 from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
@@ -163,6 +166,8 @@ def training_loss(config: ADHDPConfig, network: str) -> dict:
     r = π(x) / max_torque: ½ ρ ‖r‖² + ½ μ Σ max(0, |r| − margin)² per sample."""
     if network == "actor":
         loss = {"kind": "critic_value", "l2": config.actor_l2}
+        if config.advantage:  # trained on mean Â(x, π(x)) = (J(x, π(x)) − V(x)) / dt + Â(x, 0)
+            loss["trained_scale"] = 1.0 / config.control_period
         if config.actor_l2_mode != "loss":
             loss["l2_mode"] = config.actor_l2_mode
         if config.effort_penalty or config.saturation_penalty:
@@ -173,6 +178,8 @@ def training_loss(config: ADHDPConfig, network: str) -> dict:
                 saturation_margin=config.saturation_margin,
             )
         return loss
+    if config.advantage:  # trained on ½((y − J)/dt)²: the same surface times 1/dt²
+        return {"kind": "half_squared", "trained_scale": 1.0 / config.control_period**2}
     if config.critic_loss == "huber":
         return {"kind": "huber", "kappa": config.huber_kappa}
     return {"kind": "half_squared"}
@@ -212,11 +219,44 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
     if options.evaluate:
         rec.add_step_stream("evaluation", EVALUATION_FIELDS)
     for name in networks:
-        kind_layout = layout(name, c.hidden, c.max_torque, c.actor_scale)
+        if c.advantage and name != "actor":
+            kind_layout = advantage_critic_layout(c, name)
+            if kind_layout["program"] not in rec.attachments:  # one program for critic and target
+                rec.add_attachment(kind_layout["program"], "application/json", advantage_critic_program(c))
+        else:
+            kind_layout = layout(name, c.hidden, c.max_torque, c.actor_scale, c.state_scale)
         kind_layout["timing"] = "after the update of the recorded step"
         kind_layout["training_loss"] = training_loss(c, name)
         rec.add_vector_stream(name, kind_layout["dim"], kind_layout)
     return rec.start()
+
+
+@functools.cache
+def advantage_critic_program(config: ADHDPConfig) -> bytes:
+    """The advantage-form critic J(x, u) as a network program (JSON; :mod:`analysis.programs`): the
+    function the analyzers evaluate at each critic vector."""
+    from analysis.programs import export_program
+
+    module = AdvantageCritic(config.hidden, config.max_torque, config.control_period, config.state_scale)
+    program = export_program(module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic")
+    return json.dumps(program, separators=(",", ":")).encode()
+
+
+def advantage_critic_layout(config: ADHDPConfig, name: str) -> dict:
+    """The layout of an advantage-form critic's vectors: the program it names, its tensor table."""
+    program = json.loads(advantage_critic_program(config))
+    return {
+        "network": name,
+        "kind": "program",
+        "program": "program/critic.json",
+        "form": "advantage: J(x, u) = V(s*x) + dt * (A([s*x, u/max_torque]) - A([s*x, 0]))",
+        "tensors": program["tensors"],
+        "dim": int(program["dim"]),
+        "dtype": "float32",
+        "order": "torch parameters_to_vector",
+        "inputs": ["state", "action"],
+        "input_shapes": [[1, STATE_DIM], [1, ACTION_DIM]],
+    }
 
 
 def train_agents(
@@ -306,6 +346,11 @@ def prepare_kernels(config: ADHDPConfig) -> None:
 
 def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
     task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
+    for agent in agents:
+        if agent.config.advantage and agent.config.control_period != task.dt:
+            raise ValueError(
+                f"{agent.label}: control_period {agent.config.control_period} != the task's dt {task.dt}"
+            )
     prepare_kernels(agents[0].config)
     labels = [a.label for a in agents]
     summaries = [RunSummary(a.label, a.path) for a in agents]
@@ -313,14 +358,22 @@ def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummar
     try:
         for agent in agents:
             recorders.append(_recorder(agent, task, options, labels))
-        population = Population(
-            agents,
-            summaries,
-            recorders,
-            StackedADHDP([a.config for a in agents], [a.seed for a in agents]),
-            SpacecraftBatch(len(agents), task, per_row=options.per_row),
-        )
-        trained = _loop(population, options)
+        # One lockstep per learner (ADHDP's compiled one; the advantage-replay one per buffer shape), in turn.
+        trained: dict[int, tuple[int, np.ndarray]] = {}
+        keys = [lockstep_key(a.config) if a.config.advantage else None for a in agents]
+        for key in dict.fromkeys(keys):
+            rows = [i for i, k in enumerate(keys) if k == key]
+            learner = (StackedADHDP if key is None else StackedAdvantageReplay)(
+                [agents[i].config for i in rows], [agents[i].seed for i in rows]
+            )
+            population = Population(
+                [agents[i] for i in rows],
+                [summaries[i] for i in rows],
+                [recorders[i] for i in rows],
+                learner,
+                SpacecraftBatch(len(rows), task, per_row=options.per_row),
+            )
+            trained.update({rows[i]: done for i, done in _loop(population, options).items()})
         if options.evaluate and trained:
             rows = list(trained)
             evaluate_greedy(
@@ -573,11 +626,13 @@ def evaluate_greedy(
     active = np.arange(k)  # rows still in their episode; the batch shrinks as they terminate
     weights = np.ascontiguousarray(actors, dtype=np.float32)
     scale = np.array([c.actor_scale for c in configs])
+    state_scale = np.array([c.state_scale or (1.0,) * STATE_DIM for c in configs], np.float32)
     env = SpacecraftBatch(k, task, per_row=per_row)
     x = env.reset()
     mean = np.empty((k, ACTION_DIM), np.float32)
     for t in range(n):
-        kernels.actor_means(hidden, weights, scale, np.ascontiguousarray(x, dtype=np.float32), mean)
+        inputs = np.ascontiguousarray(x, dtype=np.float32) * state_scale  # × 1: the same bits
+        kernels.actor_means(hidden, weights, scale, inputs, mean)
         x_next, cost, terminated, _, info = env.step(mean.astype(np.float64))
         states[t, active], actions[t, active], costs[t, active] = x, info["applied_torque"], cost
         errors[t, active], terminal[t, active] = info["attitude_error"], terminated
@@ -589,6 +644,7 @@ def evaluate_greedy(
                 break
             active, env, x_next = active[keep], env.select(keep), x_next[keep]
             weights, scale, mean = np.ascontiguousarray(weights[keep]), scale[keep], mean[keep]
+            state_scale = state_scale[keep]
         x = x_next
     limit = task.max_torque * SATURATION_THRESHOLD
     for row, (rec, summary) in enumerate(zip(recorders, summaries)):

@@ -54,7 +54,9 @@ def _modules(vectors, config):
     return actor, critic, target
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize(
+    "variant", [v for v, c in VARIANTS.items() if not c.advantage]
+)  # advantage-replay: test_advantage.py
 def test_fast_update_equals_the_autograd_reference(variant):
     _assert_fast_equals_reference(_quick(VARIANTS[variant]))
 

@@ -53,11 +53,11 @@ def test_lockstep_groups_hold_every_run_once_and_spread_each_variants_seeds():
 def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(study, tmp_path):
     """The study trained 2 groups in 2 processes: each run's recording equals training its group in
     this process, so no run was mixed up with another between processes."""
-    from agents.config import VARIANTS
+    from agents.config import DEFAULT_VARIANTS, VARIANTS
     from agents.train import output_paths, train_agents
     from telemetry import open_recording
 
-    variants, seeds = list(VARIANTS), [0, 1]
+    variants, seeds = list(DEFAULT_VARIANTS), [0, 1]
     agents = output_paths(tmp_path, [VARIANTS[v] for v in variants], seeds)
     for group in run.lockstep_groups(len(variants), len(seeds), 2):
         mine = [agents[i] for i in group]
