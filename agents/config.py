@@ -284,5 +284,5 @@ VARIANTS: dict[str, ADHDPConfig] = {
 }
 
 #: What ``all`` trains (``landscape train --variant all``, ``landscape study``): the paper's four and
-#: ``remedy``. ``advantage-replay`` runs by name: it is ~30x slower per step and not a success.
+#: ``remedy``. ``advantage-replay`` runs by name: it is 40-54x slower per agent-step and not a success.
 DEFAULT_VARIANTS: tuple[str, ...] = ("basic", "target", "stabilized-tps", "stabilized", "remedy")
