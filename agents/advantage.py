@@ -34,6 +34,7 @@ import torch
 from agents.config import ADHDPConfig
 from agents.networks import initial_parameters, layer_sizes, num_params
 from agents.noise import StackedNoise, agent_generator, replay_generator
+from agents.stacked import AgentRows, ExplorationSchedule
 from dynamics import ACTION_DIM, STATE_DIM
 
 BETA1, BETA2, EPS = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
@@ -114,7 +115,7 @@ def _mlp(flat: torch.Tensor, sizes: list[int], z: torch.Tensor) -> torch.Tensor:
     return h
 
 
-class StackedAdvantageReplay:
+class StackedAdvantageReplay(AgentRows):
     """K advantage-replay agents trained in lockstep (the interface of
     :class:`agents.stacked.StackedADHDP`)."""
 
@@ -167,11 +168,7 @@ class StackedAdvantageReplay:
         self._clip = column([c.grad_clip for c in configs])
         self._critic_lr = np.array([c.critic_lr for c in configs])
         self._actor_lr = np.array([c.actor_lr for c in configs])
-        self._sigma_start = np.array([c.exploration_sigma_start for c in configs])
-        self._sigma_span = np.array([c.exploration_sigma_end for c in configs]) - self._sigma_start
-        self._inv_decay = np.array(
-            [1.0 / c.exploration_decay_steps if c.exploration_decay_steps > 0 else np.inf for c in configs]
-        )
+        self.exploration = ExplorationSchedule(configs)
         corr = np.array([c.exploration_correlation_time for c in configs])
         self._ou_keep = np.where(corr > 0, np.exp(-self.dt / np.where(corr > 0, corr, 1.0)), 0.0)
         self._ou_fresh = np.sqrt(1.0 - self._ou_keep**2)
@@ -219,7 +216,7 @@ class StackedAdvantageReplay:
 
     def act(self, states: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Torques (K, 3) to apply at ``states`` (actor + exploration noise, clipped), and the noise."""
-        sigma = self._sigma_start + np.minimum(1.0, step * self._inv_decay) * self._sigma_span
+        sigma = self.exploration.sigma(step)
         noise = self.state.noise
         noise *= self._ou_keep[:, None]
         noise += (self._ou_fresh * sigma)[:, None] * self.noise.next("explore")
@@ -330,24 +327,6 @@ class StackedAdvantageReplay:
         )
         (grad,) = torch.autograd.grad(self._critic(torch.from_numpy(self.state.critic), x, u).sum(), u)
         return grad[:, 0].double().numpy()
-
-    # --- parameters ----------------------------------------------------------------------------
-
-    def vectors(self, agent: int) -> dict[str, np.ndarray]:
-        """Flat float32 vectors of one agent (fresh copies): actor, critic [V, Â] and target critic."""
-        s = self.state
-        out = {"actor": s.actor[agent].copy(), "critic": s.critic[agent].copy()}
-        if self.configs[agent].target_network:
-            out["target_critic"] = s.target[agent].copy()
-        return out
-
-    def finite(self) -> np.ndarray:
-        s = self.state
-        return (
-            np.isfinite(s.actor).all(axis=1)
-            & np.isfinite(s.critic).all(axis=1)
-            & np.isfinite(s.target).all(axis=1)
-        )
 
 
 def _clip_rows(grad: torch.Tensor, max_norm: torch.Tensor) -> None:

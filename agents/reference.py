@@ -120,15 +120,7 @@ class ReferenceADHDP:
 
     def vectors(self) -> dict[str, np.ndarray]:
         """Flat float32 parameter vectors (torch parameter order)."""
-        out = {
-            "actor": torch.nn.utils.parameters_to_vector(self.actor.parameters()).detach().numpy().copy(),
-            "critic": torch.nn.utils.parameters_to_vector(self.critic.parameters()).detach().numpy().copy(),
-        }
-        if self.config.target_network:
-            out["target_critic"] = (
-                torch.nn.utils.parameters_to_vector(self.target.parameters()).detach().numpy().copy()
-            )
-        return out
+        return _vectors(self)
 
 
 class ReferenceAdvantageReplay:
@@ -232,12 +224,17 @@ class ReferenceAdvantageReplay:
         }
 
     def vectors(self) -> dict[str, np.ndarray]:
-        out = {
-            "actor": torch.nn.utils.parameters_to_vector(self.actor.parameters()).detach().numpy().copy(),
-            "critic": torch.nn.utils.parameters_to_vector(self.critic.parameters()).detach().numpy().copy(),
-        }
-        if self.config.target_network:
-            out["target_critic"] = (
-                torch.nn.utils.parameters_to_vector(self.target.parameters()).detach().numpy().copy()
-            )
-        return out
+        """Flat float32 parameter vectors (torch parameter order): actor, critic [V, Â], target."""
+        return _vectors(self)
+
+
+def _vectors(agent) -> dict[str, np.ndarray]:
+    """A reference agent's actor, critic (and target critic) as flat float32 copies."""
+
+    def flat(module: torch.nn.Module) -> np.ndarray:
+        return torch.nn.utils.parameters_to_vector(module.parameters()).detach().numpy().copy()
+
+    out = {"actor": flat(agent.actor), "critic": flat(agent.critic)}
+    if agent.config.target_network:
+        out["target_critic"] = flat(agent.target)
+    return out

@@ -96,7 +96,46 @@ def _hyperparameters(configs: Sequence[ADHDPConfig]) -> np.ndarray:
     return hyper
 
 
-class StackedADHDP:
+class ExplorationSchedule:
+    """Each agent's exploration σ (N·m) at a global step: linear from start to end over its decay."""
+
+    def __init__(self, configs: Sequence[ADHDPConfig]) -> None:
+        self.start = np.array([c.exploration_sigma_start for c in configs])
+        self.span = np.array([c.exploration_sigma_end for c in configs]) - self.start
+        self.inv_decay = np.array(
+            [1.0 / c.exploration_decay_steps if c.exploration_decay_steps > 0 else np.inf for c in configs]
+        )
+
+    def sigma(self, step: int) -> np.ndarray:
+        return self.start + np.minimum(1.0, step * self.inv_decay) * self.span
+
+
+class AgentRows:
+    """What every lockstep learner's agents share: one row per agent of ``state.actor``,
+    ``state.critic`` and ``state.target`` (flat float32 vectors, torch parameter order)."""
+
+    configs: list[ADHDPConfig]
+    state: object
+
+    def vectors(self, agent: int) -> dict[str, np.ndarray]:
+        """Flat float32 parameter vectors of one agent (fresh copies, torch parameter order)."""
+        s = self.state
+        out = {"actor": s.actor[agent].copy(), "critic": s.critic[agent].copy()}
+        if self.configs[agent].target_network:
+            out["target_critic"] = s.target[agent].copy()
+        return out
+
+    def finite(self) -> np.ndarray:
+        """Per agent: are all its weights finite?"""
+        s = self.state
+        return (
+            np.isfinite(s.actor).all(axis=1)
+            & np.isfinite(s.critic).all(axis=1)
+            & np.isfinite(s.target).all(axis=1)
+        )
+
+
+class StackedADHDP(AgentRows):
     """K ADHDP agents trained in lockstep. Agent k has ``configs[k]`` and ``seeds[k]``; ``state`` and
     ``noise`` continue agents already trained (see :meth:`select`), else they start fresh."""
 
@@ -129,11 +168,7 @@ class StackedADHDP:
         self._actor_scale = np.ascontiguousarray(self.hyper[:, kernels.ACTOR_SCALE])
         self.tps_sigma = np.array([c.tps_sigma_fraction * c.max_torque if c.tps else 0.0 for c in configs])
         self._tps = bool(self.tps_sigma.any())
-        self._sigma_start = np.array([c.exploration_sigma_start for c in configs])
-        self._sigma_span = np.array([c.exploration_sigma_end for c in configs]) - self._sigma_start
-        self._inv_decay = np.array(
-            [1.0 / c.exploration_decay_steps if c.exploration_decay_steps > 0 else np.inf for c in configs]
-        )
+        self.exploration = ExplorationSchedule(configs)
         self._no_smoothing = np.zeros((self.k, ACTION_DIM))
         self._mean = np.empty((self.k, ACTION_DIM), np.float32)
         self._mean_at: np.ndarray | None = None  # the states self._mean is π of
@@ -165,8 +200,7 @@ class StackedADHDP:
 
         ``step`` is the global step (the same for all agents in lockstep) that sets the noise σ.
         """
-        sigma = self._sigma_start + np.minimum(1.0, step * self._inv_decay) * self._sigma_span
-        noise = sigma[:, None] * self.noise.next("explore")
+        noise = self.exploration.sigma(step)[:, None] * self.noise.next("explore")
         actions = self._means(states) + noise  # float32 mean, float64 sum
         np.minimum(actions, self.max_torque, out=actions)
         np.maximum(actions, -self.max_torque, out=actions)
@@ -218,25 +252,6 @@ class StackedADHDP:
         )
         self._mean_at = next_states  # π(x') with the updated actor: the next action's mean
         return out
-
-    # --- parameters ----------------------------------------------------------------------------
-
-    def vectors(self, agent: int) -> dict[str, np.ndarray]:
-        """Flat float32 parameter vectors of one agent (fresh copies, torch parameter order)."""
-        s = self.state
-        out = {"actor": s.actor[agent].copy(), "critic": s.critic[agent].copy()}
-        if self.configs[agent].target_network:
-            out["target_critic"] = s.target[agent].copy()
-        return out
-
-    def finite(self) -> np.ndarray:
-        """Per agent: are all its weights finite?"""
-        s = self.state
-        return (
-            np.isfinite(s.actor).all(axis=1)
-            & np.isfinite(s.critic).all(axis=1)
-            & np.isfinite(s.target).all(axis=1)
-        )
 
 
 def compile_kernels(config: ADHDPConfig) -> None:
