@@ -173,6 +173,7 @@ class StackedAdvantageReplay(AgentRows):
         self._ou_keep = np.where(corr > 0, np.exp(-self.dt / np.where(corr > 0, corr, 1.0)), 0.0)
         self._ou_fresh = np.sqrt(1.0 - self._ou_keep**2)
         self._rows = torch.arange(self.k)[:, None]
+        self._inv_max_torque = torch.tensor(1.0 / self.max_torque, dtype=torch.float32)
 
     def select(self, rows: Sequence[int]) -> StackedAdvantageReplay:
         """A learner of agents ``rows`` only, each with its weights, Adam state, buffer and draws as
@@ -194,7 +195,7 @@ class StackedAdvantageReplay(AgentRows):
 
     def _advantage(self, critic: torch.Tensor, xs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Â([s ⊙ x, u / u_max]) (K, B) for scaled states xs (K, B, 7)."""
-        z = torch.cat([xs, u / self.max_torque], dim=2)
+        z = torch.cat([xs, u * self._inv_max_torque], dim=2)  # as the recorded program rounds it
         return _mlp(critic[:, self._value_params :], self._advantage_sizes, z)[..., 0]
 
     def _critic(self, critic: torch.Tensor, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

@@ -6,6 +6,7 @@ Where the paper is silent or contradicts itself, the choice is documented on the
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -162,22 +163,22 @@ class ADHDPConfig:
             raise ValueError(f"critic_form must be 'q' or 'advantage', got {self.critic_form!r}")
         if self.state_scale is not None:
             object.__setattr__(self, "state_scale", tuple(float(v) for v in self.state_scale))
-            if len(self.state_scale) != 7:
-                raise ValueError("state_scale must have 7 entries (q0, q1, q2, q3, w1, w2, w3)")
+            if len(self.state_scale) != 7 or not all(math.isfinite(v) for v in self.state_scale):
+                raise ValueError("state_scale must have 7 finite entries (q0, q1, q2, q3, w1, w2, w3)")
         if self.advantage:
             if self.replay_size < 1 or self.batch_size < 1:
                 raise ValueError("replay_size and batch_size must be >= 1")
-            if not self.control_period > 0 or self.exploration_correlation_time < 0:
-                raise ValueError("control_period must be positive, exploration_correlation_time >= 0")
+            if not (self.control_period > 0 and 0 <= self.exploration_correlation_time < math.inf):
+                raise ValueError("control_period must be positive, exploration_correlation_time finite, >= 0")
             unsupported = [
                 name
                 for name in ("tps", "actor_l2", "effort_penalty", "saturation_penalty")
                 if getattr(self, name)
             ]
-            if unsupported or self.critic_loss != "mse" or self.actor_output_fraction != 1:
+            if unsupported or self.critic_loss != "mse":
                 raise ValueError(
-                    "critic_form 'advantage' trains on ½δ² with the full output range and without "
-                    f"TPS, L2 or penalties (set: {unsupported or 'critic_loss/actor_output_fraction'})"
+                    "critic_form 'advantage' trains on ½δ² without TPS, L2 or penalties "
+                    f"(set: {unsupported or 'critic_loss'})"
                 )
         elif self.state_scale is not None or self.exploration_correlation_time:
             raise ValueError("state_scale and exploration_correlation_time need critic_form 'advantage'")
@@ -244,7 +245,7 @@ _ADVANTAGE_REPLAY = dict(
     cost_scale=100.0,
     # Bootstrap from the online critic. With white noise of 0.15 N·m and the actor frozen, the
     # critic's ∂J/∂u at the start state after 5,000 steps was at cosine −0.96…+0.55 to the truth with
-    # a Polyak target (τ = 0.005), −0.05…+1.0 without (by 20,000 steps −0.8…+0.96 for both).
+    # a Polyak target (τ = 0.005), −0.05…+1.0 without (at 20,000 steps −0.56…+0.67 and −0.79…+0.96).
     target_network=False,
     # White exploration noise, 0.05 → 0.02 N·m over 50k steps (the paper's stabilised schedule): it
     # leaves the craft near its start (every frozen-actor episode ran its 5,000 steps), u ⊥ x, and the
@@ -284,5 +285,5 @@ VARIANTS: dict[str, ADHDPConfig] = {
 }
 
 #: What ``all`` trains (``landscape train --variant all``, ``landscape study``): the paper's four and
-#: ``remedy``. ``advantage-replay`` runs by name: it is 40-54x slower per agent-step and not a success.
+#: ``remedy``. ``advantage-replay`` runs by name: it is 39-54x slower per agent-step and not a success.
 DEFAULT_VARIANTS: tuple[str, ...] = ("basic", "target", "stabilized-tps", "stabilized", "remedy")

@@ -107,7 +107,8 @@ class ExplorationSchedule:
         )
 
     def sigma(self, step: int) -> np.ndarray:
-        return self.start + np.minimum(1.0, step * self.inv_decay) * self.span
+        frac = np.minimum(1.0, step * self.inv_decay) if step else (self.inv_decay == np.inf).astype(float)
+        return self.start + frac * self.span  # no decay (inv_decay ∞): σ_end from step 0
 
 
 class AgentRows:

@@ -346,23 +346,26 @@ def prepare_kernels(config: ADHDPConfig) -> None:
 
 def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
     task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
+    if len({(a.config.hidden, a.config.max_torque) for a in agents}) != 1:
+        raise ValueError("agents trained together must share hidden size and max_torque")
     for agent in agents:
         if agent.config.advantage and agent.config.control_period != task.dt:
             raise ValueError(
                 f"{agent.label}: control_period {agent.config.control_period} != the task's dt {task.dt}"
             )
     prepare_kernels(agents[0].config)
-    labels = [a.label for a in agents]
+    # One lockstep per learner (ADHDP's compiled one; the advantage-replay one per buffer shape), in turn.
+    keys = [lockstep_key(a.config) if a.config.advantage else None for a in agents]
+    groups = [[i for i, k in enumerate(keys) if k == key] for key in dict.fromkeys(keys)]
     summaries = [RunSummary(a.label, a.path) for a in agents]
     recorders: list[Recorder] = []
     try:
-        for agent in agents:
-            recorders.append(_recorder(agent, task, options, labels))
-        # One lockstep per learner (ADHDP's compiled one; the advantage-replay one per buffer shape), in turn.
+        for agent, key in zip(agents, keys):
+            together = [agents[i].label for i, k in enumerate(keys) if k == key]
+            recorders.append(_recorder(agent, task, options, together))
         trained: dict[int, tuple[int, np.ndarray]] = {}
-        keys = [lockstep_key(a.config) if a.config.advantage else None for a in agents]
-        for key in dict.fromkeys(keys):
-            rows = [i for i, k in enumerate(keys) if k == key]
+        for rows in groups:
+            key = keys[rows[0]]
             learner = (StackedADHDP if key is None else StackedAdvantageReplay)(
                 [agents[i].config for i in rows], [agents[i].seed for i in rows]
             )

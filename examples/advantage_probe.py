@@ -75,7 +75,12 @@ def main() -> None:
     for item in args.overrides:
         key, value = item.split("=", 1)
         current = getattr(config, key)
-        changes[key] = value == "True" if isinstance(current, bool) else type(current)(value)
+        if isinstance(current, bool):
+            changes[key] = value == "True"
+        elif key == "state_scale":  # a comma list of 7 numbers
+            changes[key] = tuple(float(v) for v in value.split(","))
+        else:
+            changes[key] = type(current)(value)
     config = config.replace(**changes)
     torch.set_num_threads(1)
     task = AttitudeTask()

@@ -187,8 +187,8 @@ def _check_value(key: str, name: str, value):
     elif kind is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         value = float(value) if ok else value
-    else:  # pragma: no cover (a field type this module does not know yet)
-        ok = isinstance(value, kind)
+    else:  # e.g. state_scale, a tuple: a sweep value is a scalar, so start from a variant that sets it
+        raise UsageError(f"{key}: {name} cannot be set in a sweep file (start from a variant that sets it)")
     if not ok:
         raise UsageError(f"{key}: expected {_type_name(kind)}, got {value!r}")
     return value

@@ -38,14 +38,15 @@ def test_lockstep_learner_equals_the_autograd_reference():
         _small(exploration_correlation_time=0.3),  # Ornstein–Uhlenbeck noise
         _small(actor_freeze_steps=45, critic_lr=2e-3, actor_lr=3e-4),  # frozen while the others learn
         _small(target_network=True, exploration_correlation_time=0.0, state_scale=None),
+        _small(grad_clip=0.1, gamma=0.97, cost_scale=30.0),  # the clip binds; other constants per row
     ]
-    seeds = [4, 9, 2]
+    seeds = [4, 9, 2, 7]
     fast = StackedAdvantageReplay(configs, seeds)
     refs = [ReferenceAdvantageReplay(c, s) for c, s in zip(configs, seeds)]
-    start = {i: fast.vectors(i) for i in range(3)}
-    env = SpacecraftBatch(3, per_row=True)
+    start = {i: fast.vectors(i) for i in range(4)}
+    env = SpacecraftBatch(4, per_row=True)
     x = env.reset()
-    updates = np.zeros(3, int)
+    updates = np.zeros(4, int)
     for step in range(120):  # the 60-transition buffers wrap twice
         u_fast, noise_fast = fast.act(x, step)
         for k, ref in enumerate(refs):
@@ -53,22 +54,25 @@ def test_lockstep_learner_equals_the_autograd_reference():
             np.testing.assert_allclose(noise_fast[k], noise_ref, rtol=1e-12, atol=1e-15)
             np.testing.assert_allclose(u_fast[k], u_ref, atol=1e-4)  # float32 rounding, amplified by Adam
         x_next, cost, terminated, truncated, info = env.step(u_fast)
-        out = fast.update(x, info["applied_torque"], cost, x_next, terminated, step)
+        flagged = terminated.copy()  # the craft never terminates here: flag some transitions so
+        flagged[step % 4] |= step % 7 == 6  # that the buffers hold terminal ones (no bootstrap)
+        out = fast.update(x, info["applied_torque"], cost, x_next, flagged, step)
         for k, ref in enumerate(refs):
-            r = ref.step(x[k], info["applied_torque"][k], cost[k], x_next[k], terminated[k], step)
+            r = ref.step(x[k], info["applied_torque"][k], cost[k], x_next[k], flagged[k], step)
             assert out["actor_updated"][k] == r["actor_updated"]
-            np.testing.assert_allclose(out["td_error"][k], r["td_error"], rtol=1e-4, atol=1e-6)
+            # y − J is a difference of two float32 values of ~1: absolute tolerance of their size
+            np.testing.assert_allclose(out["td_error"][k], r["td_error"], rtol=1e-4, atol=2e-5)
             np.testing.assert_allclose(out["critic_value"][k], r["critic_value"], rtol=1e-4, atol=1e-6)
         updates += out["actor_updated"]
         done = terminated | truncated
         x = env.reset(mask=done) if done.any() else x_next
-    assert updates.tolist() == [100, 75, 100]
+    assert updates.tolist() == [100, 75, 100, 100]
     for k, ref in enumerate(refs):
         ref_vectors, fast_vectors = ref.vectors(), fast.vectors(k)
         assert set(ref_vectors) == set(fast_vectors)
         for name, vec in ref_vectors.items():
             assert np.abs(vec - start[k][name]).max() > 1e-3, name  # training really moved them
-            np.testing.assert_allclose(fast_vectors[name], vec, rtol=0, atol=1e-4)
+            np.testing.assert_allclose(fast_vectors[name], vec, rtol=0, atol=3e-4)  # Adam amplifies rounding
 
 
 def test_exploration_noise_follows_the_ornstein_uhlenbeck_law():
@@ -178,3 +182,35 @@ def test_action_gradient_is_the_critics_derivative_by_finite_differences():
                 )
             assert grad[k, a] == pytest.approx((plus - minus) / (2 * h), rel=1e-3, abs=1e-7)
     assert np.abs(grad).min() > 1e-5  # a real gradient, dt·∂Â/∂u
+
+
+def test_a_mixed_run_trains_each_learner_and_records_each_critic(tmp_path):
+    """ADHDP and advantage-replay agents in one call: each trains in its own lockstep, each greedy
+    episode is its own final actor's, and the advantage target critic is recorded as the program."""
+    configs = [VARIANTS["basic"], _small(target_network=True)]
+    agents = output_paths(tmp_path, configs, [0])
+    summaries = train_agents(agents, episodes=1, steps=120, weights_every=40, progress=False, rrd=False)
+    for agent, summary, c in zip(agents, summaries, configs):
+        with open_recording(agent.path) as rec:
+            _, actors = rec.vectors("actor")
+            evaluation = rec.scalars("evaluation")
+            assert rec.config["lockstep_with"] == [agent.label]
+            if c.advantage:
+                _, targets = rec.vectors("target_critic")
+                target = network_of(rec, "target_critic")
+                x = torch.zeros(1, STATE_DIM + ACTION_DIM)
+                x[0, 0] = 1.0
+                assert target.forward(torch.from_numpy(targets[-1:]), x).shape == (1, 1, 1)
+        assert summary.evaluation["steps"] == len(evaluation["step"])
+        actor = Actor(c.hidden, c.actor_scale, c.state_scale)
+        torch.nn.utils.vector_to_parameters(torch.from_numpy(actors[-1]), actor.parameters())
+        with torch.no_grad():
+            greedy = actor(torch.as_tensor(evaluation["state"], dtype=torch.float32)).double().numpy()
+        np.testing.assert_allclose(evaluation["action"], np.clip(greedy, -0.5, 0.5), atol=2e-6)
+
+
+def test_agents_of_different_sizes_are_refused_before_anything_is_written(tmp_path):
+    agents = output_paths(tmp_path, [VARIANTS["basic"], _small(hidden=16)], [0])
+    with pytest.raises(ValueError, match="share hidden size"):
+        train_agents(agents, episodes=1, steps=10, progress=False, rrd=False)
+    assert not list(tmp_path.iterdir())
