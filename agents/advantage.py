@@ -155,8 +155,8 @@ class StackedAdvantageReplay(AgentRows):
         self._advantage_sizes = layer_sizes("critic", self.hidden)
         self._value_params = num_params("value", self.hidden)
 
-        def column(values, dtype=torch.float32):
-            return torch.tensor(values, dtype=dtype)
+        def column(values):
+            return torch.tensor(values, dtype=torch.float32)
 
         self._state_scale = column([c.state_scale or (1.0,) * STATE_DIM for c in configs]).view(
             self.k, 1, STATE_DIM
@@ -208,12 +208,15 @@ class StackedAdvantageReplay(AgentRows):
 
     # --- acting --------------------------------------------------------------------------------
 
-    def greedy_actions(self, states: np.ndarray) -> np.ndarray:
-        """π(x_k) (K, 3) float64, clipped to the limit: the actors' own torques, no noise."""
+    def _means(self, states: np.ndarray) -> np.ndarray:
+        """π(x_k) (K, 3) float32 with the current actors."""
         x = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32).reshape(self.k, 1, STATE_DIM))
         with torch.no_grad():
-            mean = self._policy(torch.from_numpy(self.state.actor), x)[:, 0].double().numpy()
-        return np.clip(mean, -self.max_torque, self.max_torque)
+            return self._policy(torch.from_numpy(self.state.actor), x)[:, 0].numpy()
+
+    def greedy_actions(self, states: np.ndarray) -> np.ndarray:
+        """π(x_k) (K, 3) float64, clipped to the limit: the actors' own torques, no noise."""
+        return np.clip(self._means(states).astype(np.float64), -self.max_torque, self.max_torque)
 
     def act(self, states: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Torques (K, 3) to apply at ``states`` (actor + exploration noise, clipped), and the noise."""
@@ -221,10 +224,7 @@ class StackedAdvantageReplay(AgentRows):
         noise = self.state.noise
         noise *= self._ou_keep[:, None]
         noise += (self._ou_fresh * sigma)[:, None] * self.noise.next("explore")
-        x = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32).reshape(self.k, 1, STATE_DIM))
-        with torch.no_grad():
-            mean = self._policy(torch.from_numpy(self.state.actor), x)[:, 0].numpy()
-        actions = mean + noise  # float32 mean, float64 sum
+        actions = self._means(states) + noise  # float32 mean, float64 sum
         np.clip(actions, -self.max_torque, self.max_torque, out=actions)
         return actions, noise.copy()
 
@@ -279,9 +279,8 @@ class StackedAdvantageReplay(AgentRows):
         loss = 0.5 * delta[:, :b].square().mean(dim=1).sum()
         (grad,) = torch.autograd.grad(loss, critic)
         critic.requires_grad_(False)
-        grad[:, -1] = (
-            0.0  # Â's output bias cancels in J: its gradient is rounding noise, which Adam would amplify
-        )
+        # Â's output bias cancels in J: its gradient is rounding noise, which Adam would amplify.
+        grad[:, -1] = 0.0
         s.critic_steps += 1
         with torch.no_grad():
             _clip_rows(grad, self._clip)
