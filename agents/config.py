@@ -25,6 +25,10 @@ class ADHDPConfig:
     gamma: float = 0.95
     #: Hidden units of each of the two hidden layers (actor and critic).
     hidden: int = 64
+    #: The actor: "mlp", the paper's 7 → H → H → 3; "linear" (with the quadratic critic only), the
+    #: linear actor of LQ adaptive critics (Lewis & Vrabie 2009) π(x) = u_max · tanh(W x + b), 7 → 3
+    #: (24 weights): the greedy policy of a quadratic critic is linear in the state.
+    actor_form: Literal["mlp", "linear"] = "mlp"
     #: Adam learning rate of the actor.
     actor_lr: float = 1e-4
     #: Adam learning rate of the critic.
@@ -87,8 +91,12 @@ class ADHDPConfig:
     #: J(x, u) = V(x) + dt·A(x, u) with A(x, u) = Â(x, u) − Â(x, 0), two MLPs (V: 7 → H → H → 1, Â:
     #: 10 → H → H → 1), trained on minibatches from a replay buffer on the rate-form TD residual
     #: δ = (y − J(x, u)) / dt, y = c' + γ J̄(x', π(x')); the actor descends Â(x, π(x)) on the same
-    #: minibatch. The fields below apply to this form only.
-    critic_form: Literal["q", "advantage"] = "q"
+    #: minibatch. The fields below apply to this form only. "quadratic": the linear-quadratic critic
+    #: J(x, u) = w · φ(x, u), φ the products z_i z_j (i ≤ j) of z = [sign(q0) q_{1:3}, ω, u / u_max]
+    #: and 1 (46 weights), fitted each step by recursive least-squares TD (Bradtke & Barto 1996) with
+    #: the forgetting factor and prior below; the actor is the paper's, trained as ADHDP's
+    #: (:mod:`agents.quadratic`).
+    critic_form: Literal["q", "advantage", "quadratic"] = "q"
     #: Control period dt (s) of the advantage split and of the OU noise; must equal the task's dt.
     control_period: float = 0.01
     #: Transitions the replay buffer holds (the oldest are overwritten).
@@ -102,11 +110,27 @@ class ADHDPConfig:
     #: Per-feature scale of the state [q0, q1, q2, q3, ω1, ω2, ω3] before the networks (actor and
     #: critic) see it; None: unscaled.
     state_scale: tuple[float, ...] | None = None
+    # --- the quadratic critic (critic_form "quadratic"; agents.quadratic) ----------------------
+    #: RLS forgetting factor λ_f: each step the evidence so far is weighted by λ_f, so the critic
+    #: remembers ~1 / (1 − λ_f) steps (10,000 = 2 episodes at 0.9999) and follows the changing actor.
+    critic_forgetting: float = 0.9999
+    #: The prior's variance δ: P starts as δ·I (weights start at 0), a ridge of 1/δ on the first fits.
+    critic_prior: float = 100.0
 
     @property
     def advantage(self) -> bool:
         """Is this the advantage-replay learner (:mod:`agents.advantage`)?"""
         return self.critic_form == "advantage"
+
+    @property
+    def actor_hidden(self) -> int:
+        """The actor's hidden width (0: the linear actor)."""
+        return 0 if self.actor_form == "linear" else self.hidden
+
+    @property
+    def quadratic(self) -> bool:
+        """Is the critic the quadratic one fitted by RLS-TD (:mod:`agents.quadratic`)?"""
+        return self.critic_form == "quadratic"
 
     def exploration_sigma(self, step: int) -> float:
         """σ of the exploration noise at global step ``step`` (linear decay, then constant)."""
@@ -159,8 +183,10 @@ class ADHDPConfig:
             raise ValueError("tau must be in (0, 1]")
         if self.actor_every < 1 or self.actor_freeze_steps < 0 or self.hidden < 1:
             raise ValueError("actor_every and hidden must be >= 1, actor_freeze_steps >= 0")
-        if self.critic_form not in ("q", "advantage"):
-            raise ValueError(f"critic_form must be 'q' or 'advantage', got {self.critic_form!r}")
+        if self.critic_form not in ("q", "advantage", "quadratic"):
+            raise ValueError(f"critic_form must be 'q', 'advantage' or 'quadratic', got {self.critic_form!r}")
+        if not (0 < self.critic_forgetting <= 1 and 0 < self.critic_prior < math.inf):
+            raise ValueError("critic_forgetting must be in (0, 1], critic_prior positive and finite")
         if self.state_scale is not None:
             object.__setattr__(self, "state_scale", tuple(float(v) for v in self.state_scale))
             if len(self.state_scale) != 7 or not all(math.isfinite(v) for v in self.state_scale):
@@ -180,8 +206,21 @@ class ADHDPConfig:
                     "critic_form 'advantage' trains on ½δ² without TPS, L2 or penalties "
                     f"(set: {unsupported or 'critic_loss'})"
                 )
-        elif self.state_scale is not None or self.exploration_correlation_time:
-            raise ValueError("state_scale and exploration_correlation_time need critic_form 'advantage'")
+        elif self.exploration_correlation_time:
+            raise ValueError("exploration_correlation_time needs critic_form 'advantage'")
+        elif self.state_scale is not None and not self.quadratic:
+            raise ValueError("state_scale needs critic_form 'advantage' or 'quadratic'")
+        if self.actor_form not in ("mlp", "linear"):
+            raise ValueError(f"actor_form must be 'mlp' or 'linear', got {self.actor_form!r}")
+        if self.actor_form == "linear" and not self.quadratic:
+            raise ValueError("actor_form 'linear' needs critic_form 'quadratic'")
+        if self.quadratic:
+            unsupported = [name for name in ("tps", "target_network") if getattr(self, name)]
+            if unsupported or self.critic_loss != "mse":
+                raise ValueError(
+                    "critic_form 'quadratic' is fitted by RLS-TD without a target critic, TPS or Huber "
+                    f"(set: {unsupported or 'critic_loss'})"
+                )
 
 
 _STABLE = dict(
@@ -195,12 +234,13 @@ _STABLE = dict(
     actor_l2=0.1,
 )
 
-#: ``remedy`` (issue #15): the stabilised variant changed where the diagnosis pointed, field by field.
-#: It is the most stable learner we found, NOT one that meets the issue's success criterion: on the
-#: paper's protocol, seeds 0-7, its greedy evaluation episode never terminated and never saturated
-#: (8/8), ended with ‖ω‖ ≤ 0.015 rad/s, but 14-35° from the target (0/8 successes; the start is 20°):
-#: it learns to hold still, not to regulate. The evidence for each field (8 seeds unless stated):
-_REMEDY = dict(
+#: ``two-timescale`` (issue #15, ``remedy`` until the quadratic critic): the stabilised variant
+#: changed where the diagnosis pointed, field by field. The most stable MLP-critic learner we found,
+#: NOT one that meets the issue's success criterion: on the paper's protocol, seeds 0-7, its greedy
+#: evaluation episode never terminated and never saturated (8/8), ended with ‖ω‖ ≤ 0.015 rad/s, but
+#: 14-35° from the target (0/8 successes; the start is 20°): it learns to hold still, not to
+#: regulate. The evidence for each field (8 seeds unless stated):
+_TWO_TIMESCALE = dict(
     _STABLE,
     # λ = 0: with λ > 0 under Adam the actor's first two layers decay to exactly zero and its Jacobian
     # with respect to every state input is 0 from ~26k steps on (a constant torque; 4 seeds each at
@@ -224,6 +264,47 @@ _REMEDY = dict(
     critic_lr=3e-3,
     actor_lr=3e-6,
     actor_freeze_steps=50_000,
+)
+
+#: ``remedy`` (issue #15): ADHDP with a linear-quadratic critic fitted by recursive least-squares TD
+#: and a linear actor (:mod:`agents.quadratic`); everything else is the paper's (γ = 0.95, no cost
+#: scaling, Gaussian exploration, one online update per step, Adam on the actor through ∂J/∂u).
+#: On the paper's protocol, seeds 0-7, its greedy evaluation episode met the success criterion on
+#: 8/8 seeds (final error 0.03-0.90°, ‖ω‖ ≤ 1e-4 rad/s, no saturation; docs/fidelity.md). The
+#: evidence for each field (8 seeds, the full protocol, one field changed from this setting):
+_REMEDY = dict(
+    # J = w · φ(x, u), φ the products of [q_{1:3}, ω, u/u_max]: near the target the problem is linear-
+    # quadratic and its action-value exactly quadratic, so ∂J/∂u comes from 46 least-squares weights
+    # instead of an MLP's fitting error. Its greedy gain on the first axis at the end, Kp 2.1-2.6 and
+    # Kd 2.5-3.1 over the 8 seeds, against the discounted LQR's 2.31 and 2.73 for the linearised
+    # plant. Every MLP-critic variant we tried: 0/8.
+    critic_form="quadratic",
+    # The greedy policy of a quadratic critic is linear in the state. The paper's MLP actor with the
+    # same critic and inputs: 3/8 at actor lr 1e-4 (two terminate, three end 3-14° off), 0/8 at 1e-3;
+    # unscaled, lr 1e-4, freeze 5,000: 1/8 (its greedy episodes come within 0.3-5° by 10 s, then
+    # drift off with near-zero torque: it learned a torque along the way, not a feedback gain, and
+    # held the target in training only by learning on).
+    actor_form="linear",
+    # The actor does not see q0: cos(θ/2) is 0.985-1 over the manoeuvre, a second bias whose weight
+    # shifts the linear actor's equilibrium. Seeing it (unscaled inputs): 4/8, the actor's Kp at
+    # 0.3-2.2 against its critic's greedy 1.1-5.5, the craft creeping in for 50 s (1.45-3.70° off at
+    # the end); with q0 and q_{1:3} × 5, ω × 2: 7/8; without q0 and × 5, × 2: 8/8 (0.03-0.90°).
+    state_scale=(0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
+    # Frozen for 4 episodes while the critic fits the zero-torque data: at 5,000 steps 5/8 (seeds 1
+    # and 6 tumble within their first episodes and never recover; unscaled inputs).
+    actor_freeze_steps=20_000,
+    # The actor's rate: unscaled inputs with 3e-3: 6/8; 1e-2: 0/8 (6 terminate).
+    actor_lr=1e-3,
+    # Its last layer (here its only one) starts at 0: no torque before it has learned one.
+    actor_output_init=0.0,
+    # Exploration 0.05 → 0.01 N·m over 100k steps keeps the 46 features excited as the craft settles;
+    # from 0.02 (actor freeze 5,000): 6/8, the same seeds 1 and 6 tumbling.
+    exploration_sigma_start=0.05,
+    exploration_sigma_end=0.01,
+    exploration_decay_steps=100_000,
+    # No gradient clip to speak of (Adam normalises the step); the RLS forgetting (memory 10,000 steps)
+    # and prior are the defaults, not varied.
+    grad_clip=1e6,
 )
 
 #: ``advantage-replay`` (issue #15): advantage updating with experience replay (:mod:`agents.advantage`),
@@ -280,7 +361,8 @@ VARIANTS: dict[str, ADHDPConfig] = {
         name="stabilized-tps", cost_scale=10.0, critic_loss="huber", tps=True, **_STABLE
     ),
     "stabilized": ADHDPConfig(name="stabilized", cost_scale=10.0, critic_loss="huber", **_STABLE),
-    "remedy": ADHDPConfig(name="remedy", critic_loss="huber", **_REMEDY),
+    "remedy": ADHDPConfig(name="remedy", **_REMEDY),
+    "two-timescale": ADHDPConfig(name="two-timescale", critic_loss="huber", **_TWO_TIMESCALE),
     "advantage-replay": ADHDPConfig(name="advantage-replay", **_ADVANTAGE_REPLAY),
 }
 

@@ -52,8 +52,15 @@ BETA1, BETA2, EPS = 0.9, 0.999, 1e-8  # torch.optim.Adam defaults
     SATURATION,  # saturation barrier μ
     SATURATION_MARGIN,
     DECOUPLED_L2,  # 1: λ as AdamW's decoupled decay, 0: as a loss term
-    N_HYPER,
-) = range(17)
+    FORGETTING,  # the quadratic critic's RLS forgetting factor λ_f
+    STATE_SCALE,  # the quadratic learner's actor input scale, 7 columns from here
+) = range(18)
+N_HYPER = STATE_SCALE + STATE_DIM
+
+#: The quadratic critic's inputs z = [sign(q0) q_{1:3}, ω, u / u_max] and its features: the products
+#: z_i z_j (i ≤ j, row-major upper triangle), then 1.
+QUADRATIC_IN = 9
+QUADRATIC_FEATURES = QUADRATIC_IN * (QUADRATIC_IN + 1) // 2 + 1
 
 
 _tanh = fast_tanh.tanh32  # within 6.5 ulp; branch-free, so a layer's activations vectorise
@@ -83,11 +90,15 @@ def _offsets(n_in, hidden):
 
 @njit(inline="always", **_JIT)
 def _mlp(p, n_in, hidden, n_out, x, h1, h2, y):
-    """The 3-layer tanh MLP: activations h1, h2 and the last layer's pre-activation y."""
-    w2, w3 = _offsets(n_in, hidden)
-    _dense(p, 0, hidden * n_in, n_in, hidden, x, h1, True)
-    _dense(p, w2, w2 + hidden * hidden, hidden, hidden, h1, h2, True)
-    _dense(p, w3, w3 + n_out * hidden, hidden, n_out, h2, y, False)
+    """The 3-layer tanh MLP: activations h1, h2 and the last layer's pre-activation y. ``hidden`` 0:
+    one linear layer, y = W x + b (the linear actor; h1, h2 unused)."""
+    if hidden == 0:
+        _dense(p, 0, n_out * n_in, n_in, n_out, x, y, False)
+    else:
+        w2, w3 = _offsets(n_in, hidden)
+        _dense(p, 0, hidden * n_in, n_in, hidden, x, h1, True)
+        _dense(p, w2, w2 + hidden * hidden, hidden, hidden, h1, h2, True)
+        _dense(p, w3, w3 + n_out * hidden, hidden, n_out, h2, y, False)
 
 
 @njit(inline="always", **_JIT)
@@ -135,12 +146,16 @@ def _backward(p, n_in, hidden, n_out, h1, h2, d_y, d2, d1):
 @njit(inline="always", **_JIT)
 def _mlp_grad(p, n_in, hidden, n_out, x, h1, h2, d_y, d2, d1, g):
     """Parameter gradient ``g`` (in the flat order of ``p``) of the MLP given d_y at its last
-    pre-activation; d2, d1 are scratch and end as :func:`_backward` leaves them."""
-    _backward(p, n_in, hidden, n_out, h1, h2, d_y, d2, d1)
-    w2, w3 = _offsets(n_in, hidden)
-    _outer_into(g, w3, d_y, h2, n_out, hidden)
-    _outer_into(g, w2, d2, h1, hidden, hidden)
-    _outer_into(g, 0, d1, x, hidden, n_in)
+    pre-activation; d2, d1 are scratch and end as :func:`_backward` leaves them (``hidden`` 0: the
+    linear layer's gradient d_y ⊗ x, d_y)."""
+    if hidden == 0:
+        _outer_into(g, 0, d_y, x, n_out, n_in)
+    else:
+        _backward(p, n_in, hidden, n_out, h1, h2, d_y, d2, d1)
+        w2, w3 = _offsets(n_in, hidden)
+        _outer_into(g, w3, d_y, h2, n_out, hidden)
+        _outer_into(g, w2, d2, h1, hidden, hidden)
+        _outer_into(g, 0, d1, x, hidden, n_in)
 
 
 @njit(inline="always", **_JIT)
@@ -198,6 +213,49 @@ def _actor_means(hidden, actor, scale, x, out):
 
 
 @njit(inline="always", **_JIT)
+def _actor_descent(hidden, k, actor_state, hyper, xs, xs_next, d_r, scratch, mean_next_out):
+    """Step 3 of every critic form, once its critic has given d_r = ∂J/∂r at r = π(x)/u_max: the
+    penalties, back through scale·tanh and the actor, L2, clip, Adam; then π(x') with the updated
+    actor into ``mean_next_out[k]``. ``scratch`` = (a1, a2, a_out, d_a, d2, d1, g_actor): a1, a2 and
+    a_out (after tanh) hold the actor's forward pass at x; ``actor_state`` = (actor, actor_m, actor_v,
+    actor_steps), the learner's arrays."""
+    actor, actor_m, actor_v, actor_steps = actor_state
+    a1, a2, a_out, d_a, d2, d1, g_actor = scratch
+    n_actor = actor.shape[1]
+    scale = np.float32(hyper[k, ACTOR_SCALE])
+    inv_u_max = np.float32(1.0 / hyper[k, MAX_TORQUE])
+    # dL/du: through u/u_max (critic input), plus the penalties on r = u/u_max: ½ρr² → ρr/u_max and
+    # ½μ·max(0, |r| − m)² → μ·sign(r)·max(0, |r| − m)/u_max; then through scale·tanh to the last layer.
+    effort, barrier = np.float32(hyper[k, EFFORT]), np.float32(hyper[k, SATURATION])
+    margin = np.float32(hyper[k, SATURATION_MARGIN])
+    for a in range(ACTION_DIM):
+        r = (a_out[a] * scale) * inv_u_max
+        d_u = d_r[a] + effort * r
+        excess = abs(r) - margin
+        if barrier != 0 and excess > 0:
+            d_u += barrier * excess if r > 0 else -(barrier * excess)
+        d = d_u * inv_u_max * scale
+        d_a[a] = d - d * a_out[a] * a_out[a]
+    _mlp_grad(actor[k], STATE_DIM, hidden, ACTION_DIM, xs, a1, a2, d_a, d2, d1, g_actor)
+    l2 = np.float32(hyper[k, ACTOR_L2])
+    if l2 != 0:
+        if hyper[k, DECOUPLED_L2] != 0:  # AdamW: p ← p (1 − lr λ), before the Adam step
+            shrink = np.float32(1.0 - hyper[k, ACTOR_LR] * hyper[k, ACTOR_L2])
+            for i in range(n_actor):
+                actor[k, i] *= shrink
+        else:
+            for i in range(n_actor):
+                g_actor[i] += actor[k, i] * l2
+    actor_steps[k] += 1
+    coef = _clip_coefficient(g_actor, hyper[k, GRAD_CLIP])
+    _adam(actor[k], actor_m[k], actor_v[k], g_actor, coef, actor_steps[k], hyper[k, ACTOR_LR])
+    # The next action's mean, with the updated actor.
+    _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs_next, a1, a2, a_out)
+    for a in range(ACTION_DIM):
+        mean_next_out[k, a] = _tanh(a_out[a]) * scale
+
+
+@njit(inline="always", **_JIT)
 def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
     """One online ADHDP update at global step ``step`` of each agent k on its transition
     (x_k, u_k) → x'_k with cost c_k.
@@ -225,6 +283,7 @@ def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
     d2 = np.empty(hidden, np.float32)
     d_z = np.empty(CRITIC_IN, np.float32)
     d_a = np.empty(ACTION_DIM, np.float32)
+    d_r = np.empty(ACTION_DIM, np.float32)
     j = np.empty(1, np.float32)
     d_j = np.empty(1, np.float32)
     z = np.empty(CRITIC_IN, np.float32)
@@ -284,35 +343,133 @@ def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
         d_j[0] = 1.0
         _backward(critic[k], CRITIC_IN, hidden, 1, h1, h2, d_j, d2, d1)
         _back_dense(critic[k], 0, CRITIC_IN, hidden, d1, d_z)
-        # dL/du: through u/u_max (critic input), plus the penalties on r = u/u_max: ½ρr² → ρr/u_max and
-        # ½μ·max(0, |r| − m)² → μ·sign(r)·max(0, |r| − m)/u_max; then through scale·tanh to the last layer.
-        effort, barrier = np.float32(hyper[k, EFFORT]), np.float32(hyper[k, SATURATION])
-        margin = np.float32(hyper[k, SATURATION_MARGIN])
         for a in range(ACTION_DIM):
-            r = (a_out[a] * scale) * inv_u_max
-            d_u = d_z[STATE_DIM + a] + effort * r
-            excess = abs(r) - margin
-            if barrier != 0 and excess > 0:
-                d_u += barrier * excess if r > 0 else -(barrier * excess)
-            d = d_u * inv_u_max * scale
-            d_a[a] = d - d * a_out[a] * a_out[a]
-        _mlp_grad(actor[k], STATE_DIM, hidden, ACTION_DIM, xs, a1, a2, d_a, d2, d1, g_actor)
-        l2 = np.float32(hyper[k, ACTOR_L2])
-        if l2 != 0:
-            if hyper[k, DECOUPLED_L2] != 0:  # AdamW: p ← p (1 − lr λ), before the Adam step
-                shrink = np.float32(1.0 - hyper[k, ACTOR_LR] * hyper[k, ACTOR_L2])
-                for i in range(n_actor):
-                    actor[k, i] *= shrink
-            else:
-                for i in range(n_actor):
-                    g_actor[i] += actor[k, i] * l2
-        actor_steps[k] += 1
-        coef = _clip_coefficient(g_actor, hyper[k, GRAD_CLIP])
-        _adam(actor[k], actor_m[k], actor_v[k], g_actor, coef, actor_steps[k], hyper[k, ACTOR_LR])
-        # The next action's mean, with the updated actor.
+            d_r[a] = d_z[STATE_DIM + a]
+        _actor_descent(hidden, k, (actor, actor_m, actor_v, actor_steps), hyper, xs, xs_next, d_r,
+                       (a1, a2, a_out, d_a, d2, d1, g_actor), mean_next_out)  # fmt: skip
+
+
+@njit(inline="always", **_JIT)
+def _quadratic_features(x, u, inv_u_max, z, phi):
+    """z = [sign(q0) q_{1:3}, ω, u / u_max] (float64) and its features φ(x, u) into ``phi``."""
+    sign = 1.0 if x[0] >= 0 else -1.0  # q and −q are one attitude
+    for i in range(3):
+        z[i] = sign * x[1 + i]
+        z[3 + i] = x[4 + i]
+        z[6 + i] = u[i] * inv_u_max
+    n = 0
+    for i in range(QUADRATIC_IN):
+        for j in range(i, QUADRATIC_IN):
+            phi[n] = z[i] * z[j]
+            n += 1
+    phi[n] = 1.0
+
+
+@njit(inline="always", **_JIT)
+def _quadratic_update(hidden, learner, step, transition, hyper, outputs):
+    """One update of each agent k with the quadratic critic J(x, u) = w · φ(x, u) on its transition
+    (x_k, u_k) → x'_k (:mod:`agents.quadratic`).
+
+    ``learner`` = (actor, critic, covariance, actor_m, actor_v, actor_steps): the actor as ADHDP's
+    (float32), w (K, F) and P (K, F, F) float64. ``transition``, ``hyper`` and ``outputs`` as
+    :func:`_adhdp_update` (``smoothing`` unused).
+
+    1. d = φ(x, u) − γ (1 − terminal) φ(x', π(x')); y = c' + γ (1 − terminal) w · φ(x', π(x'))
+    2. recursive least-squares TD with forgetting λ_f (Bradtke & Barto 1996):
+       g = P φ / (λ_f + dᵀ P φ); w ← w + g (c' − dᵀ w); P ← (P − g dᵀ P) / λ_f
+    3. actor: ∂J/∂r at r = π(x)/u_max from the updated w, then :func:`_actor_descent`.
+    """
+    actor, critic, covariance, actor_m, actor_v, actor_steps = learner
+    x, u, x_next, cost, terminated, _ = transition
+    value_out, target_out, td_out, scaled_cost_out, updated_out, mean_next_out = outputs
+    n_actor, f = actor.shape[1], critic.shape[1]
+    a1 = np.empty(hidden, np.float32)
+    a2 = np.empty(hidden, np.float32)
+    a_out = np.empty(ACTION_DIM, np.float32)
+    d1 = np.empty(hidden, np.float32)
+    d2 = np.empty(hidden, np.float32)
+    d_a = np.empty(ACTION_DIM, np.float32)
+    d_r = np.empty(ACTION_DIM, np.float32)
+    g_actor = np.empty(n_actor, np.float32)
+    xs = np.empty(STATE_DIM, np.float32)
+    xs_next = np.empty(STATE_DIM, np.float32)
+    mean = np.empty(ACTION_DIM)
+    z = np.empty(QUADRATIC_IN)
+    phi = np.empty(f)
+    phi_next = np.empty(f)
+    d = np.empty(f)
+    p_phi = np.empty(f)
+    d_p = np.empty(f)
+    for k in range(actor.shape[0]):
+        inv_u_max = 1.0 / hyper[k, MAX_TORQUE]
+        scale = np.float32(hyper[k, ACTOR_SCALE])
+        w, p = critic[k], covariance[k]
+        for i in range(STATE_DIM):  # the actor's inputs, scaled as torch scales float32 states
+            xs[i] = np.float32(x[k, i]) * np.float32(hyper[k, STATE_SCALE + i])
+            xs_next[i] = np.float32(x_next[k, i]) * np.float32(hyper[k, STATE_SCALE + i])
+
+        # 1. Features of (x, u) and of (x', π(x')); J and y with the critic before the update.
         _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs_next, a1, a2, a_out)
         for a in range(ACTION_DIM):
             mean_next_out[k, a] = _tanh(a_out[a]) * scale
+            mean[a] = mean_next_out[k, a]
+        _quadratic_features(x_next[k], mean, inv_u_max, z, phi_next)
+        _quadratic_features(x[k], u[k], inv_u_max, z, phi)
+        scaled_cost = cost[k] / hyper[k, COST_SCALE]
+        discount = 0.0 if terminated[k] else hyper[k, GAMMA]
+        value, bootstrap = 0.0, 0.0
+        for i in range(f):
+            value += w[i] * phi[i]
+            bootstrap += w[i] * phi_next[i]
+            d[i] = phi[i] - discount * phi_next[i]
+        y = scaled_cost + discount * bootstrap
+        value_out[k], target_out[k], td_out[k], scaled_cost_out[k] = value, y, y - value, scaled_cost
+
+        # 2. RLS-TD: P φ and dᵀ P, the gain, then w and P.
+        forget = hyper[k, FORGETTING]
+        denominator = forget
+        for i in range(f):
+            s = 0.0
+            for j in range(f):
+                s += p[i, j] * phi[j]
+            p_phi[i] = s
+            denominator += d[i] * s
+        for j in range(f):
+            d_p[j] = 0.0
+        for i in range(f):
+            di = d[i]
+            for j in range(f):
+                d_p[j] += di * p[i, j]
+        error = y - value  # = c' − dᵀw
+        inv_forget = 1.0 / forget
+        for i in range(f):
+            gain = p_phi[i] / denominator
+            w[i] += gain * error
+            for j in range(f):
+                p[i, j] = (p[i, j] - gain * d_p[j]) * inv_forget
+
+        updated_out[k] = step >= hyper[k, ACTOR_FREEZE] and step % hyper[k, ACTOR_EVERY] == 0
+        if not updated_out[k]:
+            continue
+        # 3. Actor: ∂J/∂r_a = Σ_j (1 + [j = m]) w_{mj} z_j over the features that hold z_m, m = 6 + a.
+        _mlp(actor[k], STATE_DIM, hidden, ACTION_DIM, xs, a1, a2, a_out)
+        for a in range(ACTION_DIM):
+            a_out[a] = _tanh(a_out[a])
+            mean[a] = (a_out[a] * scale) * np.float32(inv_u_max)  # r, rounded as the critic's input
+        _quadratic_features(x[k], mean, 1.0, z, phi)
+        for a in range(ACTION_DIM):
+            m = 6 + a
+            grad, n = 0.0, 0
+            for i in range(QUADRATIC_IN):
+                for j in range(i, QUADRATIC_IN):
+                    if i == m:
+                        grad += w[n] * z[j]
+                    if j == m:
+                        grad += w[n] * z[i]
+                    n += 1
+            d_r[a] = grad
+        _actor_descent(hidden, k, (actor, actor_m, actor_v, actor_steps), hyper, xs, xs_next, d_r,
+                       (a1, a2, a_out, d_a, d2, d1, g_actor), mean_next_out)  # fmt: skip
 
 
 # Each kernel is compiled twice from the one body above: with the paper's hidden size as a constant
@@ -361,3 +518,21 @@ def tanh_into(x, out):
     """out = tanh(x) elementwise (float32 arrays) with the kernels' own tanh, for checking it."""
     for i in range(x.shape[0]):
         out[i] = _tanh(x[i])
+
+
+@njit(**_JIT)
+def _quadratic_update_paper(learner, step, transition, hyper, outputs):
+    _quadratic_update(PAPER_HIDDEN, learner, step, transition, hyper, outputs)
+
+
+@njit(**_JIT)
+def _quadratic_update_any(hidden, learner, step, transition, hyper, outputs):
+    _quadratic_update(hidden, learner, step, transition, hyper, outputs)
+
+
+def quadratic_update(hidden: int, learner: tuple, step: int, transition: tuple, hyper, outputs: tuple):
+    """:func:`_quadratic_update` compiled for ``hidden``."""
+    if hidden == PAPER_HIDDEN:
+        _quadratic_update_paper(learner, step, transition, hyper, outputs)
+    else:
+        _quadratic_update_any(hidden, learner, step, transition, hyper, outputs)

@@ -20,20 +20,25 @@ LAYERS = ("fc1", "fc2", "out")
 
 
 class Actor(nn.Module):
-    """π(x) = max_torque · tanh(W3 tanh(W2 tanh(W1 (s ⊙ x) + b1) + b2) + b3), s the state scale (1)."""
+    """π(x) = max_torque · tanh(W3 tanh(W2 tanh(W1 (s ⊙ x) + b1) + b2) + b3), s the state scale (1).
+    ``hidden`` 0: the linear actor π(x) = max_torque · tanh(W (s ⊙ x) + b), one layer ``out``."""
 
     def __init__(self, hidden: int = 64, max_torque: float = 0.5, state_scale=None) -> None:
         super().__init__()
         self.max_torque = max_torque
         self.state_scale = None if state_scale is None else torch.tensor(state_scale, dtype=torch.float32)
-        self.fc1 = nn.Linear(STATE_DIM, hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
-        self.out = nn.Linear(hidden, ACTION_DIM)
+        self.hidden = hidden
+        if hidden:
+            self.fc1 = nn.Linear(STATE_DIM, hidden)
+            self.fc2 = nn.Linear(hidden, hidden)
+        self.out = nn.Linear(hidden or STATE_DIM, ACTION_DIM)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.state_scale is not None:
             x = x * self.state_scale
-        return self.max_torque * torch.tanh(self.out(torch.tanh(self.fc2(torch.tanh(self.fc1(x))))))
+        if self.hidden:
+            x = torch.tanh(self.fc2(torch.tanh(self.fc1(x))))
+        return self.max_torque * torch.tanh(self.out(x))
 
 
 class Critic(nn.Module):
@@ -88,11 +93,35 @@ class AdvantageCritic(nn.Module):
         return (self.value(xs) + self.dt * (a - a0)).squeeze(-1)
 
 
+class QuadraticCritic(nn.Module):
+    """The quadratic critic (:mod:`agents.quadratic`): J(x, u) = Σ_{i≤j} w_ij z_i z_j + b with
+    z = [sign(q0) q_{1:3}, ω, u / u_max] (sign(0) = 1). Its flat vector is ``weight`` (the 45 w_ij,
+    row-major upper triangle), then ``bias``. Recorded as a network program, as the advantage form."""
+
+    def __init__(self, max_torque: float) -> None:
+        super().__init__()
+        n = 3 + 3 + ACTION_DIM
+        rows, cols = torch.triu_indices(n, n)
+        self.weight = nn.Parameter(torch.zeros(len(rows)))
+        self.bias = nn.Parameter(torch.zeros(1))
+        # z zᵀ flattened (n², row-major) times this 0/1 matrix picks the upper triangle, in order.
+        select = torch.zeros(n * n, len(rows))
+        select[rows * n + cols, torch.arange(len(rows))] = 1.0
+        self.register_buffer("select", select)
+        self.register_buffer("inv_max_torque", torch.tensor(1.0 / max_torque, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        sign = 1.0 - 2.0 * (x[..., :1] < 0).to(x.dtype)
+        z = torch.cat([x[..., 1:4] * sign, x[..., 4:7], u * self.inv_max_torque], dim=-1)
+        products = (z.unsqueeze(-1) * z.unsqueeze(-2)).flatten(-2)
+        return (products @ self.select) @ self.weight + self.bias[0]
+
+
 def layer_sizes(kind: str, hidden: int) -> list[int]:
     """Widths from input to output of ``kind`` ("actor"; "critic" or "target_critic"; "value", the
-    advantage form's V(x))."""
+    advantage form's V(x)). An actor with ``hidden`` 0 is one linear layer."""
     if kind == "actor":
-        return [STATE_DIM, hidden, hidden, ACTION_DIM]
+        return [STATE_DIM, hidden, hidden, ACTION_DIM] if hidden else [STATE_DIM, ACTION_DIM]
     if kind == "value":
         return [STATE_DIM, hidden, hidden, 1]
     return [STATE_DIM + ACTION_DIM, hidden, hidden, 1]
@@ -103,7 +132,7 @@ def tensors(kind: str, hidden: int) -> list[dict]:
     the one definition of the flat layout (counts, offsets and the recorded layout derive from it)."""
     sizes = layer_sizes(kind, hidden)
     out, offset = [], 0
-    for layer, (i, o) in zip(LAYERS, zip(sizes[:-1], sizes[1:])):
+    for layer, (i, o) in zip(LAYERS[-(len(sizes) - 1) :], zip(sizes[:-1], sizes[1:])):
         for name, shape in ((f"{layer}.weight", [o, i]), (f"{layer}.bias", [o])):
             size = math.prod(shape)
             out.append({"name": name, "shape": shape, "offset": offset, "size": size})

@@ -126,6 +126,10 @@ class AgentRows:
             out["target_critic"] = s.target[agent].copy()
         return out
 
+    def actor_vector(self, agent: int) -> np.ndarray:
+        """One agent's actor weights (a fresh copy): what its greedy evaluation runs."""
+        return self.state.actor[agent].copy()
+
     def finite(self) -> np.ndarray:
         """Per agent: are all its weights finite?"""
         s = self.state
@@ -139,6 +143,9 @@ class AgentRows:
 class StackedADHDP(AgentRows):
     """K ADHDP agents trained in lockstep. Agent k has ``configs[k]`` and ``seeds[k]``; ``state`` and
     ``noise`` continue agents already trained (see :meth:`select`), else they start fresh."""
+
+    #: The compiled update of every agent's step (a subclass with another critic brings its own).
+    kernel = staticmethod(kernels.adhdp_update)
 
     def __init__(
         self,
@@ -173,11 +180,12 @@ class StackedADHDP(AgentRows):
         self._no_smoothing = np.zeros((self.k, ACTION_DIM))
         self._mean = np.empty((self.k, ACTION_DIM), np.float32)
         self._mean_at: np.ndarray | None = None  # the states self._mean is π of
+        self._input_scale: np.ndarray | None = None  # the actor's input scale (K, 7) float32, if any
 
     def select(self, rows: Sequence[int]) -> StackedADHDP:
         """A learner of agents ``rows`` only, each with its weights, Adam state and noise as they are."""
         rows = list(rows)
-        return StackedADHDP(
+        return type(self)(  # a subclass (another critic) continues as itself
             [self.configs[i] for i in rows],
             [self.seeds[i] for i in rows],
             state=self.state.select(rows),
@@ -192,6 +200,8 @@ class StackedADHDP(AgentRows):
             self._mean_at is states or (self._mean_at is not None and np.array_equal(self._mean_at, states))
         ):
             x = np.ascontiguousarray(states, dtype=np.float32).reshape(self.k, STATE_DIM)
+            if self._input_scale is not None:
+                x = x * self._input_scale
             kernels.actor_means(self.hidden, self.state.actor, self._actor_scale, x, self._mean)
             self._mean_at = states
         return self._mean
@@ -236,7 +246,7 @@ class StackedADHDP(AgentRows):
             "scaled_cost": np.empty(k),
             "actor_updated": np.empty(k, bool),
         }
-        kernels.adhdp_update(
+        self.kernel(
             self.hidden,
             self.state.arrays(),
             int(step),
@@ -255,10 +265,11 @@ class StackedADHDP(AgentRows):
         return out
 
 
-def compile_kernels(config: ADHDPConfig) -> None:
+def compile_kernels(config: ADHDPConfig, learner_class: type | None = None) -> None:
     """Compile the kernels a learner with ``config``'s network size runs (or load them from numba's
-    cache) by acting and updating once on a dummy transition: the same argument types as training."""
-    learner = StackedADHDP([config], [0])
+    cache) by acting and updating once on a dummy transition: the same argument types as training.
+    ``learner_class``: the lockstep learner (default :class:`StackedADHDP`)."""
+    learner = (learner_class or StackedADHDP)([config], [0])
     state = np.zeros((1, STATE_DIM))
     state[0, 0] = 1.0
     actions, _ = learner.act(state, 0)

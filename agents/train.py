@@ -30,10 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents import kernels
-from agents.advantage import StackedAdvantageReplay, lockstep_key
+from agents import advantage, kernels, quadratic
 from agents.config import ADHDPConfig
-from agents.networks import AdvantageCritic, layout
+from agents.networks import AdvantageCritic, QuadraticCritic, layout
 from agents.stacked import StackedADHDP, compile_kernels
 from agents.views import adhdp_views
 from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
@@ -180,6 +179,12 @@ def training_loss(config: ADHDPConfig, network: str) -> dict:
         return loss
     if config.advantage:  # trained on ½((y − J)/dt)²: the same surface times 1/dt²
         return {"kind": "half_squared", "trained_scale": 1.0 / config.control_period**2}
+    if config.quadratic:  # the TD fixed point of ½e² over all transitions so far, by least squares
+        return {
+            "kind": "half_squared",
+            "fitted_by": "recursive least-squares TD",
+            "forgetting": config.critic_forgetting,
+        }
     if config.critic_loss == "huber":
         return {"kind": "huber", "kappa": config.huber_kappa}
     return {"kind": "half_squared"}
@@ -219,37 +224,48 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
     if options.evaluate:
         rec.add_step_stream("evaluation", EVALUATION_FIELDS)
     for name in networks:
-        if c.advantage and name != "actor":
-            kind_layout = advantage_critic_layout(c, name)
+        if (c.advantage or c.quadratic) and name != "actor":
+            kind_layout = critic_program_layout(c, name)
             if kind_layout["program"] not in rec.attachments:  # one program for critic and target
-                rec.add_attachment(kind_layout["program"], "application/json", advantage_critic_program(c))
+                rec.add_attachment(kind_layout["program"], "application/json", critic_program(c))
         else:
-            kind_layout = layout(name, c.hidden, c.max_torque, c.actor_scale, c.state_scale)
+            hidden = c.actor_hidden if name == "actor" else c.hidden
+            kind_layout = layout(name, hidden, c.max_torque, c.actor_scale, c.state_scale)
         kind_layout["timing"] = "after the update of the recorded step"
         kind_layout["training_loss"] = training_loss(c, name)
         rec.add_vector_stream(name, kind_layout["dim"], kind_layout)
     return rec.start()
 
 
+#: How each critic form that is recorded as a program computes J (the layout's ``form``).
+CRITIC_FORMS = {
+    "advantage": "advantage: J(x, u) = V(s*x) + dt * (A([s*x, u/max_torque]) - A([s*x, 0]))",
+    "quadratic": "quadratic: J(x, u) = sum_{i<=j} w_ij z_i z_j + b, z = [sign(q0) q1..q3, w, u/max_torque]",
+}
+
+
 @functools.cache
-def advantage_critic_program(config: ADHDPConfig) -> bytes:
-    """The advantage-form critic J(x, u) as a network program (JSON; :mod:`analysis.programs`): the
-    function the analyzers evaluate at each critic vector."""
+def critic_program(config: ADHDPConfig) -> bytes:
+    """The advantage-form or quadratic critic J(x, u) as a network program (JSON;
+    :mod:`analysis.programs`): the function the analyzers evaluate at each critic vector."""
     from analysis.programs import export_program
 
-    module = AdvantageCritic(config.hidden, config.max_torque, config.control_period, config.state_scale)
+    if config.quadratic:
+        module = QuadraticCritic(config.max_torque)
+    else:
+        module = AdvantageCritic(config.hidden, config.max_torque, config.control_period, config.state_scale)
     program = export_program(module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic")
     return json.dumps(program, separators=(",", ":")).encode()
 
 
-def advantage_critic_layout(config: ADHDPConfig, name: str) -> dict:
-    """The layout of an advantage-form critic's vectors: the program it names, its tensor table."""
-    program = json.loads(advantage_critic_program(config))
+def critic_program_layout(config: ADHDPConfig, name: str) -> dict:
+    """The layout of a critic recorded as a program: the program it names, its tensor table."""
+    program = json.loads(critic_program(config))
     return {
         "network": name,
         "kind": "program",
         "program": "program/critic.json",
-        "form": "advantage: J(x, u) = V(s*x) + dt * (A([s*x, u/max_torque]) - A([s*x, 0]))",
+        "form": CRITIC_FORMS[config.critic_form],
         "tensors": program["tensors"],
         "dim": int(program["dim"]),
         "dtype": "float32",
@@ -257,6 +273,23 @@ def advantage_critic_layout(config: ADHDPConfig, name: str) -> dict:
         "inputs": ["state", "action"],
         "input_shapes": [[1, STATE_DIM], [1, ACTION_DIM]],
     }
+
+
+#: The lockstep learner of each critic form's group (:func:`learner_key`'s first item; None: ADHDP's).
+LEARNERS = {
+    None: StackedADHDP,
+    "quadratic": quadratic.StackedQuadraticLSTD,
+    "advantage": advantage.StackedAdvantageReplay,
+}
+
+
+def learner_key(config: ADHDPConfig) -> tuple | None:
+    """Agents with equal keys train in one lockstep (None: ADHDP's compiled learner)."""
+    if config.advantage:
+        return ("advantage", *advantage.lockstep_key(config))
+    if config.quadratic:
+        return quadratic.lockstep_key(config)
+    return None
 
 
 def train_agents(
@@ -328,9 +361,9 @@ def sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
-def prepare_kernels(config: ADHDPConfig) -> None:
-    """Compile the learner's kernels now (numba caches them: only a machine's first run waits), and
-    say so if it takes a while."""
+def prepare_kernels(configs: Sequence[ADHDPConfig]) -> None:
+    """Compile the kernels of these agents' learners now (numba caches them: only a machine's first
+    run waits), and say so if it takes a while."""
     notice = threading.Timer(
         1.0,
         lambda: print(
@@ -339,23 +372,28 @@ def prepare_kernels(config: ADHDPConfig) -> None:
     )
     notice.start()
     try:
-        compile_kernels(config)
+        for config in {learner_key(c): c for c in configs}.values():  # the advantage learner is torch
+            compile_kernels(config, quadratic.StackedQuadraticLSTD if config.quadratic else None)
     finally:
         notice.cancel()
 
 
 def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
     task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
-    if len({(a.config.hidden, a.config.max_torque) for a in agents}) != 1:
+    # One torque limit (one simulator); one hidden size for the networks of ADHDP and advantage agents.
+    sizes = {a.config.hidden for a in agents if not a.config.quadratic}
+    if len({a.config.max_torque for a in agents}) != 1 or len(sizes) > 1:
         raise ValueError("agents trained together must share hidden size and max_torque")
     for agent in agents:
         if agent.config.advantage and agent.config.control_period != task.dt:
             raise ValueError(
                 f"{agent.label}: control_period {agent.config.control_period} != the task's dt {task.dt}"
             )
-    prepare_kernels(agents[0].config)
-    # One lockstep per learner (ADHDP's compiled one; the advantage-replay one per buffer shape), in turn.
-    keys = [lockstep_key(a.config) if a.config.advantage else None for a in agents]
+    prepare_kernels([a.config for a in agents])
+    # One lockstep per learner (ADHDP's; the quadratic critic's; the advantage-replay one per buffer
+    # shape), in turn. (One batch of spacecraft for all of them, each learner on its rows, measured no
+    # faster: 93 s against 102 s for the default study, 251 s against 239 s for 8 seeds.)
+    keys = [learner_key(a.config) for a in agents]
     groups = [[i for i, k in enumerate(keys) if k == key] for key in dict.fromkeys(keys)]
     summaries = [RunSummary(a.label, a.path) for a in agents]
     recorders: list[Recorder] = []
@@ -366,7 +404,7 @@ def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummar
         trained: dict[int, tuple[int, np.ndarray]] = {}
         for rows in groups:
             key = keys[rows[0]]
-            learner = (StackedADHDP if key is None else StackedAdvantageReplay)(
+            learner = LEARNERS[key[0] if key else None](
                 [agents[i].config for i in rows], [agents[i].seed for i in rows]
             )
             population = Population(
@@ -377,8 +415,9 @@ def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummar
                 SpacecraftBatch(len(rows), task, per_row=options.per_row),
             )
             trained.update({rows[i]: done for i, done in _loop(population, options).items()})
-        if options.evaluate and trained:
-            rows = list(trained)
+        actor_shapes = {agents[i].config.actor_hidden for i in trained} if options.evaluate else ()
+        for hidden in sorted(actor_shapes):  # one batch per actor shape
+            rows = [i for i in trained if agents[i].config.actor_hidden == hidden]
             evaluate_greedy(
                 [agents[i].config for i in rows], np.stack([trained[i][1] for i in rows]), task,
                 [recorders[i] for i in rows], [trained[i][0] + 1 for i in rows],
@@ -584,7 +623,7 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
                     summary = pop.summaries[row]
                     summary.steps, summary.seconds = step + 1, time.perf_counter() - t0
                     if not diverged:
-                        trained[index[id(pop.agents[row])]] = (step, pop.learner.state.actor[row].copy())
+                        trained[index[id(pop.agents[row])]] = (step, pop.learner.actor_vector(row))
             step += 1
             if options.on_step is not None:
                 options.on_step(step)
@@ -621,7 +660,7 @@ def evaluate_greedy(
     weights ``actors`` (K, P), no exploration noise and no learning, from the paper's start state,
     until termination or ``task.max_steps``. Each agent's episode goes to its recorder as stream
     ``evaluation`` (steps ``first_steps[k]`` onwards, episode ``episodes[k]``) and into its summary."""
-    k, hidden = len(configs), configs[0].hidden
+    k, hidden = len(configs), configs[0].actor_hidden
     n = task.max_steps
     states, actions = np.empty((n, k, STATE_DIM)), np.empty((n, k, ACTION_DIM))
     costs, errors, rates = np.empty((n, k)), np.empty((n, k)), np.empty((n, k))

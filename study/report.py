@@ -136,6 +136,8 @@ def _landscape_lines(result: StudyResult) -> list[str]:
             f"{_mean(_index(runs, 'actor', 'basin_fraction'))} vs "
             f"{_mean(_index(paper, 'actor', 'basin_fraction'))}.",
         ]
+        if any(e["success"] for e in evals):
+            lines += ["", _why_it_works(variant, runs, paper)]
     pairs = [
         (a, _last(r, "saturation_fraction"))
         for runs in result.runs.values()
@@ -161,6 +163,43 @@ def _landscape_lines(result: StudyResult) -> list[str]:
             "explanation (an anisotropic actor valley goes with saturation) across runs."
         )
     return lines
+
+
+#: What each critic form of ``agents.ADHDPConfig`` is, in the report's words.
+CRITIC_FORMS = {
+    "q": "an MLP critic trained online",
+    "advantage": "an advantage-form critic trained from a replay buffer",
+    "quadratic": "a quadratic critic fitted by recursive least-squares TD",
+}
+
+
+def _why_it_works(variant: str, runs: list[StudyRun], paper: list[StudyRun]) -> str:
+    """For a variant of ours that succeeds: what it is, and whether the paper's explanation (an
+    anisotropic, wedge-shaped actor valley drives the torques to saturation) fits it."""
+    from agents.config import VARIANTS
+
+    evals = _evaluations(runs)
+    successes = sum(e["success"] for e in evals)
+    text = f"**Why {variant} works, in the landscapes** ({successes}/{len(runs)} greedy successes)."
+    config = VARIANTS.get(variant)
+    if config is not None:
+        actor = "a linear actor" if config.actor_form == "linear" else "the paper's MLP actor"
+        text += f" It has {CRITIC_FORMS[config.critic_form]} and {actor}."
+    ours, theirs = _finite(_index(runs, "actor", "anisotropy")), _finite(_index(paper, "actor", "anisotropy"))
+    saturation = [_finite([_last(r, "saturation_fraction") for r in rs]) for rs in (runs, paper)]
+    if not (ours and theirs and all(saturation)):
+        return text + " Too few finite actor anisotropies to set it beside the paper's explanation."
+    a, b = float(np.mean(ours)), float(np.mean(theirs))
+    s, t = float(np.mean(saturation[0])), float(np.mean(saturation[1]))
+    fits = a < b and s < t
+    return text + (
+        f" Its actor valley is {'less' if a < b else 'more'} anisotropic than the paper variants' "
+        f"(mean {a:.3g} vs {b:.3g}) and its last-episode torques saturate "
+        f"{'less' if s < t else 'as much or more'} "
+        f"({s:.1%} vs {t:.1%}): {'consistent with' if fits else 'not explained by'} the paper's explanation "
+        "that an anisotropic, wedge-shaped actor valley drives the torques to saturation. (The actors' "
+        "weight spaces may differ in size: anisotropy compares the valleys' shapes, not their scales.)"
+    )
 
 
 def _evaluation_lines(result: StudyResult) -> list[str]:

@@ -220,7 +220,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     t0 = time.perf_counter()  # training's time includes the compile, as in one process
     # compiled here once, on a machine's first run, so that the workers load them from numba's cache
     # (rather than each compiling them, and each saying so)
-    prepare_kernels(agents[0].config)
+    prepare_kernels([a.config for a in agents])
     context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
     episodes_done = context.Queue()
     total_episodes = len(agents) * train["episodes"]

@@ -187,11 +187,24 @@ def _check_value(key: str, name: str, value):
     elif kind is float:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         value = float(value) if ok else value
-    else:  # e.g. state_scale, a tuple: a sweep value is a scalar, so start from a variant that sets it
+    elif _is_tuple(name):  # e.g. state_scale: one value is a list of numbers
+        ok = isinstance(value, list) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+        )
+        if not ok:
+            raise UsageError(f"{key}: expected a list of numbers, got {value!r}")
+        return tuple(float(v) for v in value)
+    else:
         raise UsageError(f"{key}: {name} cannot be set in a sweep file (start from a variant that sets it)")
     if not ok:
         raise UsageError(f"{key}: expected {_type_name(kind)}, got {value!r}")
     return value
+
+
+def _is_tuple(name: str) -> bool:
+    """Is ADHDPConfig field ``name`` a tuple (possibly optional), whose one value is a TOML array?"""
+    kind = _HINTS[name]
+    return any(typing.get_origin(k) is tuple for k in (kind, *typing.get_args(kind)))
 
 
 def _overrides(table: dict, where: str, allow_lists: bool) -> dict[str, object | list]:
@@ -200,7 +213,11 @@ def _overrides(table: dict, where: str, allow_lists: bool) -> dict[str, object |
         key = f"{where}.{name}"
         if name not in CONFIG_FIELDS:
             raise UsageError(f"{key}: unknown ADHDPConfig field; choose from {', '.join(CONFIG_FIELDS)}")
-        if isinstance(value, list):
+        # a list is an axis of values; for a tuple field (one value is a list) a list of lists
+        axis = isinstance(value, list) and (not _is_tuple(name) or all(isinstance(v, list) for v in value))
+        if axis and _is_tuple(name) and not allow_lists:
+            axis = False  # one value in a [[trial]]: _check_value says what is wrong with it
+        if axis:
             if not allow_lists:
                 raise UsageError(f"{key}: a [[trial]] sets one value (lists belong in [grid])")
             if not value:

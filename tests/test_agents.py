@@ -55,7 +55,7 @@ def _modules(vectors, config):
 
 
 @pytest.mark.parametrize(
-    "variant", [v for v, c in VARIANTS.items() if not c.advantage]
+    "variant", [v for v, c in VARIANTS.items() if c.critic_form == "q"]
 )  # advantage-replay: test_advantage.py
 def test_fast_update_equals_the_autograd_reference(variant):
     _assert_fast_equals_reference(_quick(VARIANTS[variant]))

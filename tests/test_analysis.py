@@ -810,6 +810,33 @@ def test_evaluation_success_is_computed_from_the_recorded_stream(tmp_path):
     assert row.startswith("| remedy | 2/6 | 1/6 |")
 
 
+def test_the_report_sets_a_working_variant_beside_the_papers_explanation():
+    """The "why it works" paragraph states what the variant is and whether its actor anisotropy and
+    saturation are below the paper variants' (the paper's explanation), from the numbers given."""
+    from types import SimpleNamespace
+
+    from study.report import _why_it_works
+
+    def run(success: bool, anisotropy: float, saturation: float):
+        td = {"saturation_fraction": np.array([saturation])}
+        return SimpleNamespace(
+            analysis=SimpleNamespace(
+                evaluation={"success": success},
+                td_by_episode=td,
+                actor_indices={"anisotropy": anisotropy},
+            )
+        )
+
+    paper = [run(False, 40.0, 0.6), run(False, 20.0, 0.2)]  # mean anisotropy 30, saturation 40 %
+    fits = _why_it_works("remedy", [run(True, 3.0, 0.0), run(False, 5.0, 0.0)], paper)
+    assert "(1/2 greedy successes)" in fits and "quadratic critic" in fits and "linear actor" in fits
+    assert "less anisotropic" in fits and "(mean 4 vs 30)" in fits and "consistent with" in fits
+    wedge = _why_it_works("remedy", [run(True, 90.0, 0.0)], paper)
+    assert "more anisotropic" in wedge and "not explained by" in wedge
+    flat = _why_it_works("remedy", [run(True, float("nan"), 0.0)], paper)
+    assert "Too few finite actor anisotropies" in flat
+
+
 def test_a_run_without_an_evaluation_stream_has_no_outcome(tmp_path):
     from analysis.trajectories import evaluation_outcome
 

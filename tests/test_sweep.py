@@ -172,7 +172,9 @@ def test_a_changed_sweep_file_or_a_rerun_without_resume_is_refused(swept, capsys
         ("[[trial]]\ntau = 0.1", "trial[0].variant"),
         ("[[trial]]\nvariant = 'basic'\ntau = [0.1, 0.2]", "trial[0].tau"),
         ("[[trial]]\nvariant = 'advantage-replay'\nstate_scale = 2.0", "trial[0].state_scale"),
-        ("variants = ['advantage-replay']\n[grid]\nstate_scale = [[1, 2]]", "grid.state_scale"),
+        ("[[trial]]\nvariant = 'remedy'\nstate_scale = [[1, 2]]", "trial[0].state_scale"),
+        ("[[trial]]\nvariant = 'remedy'\nstate_scale = [1, 'a']", "trial[0].state_scale"),
+        ("variants = ['advantage-replay']\n[grid]\nstate_scale = [[1, 2]]", "grid: state_scale"),
         ("variants = ['basic'", "not valid TOML"),
     ],
 )
@@ -220,6 +222,15 @@ def test_a_worker_killed_mid_group_retries_the_group_and_keeps_each_partial_reco
         # Killed before its first chunk was flushed: the recovery is the header and what it states.
         with open_recording(partial / "run.recovered.mcap", salvage=False) as rec:
             assert rec.verify() >= 0  # opening without salvage is the check: it raises on a torn file
+
+
+def test_a_tuple_field_is_one_list_in_a_trial_and_a_list_of_lists_in_the_grid():
+    scale = [0, 5, 5, 5, 2, 2, 2]
+    sweep = parse_sweep({"trial": [{"variant": "remedy", "state_scale": scale}], "seeds": [0]})
+    assert sweep.trials[0].configuration.config.state_scale == tuple(map(float, scale))
+    sweep = parse_sweep({"variants": ["remedy"], "seeds": [0], "grid": {"state_scale": [scale, [1.0] * 7]}})
+    scales = [t.configuration.config.state_scale for t in sweep.trials]
+    assert scales == [tuple(map(float, scale)), (1.0,) * 7]
 
 
 def test_lockstep_groups_share_a_network_size_and_keep_every_worker_busy():
