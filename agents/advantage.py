@@ -1,4 +1,4 @@
-"""The advantage-replay learner (issue #15's ``remedy``): K agents in lockstep, batched in torch.
+"""The advantage-replay learner (issue #15; not ``remedy``): K agents in lockstep, batched in torch.
 
 Why not ADHDP's critic: at dt = 0.01 s one action moves the next state by dt·J⁻¹·u, so
 Q(x, u) − V(x) is O(dt) and an MLP's ∂Q/∂u is mostly its own fitting error; one transition per

@@ -95,7 +95,7 @@ class ADHDPConfig:
     #: J(x, u) = w · φ(x, u), φ the products z_i z_j (i ≤ j) of z = [sign(q0) q_{1:3}, ω, u / u_max]
     #: and 1 (46 weights), fitted each step by recursive least-squares TD (Bradtke & Barto 1996) with
     #: the forgetting factor and prior below; the actor is the paper's, trained as ADHDP's
-    #: (:mod:`agents.quadratic`).
+    #: (:mod:`agents.quadratic`); ``critic_lr`` and ``tau`` do not apply to it.
     critic_form: Literal["q", "advantage", "quadratic"] = "q"
     #: Control period dt (s) of the advantage split and of the OU noise; must equal the task's dt.
     control_period: float = 0.01
@@ -107,8 +107,9 @@ class ADHDPConfig:
     #: n_{t+1} = a n_t + σ √(1 − a²) ε, a = exp(−dt / θ⁻¹), stationary σ the exploration σ above.
     #: 0: independent draws each step.
     exploration_correlation_time: float = 0.0
-    #: Per-feature scale of the state [q0, q1, q2, q3, ω1, ω2, ω3] before the networks (actor and
-    #: critic) see it; None: unscaled.
+    #: Per-feature scale of the state [q0, q1, q2, q3, ω1, ω2, ω3] before the networks see it (the
+    #: advantage form: actor and critic; the quadratic critic: the actor only, 0 hides a feature);
+    #: None: unscaled.
     state_scale: tuple[float, ...] | None = None
     # --- the quadratic critic (critic_form "quadratic"; agents.quadratic) ----------------------
     #: RLS forgetting factor λ_f: each step the evidence so far is weighted by λ_f, so the critic
@@ -270,40 +271,39 @@ _TWO_TIMESCALE = dict(
 #: and a linear actor (:mod:`agents.quadratic`); everything else is the paper's (γ = 0.95, no cost
 #: scaling, Gaussian exploration, one online update per step, Adam on the actor through ∂J/∂u).
 #: On the paper's protocol, seeds 0-7, its greedy evaluation episode met the success criterion on
-#: 8/8 seeds (final error 0.03-0.90°, ‖ω‖ ≤ 1e-4 rad/s, no saturation; docs/fidelity.md). The
-#: evidence for each field (8 seeds, the full protocol, one field changed from this setting):
+#: 8/8 seeds (final error 0.05-0.83°, ‖ω‖ ≤ 1.5e-4 rad/s, no saturation). The evidence for each field
+#: (``examples/remedy.toml``: one field changed from this setting, 8 seeds, the full protocol;
+#: "exploring": the runs before it, docs/fidelity.md):
 _REMEDY = dict(
     # J = w · φ(x, u), φ the products of [q_{1:3}, ω, u/u_max]: near the target the problem is linear-
     # quadratic and its action-value exactly quadratic, so ∂J/∂u comes from 46 least-squares weights
-    # instead of an MLP's fitting error. Its greedy gain on the first axis at the end, Kp 2.1-2.6 and
-    # Kd 2.5-3.1 over the 8 seeds, against the discounted LQR's 2.31 and 2.73 for the linearised
-    # plant. Every MLP-critic variant we tried: 0/8.
+    # instead of an MLP's fitting error. Its greedy gain at the end, first axis, Kp 2.25-3.19 and Kd
+    # 2.64-3.27 over the 8 seeds, against the discounted LQR's 2.31 and 2.73 for the linearised plant.
+    # Every MLP-critic variant we tried: 0/8.
     critic_form="quadratic",
-    # The greedy policy of a quadratic critic is linear in the state. The paper's MLP actor with the
-    # same critic and inputs: 3/8 at actor lr 1e-4 (two terminate, three end 3-14° off), 0/8 at 1e-3;
-    # unscaled, lr 1e-4, freeze 5,000: 1/8 (its greedy episodes come within 0.3-5° by 10 s, then
-    # drift off with near-zero torque: it learned a torque along the way, not a feedback gain, and
-    # held the target in training only by learning on).
+    # The greedy policy of a quadratic critic is linear in the state. The paper's MLP actor instead
+    # (lr 1e-4): 0/8; its greedy episodes drift off (exploring: they come within 0.3-5° by 10 s, then
+    # drift with near-zero torque: it learned a torque along the way, not a feedback gain).
     actor_form="linear",
-    # The actor does not see q0: cos(θ/2) is 0.985-1 over the manoeuvre, a second bias whose weight
-    # shifts the linear actor's equilibrium. Seeing it (unscaled inputs): 4/8, the actor's Kp at
-    # 0.3-2.2 against its critic's greedy 1.1-5.5, the craft creeping in for 50 s (1.45-3.70° off at
-    # the end); with q0 and q_{1:3} × 5, ω × 2: 7/8; without q0 and × 5, × 2: 8/8 (0.03-0.90°).
+    # The actor does not see q0 = cos(θ/2), 0.985-1 over the manoeuvre: a second bias whose weight
+    # shifts the linear actor's equilibrium. Seeing it: 5/8 (exploring: 5/8 with a 5,000-step freeze,
+    # 4/8 with 20,000, the craft creeping in for 50 s to 1.45-3.70°).
     state_scale=(0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
-    # Frozen for 4 episodes while the critic fits the zero-torque data: at 5,000 steps 5/8 (seeds 1
-    # and 6 tumble within their first episodes and never recover; unscaled inputs).
+    # Frozen for 4 episodes while the critic fits the zero-torque data. 5,000 steps: 8/8 here too; it
+    # mattered while the actor saw q0 (exploring: seeds 1 and 6 tumbled in their first episodes).
     actor_freeze_steps=20_000,
-    # The actor's rate: unscaled inputs with 3e-3: 6/8; 1e-2: 0/8 (6 terminate).
+    # The actor's rate: 3e-3: 4/8 (exploring, with q0 seen: 1e-2, 0/8).
     actor_lr=1e-3,
-    # Its last layer (here its only one) starts at 0: no torque before it has learned one.
+    # Its one layer starts at 0: no torque before it has learned one.
     actor_output_init=0.0,
     # Exploration 0.05 → 0.01 N·m over 100k steps keeps the 46 features excited as the craft settles;
-    # from 0.02 (actor freeze 5,000): 6/8, the same seeds 1 and 6 tumbling.
+    # from 0.02: 6/8 (one run terminating).
     exploration_sigma_start=0.05,
     exploration_sigma_end=0.01,
     exploration_decay_steps=100_000,
-    # No gradient clip to speak of (Adam normalises the step); the RLS forgetting (memory 10,000 steps)
-    # and prior are the defaults, not varied.
+    # No gradient clip to speak of (Adam normalises the step). γ stays the paper's 0.95: 0.99 gives
+    # 1/8 (6 of 8 last episodes terminate). The RLS forgetting (memory 10,000 steps) and prior are the
+    # defaults, not varied.
     grad_clip=1e6,
 )
 

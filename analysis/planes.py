@@ -105,13 +105,16 @@ def streaming_pca_plane(batches: Iterator[np.ndarray], final: np.ndarray) -> Pla
 
 def random_plane(reference: np.ndarray, spec: MLPSpec, seed: int, vectors: np.ndarray | None = None) -> Plane:
     """Filter-normalised random directions (Li et al.): Gaussian, each output row of each weight
-    matrix scaled to the norm of the same row of ``reference``; biases zeroed. ``vectors`` (N, D),
-    if given, are projected onto the plane."""
+    matrix scaled to the norm of the same row of ``reference``; biases zeroed. Where that leaves a
+    direction all zero (a reference whose every weight is 0, e.g. a linear actor that never moved),
+    the Gaussian draw itself, scaled to unit norm, is the direction. ``vectors`` (N, D), if given,
+    are projected onto the plane."""
     rng = np.random.default_rng(seed)
     ref = torch.as_tensor(np.asarray(reference, dtype=np.float32))[None]
     directions = []
     for _ in range(2):
         d = torch.as_tensor(rng.standard_normal(ref.shape[1]).astype(np.float32))[None]
+        raw = d[0].double().numpy().copy()
         for (part_d, weight), (part_r, _) in zip(spec.filters(d), spec.filters(ref)):
             if weight:
                 part_d.mul_(
@@ -119,7 +122,8 @@ def random_plane(reference: np.ndarray, spec: MLPSpec, seed: int, vectors: np.nd
                 )
             else:
                 part_d.zero_()
-        directions.append(d[0].double().numpy())
+        direction = d[0].double().numpy()
+        directions.append(direction if np.any(direction) else raw / np.linalg.norm(raw))
     directions = np.stack(directions)
     if vectors is not None:
         coords = (np.asarray(vectors, np.float64) - reference) @ directions.T / (directions**2).sum(1)

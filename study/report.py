@@ -187,6 +187,16 @@ def _why_it_works(variant: str, runs: list[StudyRun], paper: list[StudyRun]) -> 
         text += f" It has {CRITIC_FORMS[config.critic_form]} and {actor}."
     ours, theirs = _finite(_index(runs, "actor", "anisotropy")), _finite(_index(paper, "actor", "anisotropy"))
     saturation = [_finite([_last(r, "saturation_fraction") for r in rs]) for rs in (runs, paper)]
+    flat = sum(v is None for v in _index(runs, "actor", "anisotropy"))
+    if flat == len(runs) and all(saturation):
+        s, t = float(np.mean(saturation[0])), float(np.mean(saturation[1]))
+        return text + (
+            f" Its actor valley is flat in one direction in {flat}/{len(runs)} runs (a curvature float32 "
+            "cannot resolve at this grid's spacing: as anisotropic as the index can say), and its "
+            f"last-episode torques saturate {s:.1%} (the paper's variants: {t:.1%}): "
+            + ("an anisotropic valley without saturation — not what the paper's explanation predicts."
+               if s < t else "consistent with the paper's explanation.")
+        )  # fmt: skip
     if not (ours and theirs and all(saturation)):
         return text + " Too few finite actor anisotropies to set it beside the paper's explanation."
     a, b = float(np.mean(ours)), float(np.mean(theirs))

@@ -1,4 +1,4 @@
-"""The advantage-replay learner (``remedy``): the batched lockstep learner against the plain autograd
+"""The advantage-replay learner: the batched lockstep learner against the plain autograd
 reference, its exploration noise against the Ornstein–Uhlenbeck law, and its recorded critic."""
 
 from __future__ import annotations

@@ -190,6 +190,19 @@ def test_random_directions_are_filter_normalised():
     assert abs(plane.directions[0] @ plane.directions[1]) < 0.2 * np.linalg.norm(plane.directions[0]) ** 2
 
 
+def test_random_directions_of_an_all_zero_network_are_the_unit_gaussian_draws():
+    """A linear actor that never moved (every weight 0) has no filter norms to scale to: the plane is
+    the unit-norm Gaussian draws, finite, and trajectories project onto it (not NaN)."""
+    spec = MLPSpec([7, 3], "tanh", 0.5, np.ones(7, np.float32))
+    zero = np.zeros(spec.num_params, np.float32)
+    plane = random_plane(zero, spec, seed=7, vectors=np.ones((3, spec.num_params)))
+    np.testing.assert_allclose(np.linalg.norm(plane.directions, axis=1), 1.0)
+    assert np.isfinite(plane.coords).all()
+    # a reference with weights keeps the filter-normalised directions, biases zeroed
+    ref = np.r_[np.ones(21, np.float32), np.zeros(3, np.float32)]
+    assert np.all(random_plane(ref, spec, seed=7).directions[:, 21:] == 0)
+
+
 def test_non_finite_values_are_masked_not_mistaken(tmp_path):
     rng = np.random.default_rng(3)
     w_star = rng.normal(size=10)
@@ -833,8 +846,11 @@ def test_the_report_sets_a_working_variant_beside_the_papers_explanation():
     assert "less anisotropic" in fits and "(mean 4 vs 30)" in fits and "consistent with" in fits
     wedge = _why_it_works("remedy", [run(True, 90.0, 0.0)], paper)
     assert "more anisotropic" in wedge and "not explained by" in wedge
-    flat = _why_it_works("remedy", [run(True, float("nan"), 0.0)], paper)
-    assert "Too few finite actor anisotropies" in flat
+    flat = _why_it_works("remedy", [run(True, None, 0.0), run(True, None, 0.0)], paper)
+    assert "flat in one direction in 2/2" in flat and "0.0% (the paper's variants: 40.0%)" in flat
+    assert "not what the paper's explanation predicts" in flat
+    unknown = _why_it_works("remedy", [run(True, float("nan"), 0.0)], paper)
+    assert "Too few finite actor anisotropies" in unknown
 
 
 def test_a_run_without_an_evaluation_stream_has_no_outcome(tmp_path):
