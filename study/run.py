@@ -215,12 +215,9 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
 
     from tqdm import tqdm
 
-    from agents.train import prepare_kernels, sigterm_as_interrupt
+    from agents.train import learner_key, prepare_kernels, sigterm_as_interrupt
 
     t0 = time.perf_counter()  # training's time includes the compile, as in one process
-    # compiled here once, on a machine's first run, so that the workers load them from numba's cache
-    # (rather than each compiling them, and each saying so)
-    prepare_kernels([a.config for a in agents])
     context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
     episodes_done = context.Queue()
     total_episodes = len(agents) * train["episodes"]
@@ -235,6 +232,12 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     )
     try:
         with sigterm_as_interrupt():
+            # Each learner kind's kernels compiled once, the kinds side by side in the workers (a
+            # machine's first run: ADHDP's ~38 s, the quadratic critic's ~22 s), before any training,
+            # so that every worker then loads them from numba's cache instead of compiling them again.
+            kinds = {learner_key(a.config): a.config for a in agents}.values()
+            for future in [pool.submit(prepare_kernels, [c]) for c in kinds]:
+                future.result()
             pending = {
                 pool.submit(_train_group, [agents[i] for i in group], train): ("train", group)
                 for group in groups
