@@ -142,7 +142,10 @@ def _build(
     from study.views import write_study_rrd
 
     agents = output_paths(work, [VARIANTS[v] for v in variants], seeds)
-    groups = lockstep_groups(len(variants), len(seeds), workers)
+    from agents.train import learner_key
+
+    kinds = [learner_key(VARIANTS[v]) for v in variants]
+    groups = lockstep_groups(len(variants), len(seeds), workers, kinds)
     print(
         f"[1/3] training {len(agents)} runs in lockstep ({len(variants)} variants × {len(seeds)} seeds, "
         f"{episodes} episodes × {steps} steps"
@@ -172,19 +175,33 @@ def _build(
     return result
 
 
-def lockstep_groups(variants: int, seeds: int, workers: int) -> list[list[int]]:
+def lockstep_groups(variants: int, seeds: int, workers: int, kinds=None) -> list[list[int]]:
     """The study's runs (variant-major, as :func:`agents.train.output_paths` orders them) in at most
     ``workers`` lockstep groups, trained in parallel: run (variant i, seed j) goes to group
-    (i + j) mod workers, so each group mixes variants and seeds and the long runs (``remedy`` never
-    terminates) spread evenly. Each group is one lockstep (the learner's rows are independent, but the
-    simulator steps one or two spacecraft on floats and more with numpy, the last bit apart: the runs'
-    numbers are reproducible for the same variants, seeds and workers)."""
+    (i + j) mod workers, so each group mixes variants and seeds and the long runs spread evenly. Each
+    group is one lockstep (the learner's rows are independent, but the simulator steps one or two
+    spacecraft on floats and more with numpy, the last bit apart: the runs' numbers are reproducible
+    for the same variants, seeds and workers).
+
+    ``kinds`` (one per variant: its learner, :func:`agents.train.learner_key`): one process trains
+    the locksteps of different learners one after the other, so with a worker for each kind, each
+    kind's runs get groups of their own — one each, the rest by its share of the runs — and run
+    (i, j) goes to its kind's group (i + j) mod that kind's groups."""
     count = max(1, min(workers, variants * seeds))
-    groups: list[list[int]] = [[] for _ in range(count)]
+    kinds = [None] * variants if kinds is None else list(kinds)
+    distinct = list(dict.fromkeys(kinds))
+    if len(distinct) > count or len(distinct) == 1:
+        distinct, kinds = [None], [None] * variants
+    runs = {k: kinds.count(k) * seeds for k in distinct}
+    shares = {k: 1 for k in distinct}
+    for _ in range(count - len(distinct)):  # the spare workers, one at a time to the most runs per group
+        shares[max(distinct, key=lambda k: runs[k] / shares[k])] += 1
+    groups: dict = {k: [[] for _ in range(shares[k])] for k in distinct}
     for i in range(variants):
         for j in range(seeds):
-            groups[(i + j) % count].append(i * seeds + j)
-    return [g for g in groups if g]
+            own = groups[kinds[i]]
+            own[(i + j) % len(own)].append(i * seeds + j)
+    return [g for k in distinct for g in groups[k] if g]
 
 
 def _in_process(agents, train: dict, options, progress: bool, out: Path):

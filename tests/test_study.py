@@ -48,6 +48,14 @@ def test_lockstep_groups_hold_every_run_once_and_spread_each_variants_seeds():
     assert run.lockstep_groups(5, 1, 2) == [[0, 2, 4], [1, 3]]
     assert run.lockstep_groups(2, 1, 8) == [[0], [1]]  # never an empty group
     assert run.lockstep_groups(3, 2, 1) == [list(range(6))]
+    # the study's kinds: ADHDP's four and remedy's learner, each kind its own groups
+    kinds = ["adhdp"] * 4 + ["quadratic"]
+    assert run.lockstep_groups(5, 1, 2, kinds) == [[0, 1, 2, 3], [4]]
+    assert run.lockstep_groups(5, 1, 1, kinds) == [[0, 1, 2, 3, 4]]  # one worker: one group
+    groups = run.lockstep_groups(5, 8, 4, kinds)  # 32 ADHDP runs get the 2 spare workers
+    assert [len(g) for g in groups] == [11, 11, 10, 8]
+    assert sorted(i for g in groups for i in g) == list(range(40))
+    assert groups[-1] == list(range(32, 40))
 
 
 def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(study, tmp_path):
