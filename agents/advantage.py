@@ -158,9 +158,7 @@ class StackedAdvantageReplay(AgentRows):
         def column(values):
             return torch.tensor(values, dtype=torch.float32)
 
-        self._state_scale = column([c.state_scale or (1.0,) * STATE_DIM for c in configs]).view(
-            self.k, 1, STATE_DIM
-        )
+        self._state_scale = column([c.state_scales for c in configs]).view(self.k, 1, STATE_DIM)
         self._actor_scale = column([c.actor_scale for c in configs]).view(self.k, 1, 1)
         self._gamma = column([c.gamma for c in configs]).view(self.k, 1)
         self._cost_scale = np.array([c.cost_scale for c in configs])

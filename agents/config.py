@@ -124,6 +124,11 @@ class ADHDPConfig:
         return self.critic_form == "advantage"
 
     @property
+    def state_scales(self) -> tuple[float, ...]:
+        """The 7 factors the state is multiplied by before the networks see it (1 without a scale)."""
+        return self.state_scale or (1.0,) * 7
+
+    @property
     def actor_hidden(self) -> int:
         """The actor's hidden width (0: the linear actor)."""
         return 0 if self.actor_form == "linear" else self.hidden

@@ -350,13 +350,19 @@ def _adhdp_update(hidden, learner, step, transition, hyper, outputs):
 
 
 @njit(inline="always", **_JIT)
-def _quadratic_features(x, u, inv_u_max, z, phi):
-    """z = [sign(q0) q_{1:3}, ω, u / u_max] (float64) and its features φ(x, u) into ``phi``."""
+def _quadratic_inputs(x, u, inv_u_max, z):
+    """z = [sign(q0) q_{1:3}, ω, u / u_max] (float64) into ``z``."""
     sign = 1.0 if x[0] >= 0 else -1.0  # q and −q are one attitude
     for i in range(3):
         z[i] = sign * x[1 + i]
         z[3 + i] = x[4 + i]
         z[6 + i] = u[i] * inv_u_max
+
+
+@njit(inline="always", **_JIT)
+def _quadratic_features(x, u, inv_u_max, z, phi):
+    """z (:func:`_quadratic_inputs`) and its features φ(x, u) into ``phi``."""
+    _quadratic_inputs(x, u, inv_u_max, z)
     n = 0
     for i in range(QUADRATIC_IN):
         for j in range(i, QUADRATIC_IN):
@@ -456,7 +462,7 @@ def _quadratic_update(hidden, learner, step, transition, hyper, outputs):
         for a in range(ACTION_DIM):
             a_out[a] = _tanh(a_out[a])
             mean[a] = (a_out[a] * scale) * np.float32(inv_u_max)  # r, rounded as the critic's input
-        _quadratic_features(x[k], mean, 1.0, z, phi)
+        _quadratic_inputs(x[k], mean, 1.0, z)
         for a in range(ACTION_DIM):
             m = 6 + a
             grad, n = 0.0, 0

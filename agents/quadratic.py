@@ -106,7 +106,7 @@ class StackedQuadraticLSTD(StackedADHDP):
         super().__init__(configs, seeds, state=state, noise=noise)
         self.hidden = configs[0].actor_hidden  # what the kernels compute: the actor's (0: linear)
         self.hyper[:, kernels.FORGETTING] = [c.critic_forgetting for c in configs]
-        scale = np.array([c.state_scale or (1.0,) * STATE_DIM for c in configs])
+        scale = np.array([c.state_scales for c in configs])
         self.hyper[:, kernels.STATE_SCALE : kernels.STATE_SCALE + STATE_DIM] = scale
         if (scale != 1.0).any():
             self._input_scale = scale.astype(np.float32)

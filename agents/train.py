@@ -668,7 +668,7 @@ def evaluate_greedy(
     active = np.arange(k)  # rows still in their episode; the batch shrinks as they terminate
     weights = np.ascontiguousarray(actors, dtype=np.float32)
     scale = np.array([c.actor_scale for c in configs])
-    state_scale = np.array([c.state_scale or (1.0,) * STATE_DIM for c in configs], np.float32)
+    state_scale = np.array([c.state_scales for c in configs], np.float32)
     env = SpacecraftBatch(k, task, per_row=per_row)
     x = env.reset()
     mean = np.empty((k, ACTION_DIM), np.float32)
