@@ -65,7 +65,7 @@ class ADHDPConfig:
     #: clip and Adam (= torch ``Adam(weight_decay=λ)``; the paper's "L2 regularization"). "decoupled":
     #: AdamW's weight decay, w_a ← (1 − lr·λ) w_a before each Adam step, outside clip and Adam.
     actor_l2_mode: Literal["loss", "decoupled"] = "loss"
-    #: Effort penalty ρ (issue #15, the paper's "stronger regularisation of control effort"): the
+    #: Effort penalty ρ (the paper's "stronger regularisation of control effort"): the
     #: actor's objective adds ½ ρ ‖π(x) / max_torque‖², in units of the scaled cost.
     effort_penalty: float = 0.0
     #: Saturation barrier μ (the paper's "objective that penalises near-saturation actions"): the
@@ -85,31 +85,14 @@ class ADHDPConfig:
     actor_output_fraction: float = 1.0
     #: Actuator limit (N·m); the actor's tanh output is scaled to it and actions clipped to it.
     max_torque: float = 0.5
-    # --- the advantage-replay learner (issue #15, ``remedy``; agents.advantage) -----------------
     #: What the critic is. "q": one MLP J(x, u) trained online on each step's transition (ADHDP, the
-    #: paper). "advantage": advantage updating (Tallec, Blier & Ollivier, ICML 2019),
-    #: J(x, u) = V(x) + dt·A(x, u) with A(x, u) = Â(x, u) − Â(x, 0), two MLPs (V: 7 → H → H → 1, Â:
-    #: 10 → H → H → 1), trained on minibatches from a replay buffer on the rate-form TD residual
-    #: δ = (y − J(x, u)) / dt, y = c' + γ J̄(x', π(x')); the actor descends Â(x, π(x)) on the same
-    #: minibatch. The fields below apply to this form only. "quadratic": the linear-quadratic critic
-    #: J(x, u) = w · φ(x, u), φ the products z_i z_j (i ≤ j) of z = [sign(q0) q_{1:3}, ω, u / u_max]
-    #: and 1 (46 weights), fitted each step by recursive least-squares TD (Bradtke & Barto 1996) with
-    #: the forgetting factor and prior below; the actor is the paper's, trained as ADHDP's
-    #: (:mod:`agents.quadratic`); ``critic_lr`` and ``tau`` do not apply to it.
-    critic_form: Literal["q", "advantage", "quadratic"] = "q"
-    #: Control period dt (s) of the advantage split and of the OU noise; must equal the task's dt.
-    control_period: float = 0.01
-    #: Transitions the replay buffer holds (the oldest are overwritten).
-    replay_size: int = 100_000
-    #: Transitions per minibatch; one critic and one actor step per environment step.
-    batch_size: int = 64
-    #: Exploration noise correlation time θ⁻¹ (s): Ornstein–Uhlenbeck noise
-    #: n_{t+1} = a n_t + σ √(1 − a²) ε, a = exp(−dt / θ⁻¹), stationary σ the exploration σ above.
-    #: 0: independent draws each step.
-    exploration_correlation_time: float = 0.0
-    #: Per-feature scale of the state [q0, q1, q2, q3, ω1, ω2, ω3] before the networks see it (the
-    #: advantage form: actor and critic; the quadratic critic: the actor only, 0 hides a feature);
-    #: None: unscaled.
+    #: paper). "quadratic": J(x, u) = w · φ(x, u), φ the products z_i z_j (i ≤ j) of
+    #: z = [sign(q0) q_{1:3}, ω, u / u_max] and 1 (46 weights), fitted each step by recursive
+    #: least-squares TD (Bradtke & Barto 1996) with the forgetting factor and prior below; its actor is
+    #: trained as ADHDP's (:mod:`agents.quadratic`); ``critic_lr`` and ``tau`` do not apply to it.
+    critic_form: Literal["q", "quadratic"] = "q"
+    #: Per-feature scale of the state [q0, q1, q2, q3, ω1, ω2, ω3] before the actor sees it (with the
+    #: quadratic critic only; 0 hides a feature); None: unscaled.
     state_scale: tuple[float, ...] | None = None
     # --- the quadratic critic (critic_form "quadratic"; agents.quadratic) ----------------------
     #: RLS forgetting factor λ_f: each step the evidence so far is weighted by λ_f, so the critic
@@ -117,11 +100,6 @@ class ADHDPConfig:
     critic_forgetting: float = 0.9999
     #: The prior's variance δ: P starts as δ·I (weights start at 0), a ridge of 1/δ on the first fits.
     critic_prior: float = 100.0
-
-    @property
-    def advantage(self) -> bool:
-        """Is this the advantage-replay learner (:mod:`agents.advantage`)?"""
-        return self.critic_form == "advantage"
 
     @property
     def state_scales(self) -> tuple[float, ...]:
@@ -189,33 +167,16 @@ class ADHDPConfig:
             raise ValueError("tau must be in (0, 1]")
         if self.actor_every < 1 or self.actor_freeze_steps < 0 or self.hidden < 1:
             raise ValueError("actor_every and hidden must be >= 1, actor_freeze_steps >= 0")
-        if self.critic_form not in ("q", "advantage", "quadratic"):
-            raise ValueError(f"critic_form must be 'q', 'advantage' or 'quadratic', got {self.critic_form!r}")
+        if self.critic_form not in ("q", "quadratic"):
+            raise ValueError(f"critic_form must be 'q' or 'quadratic', got {self.critic_form!r}")
         if not (0 < self.critic_forgetting <= 1 and 0 < self.critic_prior < math.inf):
             raise ValueError("critic_forgetting must be in (0, 1], critic_prior positive and finite")
         if self.state_scale is not None:
             object.__setattr__(self, "state_scale", tuple(float(v) for v in self.state_scale))
             if len(self.state_scale) != 7 or not all(math.isfinite(v) for v in self.state_scale):
                 raise ValueError("state_scale must have 7 finite entries (q0, q1, q2, q3, w1, w2, w3)")
-        if self.advantage:
-            if self.replay_size < 1 or self.batch_size < 1:
-                raise ValueError("replay_size and batch_size must be >= 1")
-            if not (self.control_period > 0 and 0 <= self.exploration_correlation_time < math.inf):
-                raise ValueError("control_period must be positive, exploration_correlation_time finite, >= 0")
-            unsupported = [
-                name
-                for name in ("tps", "actor_l2", "effort_penalty", "saturation_penalty")
-                if getattr(self, name)
-            ]
-            if unsupported or self.critic_loss != "mse":
-                raise ValueError(
-                    "critic_form 'advantage' trains on ½δ² without TPS, L2 or penalties "
-                    f"(set: {unsupported or 'critic_loss'})"
-                )
-        elif self.exploration_correlation_time:
-            raise ValueError("exploration_correlation_time needs critic_form 'advantage'")
-        elif self.state_scale is not None and not self.quadratic:
-            raise ValueError("state_scale needs critic_form 'advantage' or 'quadratic'")
+        if self.state_scale is not None and not self.quadratic:
+            raise ValueError("state_scale needs critic_form 'quadratic'")
         if self.actor_form not in ("mlp", "linear"):
             raise ValueError(f"actor_form must be 'mlp' or 'linear', got {self.actor_form!r}")
         if self.actor_form == "linear" and not self.quadratic:
@@ -240,117 +201,27 @@ _STABLE = dict(
     actor_l2=0.1,
 )
 
-#: ``two-timescale`` (issue #15, ``remedy`` until the quadratic critic): the stabilised variant
-#: changed where the diagnosis pointed, field by field. The most stable MLP-critic learner we found,
-#: NOT one that meets the issue's success criterion: on the paper's protocol, seeds 0-7, its greedy
-#: evaluation episode never terminated and never saturated (8/8), ended with ‖ω‖ ≤ 0.015 rad/s, but
-#: 14-35° from the target (0/8 successes; the start is 20°): it learns to hold still, not to
-#: regulate. The evidence for each field (8 seeds unless stated):
-_TWO_TIMESCALE = dict(
-    _STABLE,
-    # λ = 0: with λ > 0 under Adam the actor's first two layers decay to exactly zero and its Jacobian
-    # with respect to every state input is 0 from ~26k steps on (a constant torque; 4 seeds each at
-    # λ = 0.1 and 0.01); the L2 pull beats the critic's small gradient in most parameters.
-    actor_l2=0.0,
-    # The untrained actor (PyTorch's init) commands a state-independent ~0.07 N·m at the start state
-    # (seed 0: [-0.068, -0.011, -0.016]) that spins the craft off during the 10k-step freeze; 0.02
-    # (DDPG's small last layer) starts it at ~0.001 N·m.
-    actor_output_init=0.02,
-    # ½ρ‖u/u_max‖², ρ = 1: where the critic's ∂J/∂u is mostly its own error, the actor is held near zero
-    # torque instead of following that error into a bias. Not separated from the rest: at γ = 0.95
-    # with λ = 0 it alone gives 1/8 surviving greedy episodes, as λ = 0.1 without it does.
-    effort_penalty=1.0,
-    # γ = 0.99 per 0.01 s step looks ~1 s ahead instead of 0.2 s: the true ∂Q/∂u at the start grows
-    # from 0.14 to 3.6 per N·m (finite differences, fidelity-audit.md); cost ÷ 100 keeps J ~ 1 (Huber).
-    gamma=0.99,
-    cost_scale=100.0,
-    # Two timescales: a critic 3x faster, an actor 30x slower and frozen for 50k steps, so the actor
-    # follows a critic that has caught up with it. With cost ÷ 100: 8/8 greedy episodes survive;
-    # the same without these four (cost ÷ 10): 3/8.
-    critic_lr=3e-3,
-    actor_lr=3e-6,
-    actor_freeze_steps=50_000,
-)
-
-#: ``remedy`` (issue #15): ADHDP with a linear-quadratic critic fitted by recursive least-squares TD
-#: and a linear actor (:mod:`agents.quadratic`); everything else is the paper's (γ = 0.95, no cost
-#: scaling, Gaussian exploration, one online update per step, Adam on the actor through ∂J/∂u).
-#: On the paper's protocol, seeds 0-7, its greedy evaluation episode met the success criterion on
-#: 8/8 seeds (final error 0.05-0.83°, ‖ω‖ ≤ 1.5e-4 rad/s, no saturation). The evidence for each field
-#: (``examples/remedy.toml``: one field changed from this setting, 8 seeds, the full protocol;
-#: "exploring": the runs before it, docs/fidelity.md):
+#: ``remedy``: ADHDP with a linear-quadratic critic fitted by recursive least-squares TD and a linear
+#: actor (:mod:`agents.quadratic`); everything else is the paper's (γ = 0.95, no cost scaling,
+#: Gaussian exploration, one online update per step, Adam on the actor through ∂J/∂u). What each
+#: choice was measured to do is in docs/fidelity.md ("remedy").
 _REMEDY = dict(
-    # J = w · φ(x, u), φ the products of [q_{1:3}, ω, u/u_max]: near the target the problem is linear-
-    # quadratic and its action-value exactly quadratic, so ∂J/∂u comes from 46 least-squares weights
-    # instead of an MLP's fitting error. Its greedy gain at the end, first axis, Kp 2.25-3.19 and Kd
-    # 2.64-3.27 over the 8 seeds, against the discounted LQR's 2.31 and 2.73 for the linearised plant.
-    # Every MLP-critic variant we tried: 0/8.
+    # The action-value of a linear plant with a quadratic cost is a quadratic form: fit it exactly.
     critic_form="quadratic",
-    # The greedy policy of a quadratic critic is linear in the state. The paper's MLP actor instead
-    # (lr 1e-4): 0/8; its greedy episodes drift off (exploring: they come within 0.3-5° by 10 s, then
-    # drift with near-zero torque: it learned a torque along the way, not a feedback gain).
+    # The greedy policy of a quadratic critic is linear in the state.
     actor_form="linear",
-    # The actor does not see q0 = cos(θ/2), 0.985-1 over the manoeuvre: a second bias whose weight
-    # shifts the linear actor's equilibrium. Seeing it: 5/8 (exploring: 5/8 with a 5,000-step freeze,
-    # 4/8 with 20,000, the craft creeping in for 50 s to 1.45-3.70°).
+    # The actor does not see q0 = cos(θ/2) ≈ 1, which would act as a second bias.
     state_scale=(0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
-    # Frozen for 4 episodes while the critic fits the zero-torque data. 5,000 steps: 8/8 here too; it
-    # mattered while the actor saw q0 (exploring: seeds 1 and 6 tumbled in their first episodes).
+    # Frozen for 4 episodes while the critic fits the zero-torque data.
     actor_freeze_steps=20_000,
-    # The actor's rate: 3e-3: 4/8 (exploring, with q0 seen: 1e-2, 0/8).
     actor_lr=1e-3,
     # Its one layer starts at 0: no torque before it has learned one.
     actor_output_init=0.0,
-    # Exploration 0.05 → 0.01 N·m over 100k steps keeps the 46 features excited as the craft settles;
-    # from 0.02: 6/8 (one run terminating).
+    # Enough exploration to keep the 46 features excited as the craft settles.
     exploration_sigma_start=0.05,
     exploration_sigma_end=0.01,
     exploration_decay_steps=100_000,
-    # No gradient clip to speak of (Adam normalises the step). γ stays the paper's 0.95: 0.99 gives
-    # 1/8 (6 of 8 last episodes terminate). The RLS forgetting (memory 10,000 steps) and prior are the
-    # defaults, not varied.
-    grad_clip=1e6,
-)
-
-#: ``advantage-replay`` (issue #15): advantage updating with experience replay (:mod:`agents.advantage`),
-#: the package's form of the prototype that regulated on 5/8 seeds (docs/fidelity.md). It does NOT
-#: reproduce it: on the paper's protocol its actor saturates within a few thousand steps of its freeze
-#: and every greedy episode terminates (docs/fidelity.md has the measurements). The evidence for
-#: each field:
-_ADVANTAGE_REPLAY = dict(
-    # J = V(x) + dt·A(x, u): at dt = 0.01 s an MLP Q(x, u)'s action gradient is mostly its own error
-    # (an O(dt) signal); A makes it O(1).
-    critic_form="advantage",
-    # Replay: online, one transition per step, V's ω-gradient is not learned (prototype: V vs the true
-    # value, correlation −0.6…+0.67); with a 1e5 buffer and minibatches of 64 it is.
-    replay_size=100_000,
-    batch_size=64,
-    # γ = exp(−dt / 1 s): the manoeuvre takes seconds; the paper's 0.95 looks 0.2 s ahead.
-    gamma=0.99,
-    # c' = c · dt: the TD residual in rate form (y and J are time integrals of the cost, ~1).
-    cost_scale=100.0,
-    # Bootstrap from the online critic. With white noise of 0.15 N·m and the actor frozen, the
-    # critic's ∂J/∂u at the start state after 5,000 steps was at cosine −0.96…+0.55 to the truth with
-    # a Polyak target (τ = 0.005), −0.05…+1.0 without (at 20,000 steps −0.56…+0.67 and −0.79…+0.96).
-    target_network=False,
-    # White exploration noise, 0.05 → 0.02 N·m over 50k steps (the paper's stabilised schedule): it
-    # leaves the craft near its start (every frozen-actor episode ran its 5,000 steps), u ⊥ x, and the
-    # critic's ∂J/∂u at the start reached cosine 0.95–1.0 on 7/8 seeds by 50k steps (0.34 on one).
-    # OU noise of 0.15 N·m (0.3 s) tumbled the craft in ~1,000 steps.
-    exploration_sigma_start=0.05,
-    exploration_sigma_end=0.02,
-    exploration_decay_steps=50_000,
-    # Two timescales, as ``remedy``: the actor frozen until the critic has its action gradient (50k
-    # steps, 10 episodes), then one step per environment step at 3e-6; its last layer starts at 0 (no
-    # state-independent initial torque). At 1e-4 and 1e-5 it saturated within 5–25k steps of its start.
-    actor_lr=3e-6,
-    actor_freeze_steps=50_000,
-    actor_every=1,
-    actor_output_init=0.0,
-    # Inputs of order 1: the quaternion's vector part × 5 (0.17 at the 20° start), ω × 2; q0 (≈ 1, a
-    # constant in practice) left out.
-    state_scale=(0.0, 5.0, 5.0, 5.0, 2.0, 2.0, 2.0),
-    # Effectively no gradient clip (a norm of 1e6): Adam normalises the rate-form gradients anyway.
+    # No gradient clip to speak of: Adam normalises the step.
     grad_clip=1e6,
 )
 
@@ -367,10 +238,8 @@ VARIANTS: dict[str, ADHDPConfig] = {
     ),
     "stabilized": ADHDPConfig(name="stabilized", cost_scale=10.0, critic_loss="huber", **_STABLE),
     "remedy": ADHDPConfig(name="remedy", **_REMEDY),
-    "two-timescale": ADHDPConfig(name="two-timescale", critic_loss="huber", **_TWO_TIMESCALE),
-    "advantage-replay": ADHDPConfig(name="advantage-replay", **_ADVANTAGE_REPLAY),
 }
 
 #: What ``all`` trains (``landscape train --variant all``, ``landscape study``): the paper's four and
-#: ``remedy``. ``advantage-replay`` runs by name: it is 39-54x slower per agent-step and not a success.
+#: ``remedy``.
 DEFAULT_VARIANTS: tuple[str, ...] = ("basic", "target", "stabilized-tps", "stabilized", "remedy")

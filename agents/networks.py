@@ -69,34 +69,10 @@ class _MLP(nn.Module):
         return self.out(torch.tanh(self.fc2(torch.tanh(self.fc1(z)))))
 
 
-class AdvantageCritic(nn.Module):
-    """The advantage-form critic (advantage updating, Tallec et al. 2019):
-    J(x, u) = V(s ⊙ x) + dt · (Â([s ⊙ x, u / u_max]) − Â([s ⊙ x, 0])), s the state scale.
-
-    Its flat vector is V's parameters, then Â's (``named_parameters`` order). The recordings store
-    this module as a network program (:func:`analysis.programs.export_program`), so the analyzers
-    evaluate exactly this function."""
-
-    def __init__(self, hidden: int, max_torque: float, dt: float, state_scale=None) -> None:
-        super().__init__()
-        self.value = _MLP(layer_sizes("value", hidden))
-        self.advantage = _MLP(layer_sizes("critic", hidden))
-        scale = [1.0] * STATE_DIM if state_scale is None else list(state_scale)
-        self.register_buffer("state_scale", torch.tensor(scale, dtype=torch.float32))
-        self.register_buffer("inv_max_torque", torch.tensor(1.0 / max_torque, dtype=torch.float32))
-        self.register_buffer("dt", torch.tensor(dt, dtype=torch.float32))
-
-    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        xs = x * self.state_scale
-        a = self.advantage(torch.cat([xs, u * self.inv_max_torque], dim=-1))
-        a0 = self.advantage(torch.cat([xs, torch.zeros_like(u)], dim=-1))
-        return (self.value(xs) + self.dt * (a - a0)).squeeze(-1)
-
-
 class QuadraticCritic(nn.Module):
     """The quadratic critic (:mod:`agents.quadratic`): J(x, u) = Σ_{i≤j} w_ij z_i z_j + b with
     z = [sign(q0) q_{1:3}, ω, u / u_max] (sign(0) = 1). Its flat vector is ``weight`` (the 45 w_ij,
-    row-major upper triangle), then ``bias``. Recorded as a network program, as the advantage form."""
+    row-major upper triangle), then ``bias``. Recorded as a network program."""
 
     def __init__(self, max_torque: float) -> None:
         super().__init__()
@@ -118,12 +94,10 @@ class QuadraticCritic(nn.Module):
 
 
 def layer_sizes(kind: str, hidden: int) -> list[int]:
-    """Widths from input to output of ``kind`` ("actor"; "critic" or "target_critic"; "value", the
-    advantage form's V(x)). An actor with ``hidden`` 0 is one linear layer."""
+    """Widths from input to output of ``kind`` ("actor"; "critic" or "target_critic"). An actor with
+    ``hidden`` 0 is one linear layer."""
     if kind == "actor":
         return [STATE_DIM, hidden, hidden, ACTION_DIM] if hidden else [STATE_DIM, ACTION_DIM]
-    if kind == "value":
-        return [STATE_DIM, hidden, hidden, 1]
     return [STATE_DIM + ACTION_DIM, hidden, hidden, 1]
 
 

@@ -22,12 +22,6 @@ def agent_generator(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
 
 
-def replay_generator(seed: int) -> np.random.Generator:
-    """The generator that draws an agent's replay minibatch indices (a third child of its seed's
-    ``SeedSequence``, independent of the exploration and TPS streams)."""
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed).spawn(3)[2]))
-
-
 class NoiseStream:
     """One agent's Gaussian draws for exploration and TPS noise.
 

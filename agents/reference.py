@@ -8,15 +8,13 @@ online ADHDP update.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from agents.config import ADHDPConfig
-from agents.networks import Actor, AdvantageCritic, Critic, QuadraticCritic, initial_parameters
-from agents.noise import NoiseStream, agent_generator, replay_generator
+from agents.networks import Actor, Critic, QuadraticCritic, initial_parameters
+from agents.noise import NoiseStream, agent_generator
 
 
 class ReferenceADHDP:
@@ -179,111 +177,6 @@ class ReferenceQuadraticLSTD(ReferenceADHDP):
     def vectors(self) -> dict[str, np.ndarray]:
         """The actor's flat float32 vector and the critic's weights rounded to float32."""
         return {"actor": _vectors(self)["actor"], "critic": self.weights.astype(np.float32)}
-
-
-class ReferenceAdvantageReplay:
-    """One advantage-replay agent (``critic_form="advantage"``, :mod:`agents.advantage`) written
-    plainly: torch modules, autograd, ``torch.optim.Adam``, a list as the replay buffer."""
-
-    def __init__(self, config: ADHDPConfig, seed: int) -> None:
-        self.config = c = config
-        gen = agent_generator(seed)
-        self.actor = Actor(c.hidden, c.actor_scale, c.state_scale)
-        self.critic = AdvantageCritic(c.hidden, c.max_torque, c.control_period, c.state_scale)
-        torch.nn.utils.vector_to_parameters(
-            initial_parameters("actor", c.hidden, gen, c.actor_output_init), self.actor.parameters()
-        )
-        value = initial_parameters("value", c.hidden, gen)
-        torch.nn.utils.vector_to_parameters(
-            torch.cat([value, initial_parameters("critic", c.hidden, gen)]), self.critic.parameters()
-        )
-        self.target = AdvantageCritic(c.hidden, c.max_torque, c.control_period, c.state_scale)
-        self.target.load_state_dict(self.critic.state_dict())
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.critic_lr)
-        self.noise = NoiseStream(seed)
-        self.replay = replay_generator(seed)
-        self.buffer: list[tuple] = []
-        self.position = 0
-        self.exploration = np.zeros(3)
-
-    def act(self, state: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray]:
-        """Torque to apply at ``state`` (actor + OU or white noise, clipped), and the noise."""
-        c = self.config
-        keep = (
-            math.exp(-c.control_period / c.exploration_correlation_time)
-            if c.exploration_correlation_time
-            else 0.0
-        )
-        fresh = c.exploration_sigma(step) * math.sqrt(1 - keep * keep) * self.noise.next("explore")
-        self.exploration = keep * self.exploration + fresh
-        with torch.no_grad():
-            mean = self.actor(torch.as_tensor(state, dtype=torch.float32)[None])[0].double().numpy()
-        return np.clip(mean + self.exploration, -c.max_torque, c.max_torque), self.exploration.copy()
-
-    def step(self, state, action, cost: float, next_state, terminal: bool, step: int) -> dict[str, float]:
-        """Store the transition, then one critic step (and maybe one actor step) on a minibatch."""
-        c = self.config
-        scaled_cost = cost / c.cost_scale
-        f32 = np.float32
-        transition = (
-            np.asarray(state, f32), np.asarray(action, f32), f32(scaled_cost), np.asarray(next_state, f32),
-            f32(terminal),
-        )  # fmt: skip
-        if len(self.buffer) < c.replay_size:
-            self.buffer.append(transition)
-        else:
-            self.buffer[self.position] = transition
-        own = self.position
-        self.position = (self.position + 1) % c.replay_size
-        picks = [*self.replay.integers(0, len(self.buffer), c.batch_size), own]
-        x, u, cost_b, x_next, term = (
-            torch.as_tensor(np.stack(col)) for col in zip(*(self.buffer[i] for i in picks))
-        )
-
-        # TD target y = c' + γ (1 − terminal) J̄(x', π(x')).
-        with torch.no_grad():
-            target = cost_b + c.gamma * (1 - term) * (self.target if c.target_network else self.critic)(
-                x_next, self.actor(x_next)
-            )
-        # Critic: ½ mean δ², δ = (y − J(x, u)) / dt, over the minibatch (not the own transition).
-        value = self.critic(x, u)
-        delta = (target - value) / c.control_period
-        critic_loss = 0.5 * delta[:-1].square().mean()
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic.advantage.out.bias.grad.zero_()  # it cancels in J (Â(x, u) − Â(x, 0))
-        torch.nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip)
-        self.critic_opt.step()
-        if c.target_network:
-            with torch.no_grad():
-                for p_target, p in zip(self.target.parameters(), self.critic.parameters()):
-                    p_target.lerp_(p, c.tau)
-        else:
-            self.target.load_state_dict(self.critic.state_dict())
-
-        # Actor: the rate-form cost of its action, mean Â(x, π(x)), under the updated critic.
-        actor_updated = c.actor_updates_at(step)
-        if actor_updated:
-            xs = x[:-1] * self.critic.state_scale
-            u_pi = self.actor(x[:-1])
-            actor_loss = self.critic.advantage(torch.cat([xs, u_pi / c.max_torque], dim=-1)).mean()
-            self.actor_opt.zero_grad()
-            actor_loss.backward()
-            self.critic_opt.zero_grad()
-            torch.nn.utils.clip_grad_norm_(self.actor.parameters(), c.grad_clip)
-            self.actor_opt.step()
-        return {
-            "td_error": float(target[-1]) - float(value.detach()[-1]),
-            "td_target": float(target[-1]),
-            "critic_value": float(value.detach()[-1]),
-            "scaled_cost": scaled_cost,
-            "actor_updated": actor_updated,
-        }
-
-    def vectors(self) -> dict[str, np.ndarray]:
-        """Flat float32 parameter vectors (torch parameter order): actor, critic [V, Â], target."""
-        return _vectors(self)
 
 
 def _vectors(agent) -> dict[str, np.ndarray]:

@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents import advantage, kernels, quadratic
+from agents import kernels, quadratic
 from agents.config import ADHDPConfig
-from agents.networks import AdvantageCritic, QuadraticCritic, layout
+from agents.networks import QuadraticCritic, layout
 from agents.stacked import StackedADHDP, compile_kernels
 from agents.views import adhdp_views
 from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
@@ -62,7 +62,7 @@ EPISODE_FIELDS = [
     FieldSpec("mean_td"),
     FieldSpec("std_td"),
 ]
-#: The greedy evaluation episode after training (issue #15): the actor's own torque, no noise, no
+#: The greedy evaluation episode after training: the actor's own torque, no noise, no
 #: learning, from the paper's start state, recorded as stream ``evaluation`` at global steps after the
 #: last training step (episode = the number of training episodes). As in ``train``, record t is the
 #: transition x_t → x_{t+1}: ``attitude_error`` and ``angular_rate`` (‖ω‖) are those of x_{t+1}.
@@ -165,8 +165,6 @@ def training_loss(config: ADHDPConfig, network: str) -> dict:
     r = π(x) / max_torque: ½ ρ ‖r‖² + ½ μ Σ max(0, |r| − margin)² per sample."""
     if network == "actor":
         loss = {"kind": "critic_value", "l2": config.actor_l2}
-        if config.advantage:  # trained on mean Â(x, π(x)) = (J(x, π(x)) − V(x)) / dt + Â(x, 0)
-            loss["trained_scale"] = 1.0 / config.control_period
         if config.actor_l2_mode != "loss":
             loss["l2_mode"] = config.actor_l2_mode
         if config.effort_penalty or config.saturation_penalty:
@@ -177,8 +175,6 @@ def training_loss(config: ADHDPConfig, network: str) -> dict:
                 saturation_margin=config.saturation_margin,
             )
         return loss
-    if config.advantage:  # trained on ½((y − J)/dt)²: the same surface times 1/dt²
-        return {"kind": "half_squared", "trained_scale": 1.0 / config.control_period**2}
     if config.quadratic:  # the TD fixed point of ½e² over all transitions so far, by least squares
         return {
             "kind": "half_squared",
@@ -224,7 +220,7 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
     if options.evaluate:
         rec.add_step_stream("evaluation", EVALUATION_FIELDS)
     for name in networks:
-        if (c.advantage or c.quadratic) and name != "actor":
+        if c.quadratic and name != "actor":
             kind_layout = critic_program_layout(c, name)
             if kind_layout["program"] not in rec.attachments:  # one program for critic and target
                 rec.add_attachment(kind_layout["program"], "application/json", critic_program(c))
@@ -239,21 +235,17 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
 
 #: How each critic form that is recorded as a program computes J (the layout's ``form``).
 CRITIC_FORMS = {
-    "advantage": "advantage: J(x, u) = V(s*x) + dt * (A([s*x, u/max_torque]) - A([s*x, 0]))",
     "quadratic": "quadratic: J(x, u) = sum_{i<=j} w_ij z_i z_j + b, z = [sign(q0) q1..q3, w, u/max_torque]",
 }
 
 
 @functools.cache
 def critic_program(config: ADHDPConfig) -> bytes:
-    """The advantage-form or quadratic critic J(x, u) as a network program (JSON;
+    """The quadratic critic J(x, u) as a network program (JSON;
     :mod:`analysis.programs`): the function the analyzers evaluate at each critic vector."""
     from analysis.programs import export_program
 
-    if config.quadratic:
-        module = QuadraticCritic(config.max_torque)
-    else:
-        module = AdvantageCritic(config.hidden, config.max_torque, config.control_period, config.state_scale)
+    module = QuadraticCritic(config.max_torque)
     program = export_program(module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic")
     return json.dumps(program, separators=(",", ":")).encode()
 
@@ -279,14 +271,11 @@ def critic_program_layout(config: ADHDPConfig, name: str) -> dict:
 LEARNERS = {
     None: StackedADHDP,
     "quadratic": quadratic.StackedQuadraticLSTD,
-    "advantage": advantage.StackedAdvantageReplay,
 }
 
 
 def learner_key(config: ADHDPConfig) -> tuple | None:
     """Agents with equal keys train in one lockstep (None: ADHDP's compiled learner)."""
-    if config.advantage:
-        return ("advantage", *advantage.lockstep_key(config))
     if config.quadratic:
         return quadratic.lockstep_key(config)
     return None
@@ -367,12 +356,13 @@ def prepare_kernels(configs: Sequence[ADHDPConfig]) -> None:
     notice = threading.Timer(
         1.0,
         lambda: print(
-            "compiling the learner's kernels for this machine (first run only, ~35 s) ...", file=sys.stderr
+            "compiling the learner's kernels for this machine (first run only, about a minute) ...",
+            file=sys.stderr,
         ),
     )
     notice.start()
     try:
-        for config in {learner_key(c): c for c in configs}.values():  # the advantage learner is torch
+        for config in {learner_key(c): c for c in configs}.values():
             compile_kernels(config, quadratic.StackedQuadraticLSTD if config.quadratic else None)
     finally:
         notice.cancel()
@@ -380,19 +370,12 @@ def prepare_kernels(configs: Sequence[ADHDPConfig]) -> None:
 
 def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
     task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
-    # One torque limit (one simulator); one hidden size for the networks of ADHDP and advantage agents.
+    # One torque limit (one simulator); one hidden size for the ADHDP agents' networks.
     sizes = {a.config.hidden for a in agents if not a.config.quadratic}
     if len({a.config.max_torque for a in agents}) != 1 or len(sizes) > 1:
         raise ValueError("agents trained together must share hidden size and max_torque")
-    for agent in agents:
-        if agent.config.advantage and agent.config.control_period != task.dt:
-            raise ValueError(
-                f"{agent.label}: control_period {agent.config.control_period} != the task's dt {task.dt}"
-            )
     prepare_kernels([a.config for a in agents])
-    # One lockstep per learner (ADHDP's; the quadratic critic's; the advantage-replay one per buffer
-    # shape), in turn. (One batch of spacecraft for all of them, each learner on its rows, measured no
-    # faster: 93 s against 102 s for the default study, 251 s against 239 s for 8 seeds.)
+    # One lockstep per learner (ADHDP's, the quadratic critic's), in turn.
     keys = [learner_key(a.config) for a in agents]
     groups = [[i for i, k in enumerate(keys) if k == key] for key in dict.fromkeys(keys)]
     summaries = [RunSummary(a.label, a.path) for a in agents]

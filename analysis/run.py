@@ -544,7 +544,7 @@ def _checkpoint_set_text(a: RunAnalysis) -> str:
 
 
 def _evaluation_line(e: dict) -> str:
-    """The greedy evaluation episode's outcome, against issue #15's success criteria."""
+    """The greedy evaluation episode's outcome, against the success criteria."""
     c = trajectories.SuccessCriteria()
     ended = "terminated" if e["terminated"] else "not terminated"
     return (

@@ -175,7 +175,7 @@ EVALUATION_STREAM = "evaluation"
 
 @dataclass(frozen=True)
 class SuccessCriteria:
-    """When a greedy evaluation episode counts as a success (issue #15): at its end the attitude error
+    """When a greedy evaluation episode counts as a success: at its end the attitude error
     and ‖ω‖ are below these, it did not terminate, and fewer than this fraction of its torque
     components were at the limit (|u| ≥ the recorded saturation threshold × the limit)."""
 

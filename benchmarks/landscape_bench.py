@@ -56,7 +56,7 @@ BLOCK = 5000  # steps recorded per call
 RUN_STEPS, RUN_CHECKPOINTS = 500_000, 1_100  # a paper-shaped run
 TD3_OBS, TD3_ACT, TD3_HIDDEN = 3, 1, 256  # CleanRL's TD3 critic at Pendulum-v1's sizes
 TD3_RES, TD3_SAMPLES = 21, 2048  # its grid: small enough that the per-point loop stays short
-TIMELINE = 20  # landscapes along training in the long analyze (issue #13)
+TIMELINE = 20  # landscapes along training in the long analyze
 
 
 def best(fn, repeat=5) -> float:
@@ -328,7 +328,7 @@ def main() -> None:
             f"per-point loop {loop_s:.2f} s ({evals / loop_s / 1e6:.2f} M/s)"
         )
         print(
-            f"  analyzer vs the per-point loop: {loop_s / grid_s:.2f}x faster (issue #13's target >= 4x); "
+            f"  analyzer vs the per-point loop: {loop_s / grid_s:.2f}x faster (target >= 4x); "
             f"the algebra vs the analyzer's default: {grid_s / algebra_s:.2f}x"
         )
         print(

@@ -19,7 +19,7 @@ Off and on run in alternating blocks of ``--block-steps`` steps on the same agen
 (this machine's speed drifts by tens of percent within a minute), with the median beside it. Torch
 runs on one intra-op thread (``torch.set_num_threads(1)``, the example's default) with
 ``torch.use_deterministic_algorithms(True)`` (also its default); the recorder's writer threads run
-beside it. Target (issue #12): overhead <= 10 % of the TD3 step.
+beside it. Target: overhead <= 10 % of the TD3 step.
 
 Run: python benchmarks/recorder_bench.py [--blocks N] [--block-steps N]
 """

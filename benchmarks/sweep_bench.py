@@ -9,7 +9,7 @@ The trials: 2 variants (target, stabilized) × 2 critic learning rates × 2 seed
 ``--rate-steps`` steps after a warm-up, the median of 3 interleaved rounds), the measurement behind
 ``[resources] lockstep``'s default. Then prints, for each way of running the trials, the wall time
 and the throughput in agent-steps per second (training steps of all trials / wall time, analysis
-included), the scaling ratio 2 workers / 1 worker (issue #14's target: ≥ 1.7×) end to end and over the
+included), the scaling ratio 2 workers / 1 worker (target: ≥ 1.7×) end to end and over the
 trials' span (first start to last end, from the manifest: without Ray's start, its workers' imports
 and its stop), the ratio lockstep / one trial per task (groups by the default rule,
 ``sweep.run.lockstep_size``), Ray's fixed cost per

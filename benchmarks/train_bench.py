@@ -5,7 +5,7 @@ Fast: agents.train with telemetry on at default granularity (scalars every step,
 steps and at episode ends), MCAP + .rrd, for one agent and for K agents in lockstep; also K agents
 with MCAP only. Steady-state rates (the first 200 steps, start-up included, are not timed).
 
-Targets (issue #4): one agent >= 10x the baseline; stacked agents >= 40k agent-steps/s.
+Targets: one agent >= 10x the baseline; stacked agents >= 40k agent-steps/s.
 Run: python benchmarks/train_bench.py [--steps N] [--k 32]
 """
 

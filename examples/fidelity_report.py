@@ -1,5 +1,5 @@
 """Which reading of the paper reproduces which of its findings: a table from a finished sweep of
-``examples/fidelity.toml`` (issue #15), read from each trial's analysis (.npz) and the manifest.
+``examples/fidelity.toml``, read from each trial's analysis (.npz) and the manifest.
 
     landscape sweep examples/fidelity.toml --out runs/fidelity
     python examples/fidelity_report.py examples/fidelity.toml runs/fidelity > runs/fidelity/fidelity.md

@@ -168,7 +168,6 @@ def _landscape_lines(result: StudyResult) -> list[str]:
 #: What each critic form of ``agents.ADHDPConfig`` is, in the report's words.
 CRITIC_FORMS = {
     "q": "an MLP critic trained online",
-    "advantage": "an advantage-form critic trained from a replay buffer",
     "quadratic": "a quadratic critic fitted by recursive least-squares TD",
 }
 

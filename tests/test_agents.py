@@ -54,9 +54,7 @@ def _modules(vectors, config):
     return actor, critic, target
 
 
-@pytest.mark.parametrize(
-    "variant", [v for v, c in VARIANTS.items() if c.critic_form == "q"]
-)  # advantage-replay: test_advantage.py
+@pytest.mark.parametrize("variant", [v for v, c in VARIANTS.items() if c.critic_form == "q"])
 def test_fast_update_equals_the_autograd_reference(variant):
     _assert_fast_equals_reference(_quick(VARIANTS[variant]))
 

@@ -85,20 +85,3 @@ def test_the_twin_critic_on_request(td3_run, tmp_path):
     missing = analyze(tmp_path / "none.rrd", "--critic", "critic3")
     assert missing.returncode == 2 and "critic3" in missing.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "none.rrd").exists()
-
-
-def test_the_advantage_probe_prints_its_diagnostics():
-    import re
-
-    out = subprocess.run(
-        [sys.executable, "examples/advantage_probe.py", "--seeds", "0,1", "--steps", "300", "--every", "150",
-         "batch_size=8"],
-        capture_output=True, text=True, timeout=300, cwd=Path(__file__).parents[1],
-    )  # fmt: skip
-    assert out.returncode == 0, out.stderr
-    lines = out.stdout.splitlines()
-    assert [line.split()[1] for line in lines] == ["150", "300"]
-    for line in lines:
-        cosines = [float(c) for c in re.search(r"truth\) \[(.*?)\]", line).group(1).split(",")]
-        assert len(cosines) == 2 and all(-1 <= c <= 1 for c in cosines)
-        assert line.count("°/") == 2  # two greedy episodes that held on (the actor is still frozen)

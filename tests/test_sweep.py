@@ -171,10 +171,10 @@ def test_a_changed_sweep_file_or_a_rerun_without_resume_is_refused(swept, capsys
         ("variants = ['basic']\n[resources]\nlockstep = 'auto'", "resources.lockstep"),
         ("[[trial]]\ntau = 0.1", "trial[0].variant"),
         ("[[trial]]\nvariant = 'basic'\ntau = [0.1, 0.2]", "trial[0].tau"),
-        ("[[trial]]\nvariant = 'advantage-replay'\nstate_scale = 2.0", "trial[0].state_scale"),
+        ("[[trial]]\nvariant = 'remedy'\nstate_scale = 2.0", "trial[0].state_scale"),
         ("[[trial]]\nvariant = 'remedy'\nstate_scale = [[1, 2]]", "trial[0].state_scale"),
         ("[[trial]]\nvariant = 'remedy'\nstate_scale = [1, 'a']", "trial[0].state_scale"),
-        ("variants = ['advantage-replay']\n[grid]\nstate_scale = [[1, 2]]", "grid: state_scale"),
+        ("variants = ['remedy']\n[grid]\nstate_scale = [[1, 2]]", "grid: state_scale"),
         ("variants = ['basic'", "not valid TOML"),
     ],
 )
