@@ -25,8 +25,8 @@ import math
 import numpy as np
 from numba import njit
 
-import fast_tanh
 from dynamics import ACTION_DIM, STATE_DIM
+from telemetry import fast_tanh
 
 _FAST = {"reassoc", "contract"}
 _JIT = dict(cache=True, fastmath=_FAST, boundscheck=False, error_model="numpy")

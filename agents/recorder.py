@@ -34,7 +34,7 @@ archive at ``path`` and, with ``rrd=True``, a Rerun recording at ``path.with_suf
   multiple of ``weights_every`` and at every step where an episode ends. The transitions of one call
   share one moment of the weights, so a call records each network at most once, at the last of its
   steps that qualifies. Beside each stream its layout (names, shapes and offsets of the tensors) and
-  the module's computation exported by :func:`analysis.programs.export_program`, buffers (e.g.
+  the module's computation exported by :func:`telemetry.programs.export_program`, buffers (e.g.
   CleanRL's ``action_scale``) included: they are constants of the program, recorded once.
 
 The TD target of a transition, when ``td_target`` is not given, is computed with the modules held
@@ -184,9 +184,9 @@ class ActorCriticRecorder:
         action_scale, action_bias: the squashed action is tanh(u)·scale + bias (scalars or
             (act_dim,); CleanRL's SAC buffers of the same names; SB3: 1 and 0).
 
-    Every network is exported here (:func:`analysis.programs.export_program`, at batch size 1),
+    Every network is exported here (:func:`telemetry.programs.export_program`, at batch size 1),
     before any file is created: a module that cannot be exported raises
-    :class:`analysis.programs.ProgramError` naming it and the reason. Bad options raise
+    :class:`telemetry.programs.ProgramError` naming it and the reason. Bad options raise
     :class:`RecorderInputError`.
 
     Use it as a context manager (the files are finished on exit, Ctrl-C included) or call
@@ -342,7 +342,7 @@ class ActorCriticRecorder:
     # --- set-up -------------------------------------------------------------------------------
 
     def _export_programs(self) -> dict[str, dict]:
-        from analysis.programs import export_program
+        from telemetry.programs import export_program
 
         state = torch.zeros(1, self.obs_dim)
         action = torch.zeros(1, self.act_dim)
@@ -383,7 +383,7 @@ class ActorCriticRecorder:
     def _export_distribution(self, state: torch.Tensor, actor_tensors: list[dict]) -> dict:
         """Export ``policy_distribution`` (checked to share the actor's parameters and to return
         (mean, log_std) of the action's shape) and describe it for the actor's layout."""
-        from analysis.programs import export_program
+        from telemetry.programs import export_program
 
         module = self.policy_distribution
         program = export_program(module, (state,), name="policy_distribution")

@@ -242,8 +242,8 @@ CRITIC_FORMS = {
 @functools.cache
 def critic_program(config: ADHDPConfig) -> bytes:
     """The quadratic critic J(x, u) as a network program (JSON;
-    :mod:`analysis.programs`): the function the analyzers evaluate at each critic vector."""
-    from analysis.programs import export_program
+    :mod:`telemetry.programs`): the function the analyzers evaluate at each critic vector."""
+    from telemetry.programs import export_program
 
     module = QuadraticCritic(config.max_torque)
     program = export_program(module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic")

@@ -1,5 +1,5 @@
 """Where the analyzer's independent pieces of work run: here, one after another (:data:`INLINE`, what
-every function does by default), or handed out by an executor (:mod:`analysis.distributed`: Ray tasks).
+every function does by default), or handed out by an executor (:mod:`landscape.ray_analysis`: Ray tasks).
 
 An executor has
 

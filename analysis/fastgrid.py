@@ -17,8 +17,8 @@ Each chunk of grid points runs in three stages:
 3. numba, fused: the output unit's dot product with the tanh of the last hidden layer, the output
    activation and scale, the residual against the TD target, the per-sample loss and its mean.
 
-tanh is :func:`fast_tanh.tanh32` (within 6.5 ulp); values equal a point-by-point evaluation to float32
-rounding (tests hold them to the per-point path and to an independent re-implementation).
+tanh is :func:`telemetry.fast_tanh.tanh32` (within 6.5 ulp); values equal a point-by-point evaluation
+to float32 rounding (tests hold them to the per-point path and to an independent re-implementation).
 
 Opt-in (``evaluate_plane(..., algebra=True)``): for the paper's critic the algebra saves the first
 layer's 10x64 product, a tenth of the FLOPs, and on 2-core CPUs the 64x64 products and the tanh it
@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from fast_tanh import tanh32
+from telemetry.fast_tanh import tanh32
 
 #: Per-sample loss kinds of stage 3 (see :func:`residual_kind`).
 SQUARED, HUBER, HALF_SQUARED = 0, 1, 2

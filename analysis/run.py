@@ -1,21 +1,18 @@
-"""Analyse one recording end to end: every index, a report, arrays for scripts, and a Rerun file."""
+"""Analyse one recording end to end: every index and supporting view of the paper, as arrays and
+dataclasses (the application writes them as a report, an ``.npz`` and a Rerun file)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-import rerun as rr
-
-from analysis import rerun_log, trajectories
+from analysis import trajectories
 from analysis.errors import AnalysisError
 from analysis.executor import Executor
 from analysis.grids import (
     DEFAULT_PROBES,
     DEFAULT_RESOLUTION,
     DEFAULT_SAMPLES,
-    UNIT_SPAN,
     GridOptions,
     Landscape,
     actor_landscape,
@@ -23,7 +20,7 @@ from analysis.grids import (
     critic_landscape,
 )
 from analysis.hessian import HessianSpectrum, hessian_plane, hessian_spectrum
-from analysis.indices import BASIN_LEVEL, landscape_indices
+from analysis.indices import landscape_indices
 from analysis.interpolation import Interpolation, first_to_last, interpolation_t, paper_loss
 from analysis.networks import check_device
 from analysis.recorded import (
@@ -44,16 +41,9 @@ from analysis.timeline import (
     timeline,
 )
 from analysis.trajectories import ActorTDTrajectory, StateTD
-from telemetry import Recording, open_recording
-from telemetry.files import refuse_existing, replaced_whole
+from telemetry import Recording
 from telemetry.format import APPLICATION_ID
 
-#: Entity root of a single run's analysis in its .rrd.
-ANALYSIS_ROOT = "analysis"
-#: The report compares true and projected losses at this many final checkpoints.
-REPORTED_CHECKPOINTS = 3
-#: Numbers at least this large (in magnitude) are written in scientific notation.
-_SCIENTIFIC_FROM = 1e4
 #: A run without a variant name is labelled by this many characters of its run id.
 _SHORT_RUN_ID = 8
 
@@ -163,7 +153,7 @@ class RunAnalysis:
 
     def surfaces(self) -> list[tuple[str, Landscape, dict]]:
         """(key, landscape, indices) of every surface computed, the paper's first; the keys are those
-        of :data:`analysis.rerun_log.SURFACES` and prefix the surface's arrays in the .npz."""
+        of :data:`landscape.views.analysis.SURFACES` and prefix the surface's arrays in the .npz."""
         out = [("critic", self.critic, self.critic_indices), ("actor", self.actor, self.actor_indices)]
         if self.critic_trained is not None:
             out.append(("critic_trained", self.critic_trained, self.critic_trained_indices))
@@ -177,7 +167,7 @@ def analyse(
 ) -> RunAnalysis:
     """Compute everything for one recording (no files written). ``executor`` (:mod:`analysis.executor`;
     default here): where the landscapes' grids, the timeline's surfaces and the Hessians are computed,
-    e.g. as Ray tasks (:mod:`analysis.distributed`); at the same thread count, the same to the bit."""
+    e.g. as Ray tasks (:mod:`landscape.ray_analysis`); at the same thread count, the same to the bit."""
     options = options or AnalysisOptions()
     recording = with_checkpoints(recording, options.checkpoints)
     grid = options.grid
@@ -293,398 +283,3 @@ def _timelines(
                                        samples=options.probes, progress=bar.update, hessian=options.hessian,
                                        **judge),
         }  # fmt: skip
-
-
-# --- words for numbers (never "nan" or "inf") ----------------------------------------------------------
-
-
-def fmt(x: float | None) -> str:
-    """A number for the report, or "not finite"."""
-    if x is None or not np.isfinite(x):
-        return "not finite"
-    return f"{x:.3g}" if abs(x) < _SCIENTIFIC_FROM else f"{x:.3e}"
-
-
-def _percent(x: float | None, missing: str) -> str:
-    return f"{x:.1%}" if x is not None and np.isfinite(x) else missing
-
-
-def anisotropy_text(indices: dict) -> str:
-    """The anisotropy index, or which direction is flat (then there is no ratio)."""
-    flat = indices["flat_direction"]
-    if flat == "both":
-        return "flat along both directions"
-    if flat is not None:
-        return f"flat along direction {flat}"
-    return fmt(indices["anisotropy"])
-
-
-def _plane_kind_text(land: Landscape) -> str:
-    """Which kind of plane, and for a random one, why."""
-    if land.plane.kind in ("pca", "hessian"):
-        return f"{'PCA' if land.plane.kind == 'pca' else 'Hessian'} plane"
-    return "random plane" if land.info["moved"] else f"random plane: the {land.info['network']} never moved"
-
-
-def plane_text(land: Landscape) -> str:
-    """Which plane a surface lies on, and why."""
-    n, steps = len(land.checkpoint_steps), land.checkpoint_steps
-    if land.plane.kind == "pca":
-        return f"trajectory PCA of {n} checkpoints (steps {steps[0]}–{steps[-1]}), origin = final checkpoint"
-    if land.plane.kind == "hessian":
-        return (
-            "the top two Hessian eigenvectors of the paper's loss at the final checkpoint (the origin), "
-            f"{n} checkpoints (steps {steps[0]}–{steps[-1]}) projected"
-        )
-    if not land.info["moved"]:
-        return (
-            f"{_plane_kind_text(land)} ({n} identical checkpoints), so PCA has no plane; "
-            "filter-normalised random directions through its weights"
-        )
-    return f"{_plane_kind_text(land)}: filter-normalised random directions, origin = final checkpoint"
-
-
-def explained_variance_text(land: Landscape) -> str:
-    ratio = land.plane.explained_variance_ratio
-    if land.plane.kind == "pca":
-        return f"PC1 {ratio[0]:.1%}, PC2 {ratio[1]:.1%}"
-    if land.plane.kind == "hessian" and np.all(np.isfinite(ratio)):
-        return f"of the trajectory's variance, direction 1 {ratio[0]:.1%}, direction 2 {ratio[1]:.1%}"
-    return f"none ({_plane_kind_text(land)})"
-
-
-def actor_pc1_text(traj: ActorTDTrajectory) -> str:
-    """What the actor weights' PC1 explains, or that there is none."""
-    if traj.frozen:
-        return "none: the actor never moved (every checkpoint is the same)"
-    return f"explains {_percent(traj.explained_variance, 'not finite')} of the actor-weight variance"
-
-
-def _title(key: str) -> str:
-    return rerun_log.SURFACES[key][1]
-
-
-def summary_lines(a: RunAnalysis) -> list[str]:
-    """A few lines for the terminal: each surface's range and indices, and the actor's PC1."""
-    lines = []
-    for key, land, idx in a.surfaces():
-        name = _title(key).removesuffix(" landscape").lower()
-        lines.append(
-            f"  {name:<20} min {fmt(idx['min'])}  max {fmt(idx['max'])}  sharpness {fmt(idx['sharpness'])}  "
-            f"anisotropy {anisotropy_text(idx)}  ({_plane_kind_text(land)})"
-        )
-    lines.append(f"  actor PC1: {actor_pc1_text(a.actor_td)}")
-    return lines
-
-
-def _task_line(task: RecordedTask) -> str:
-    if task.time_unit == "steps":  # a user's env recorded without a time step
-        return "- time in environment steps (no time step recorded)"
-    dt = f"{task.dt:g} {task.time_unit}" if task.dt is not None else "not recorded"
-    if task.max_torque is None:  # a user's environment: no torque limit to state
-        return f"- time step {dt}"
-    return f"- time step {dt}; torque limit ±{task.max_torque:g} N·m per axis"
-
-
-def _saturation_rule(task: RecordedTask) -> str:
-    if task.max_torque is None or task.saturation_threshold is None:
-        return ""
-    return f" (|M| ≥ {task.saturation_threshold:.0%} of the {task.max_torque:g} N·m limit)"
-
-
-def _critic_shown(land: Landscape) -> str:
-    """Which recorded critic (and output) a critic surface shows, where it is not the first."""
-    stream, output = land.info.get("stream", "critic"), land.info.get("output", 0)
-    if land.info["network"] != "critic" or (stream == "critic" and output == 0):
-        return ""
-    return f" (critic {stream!r}" + (f", output {output})" if output else ")")
-
-
-def _span_text(land: Landscape) -> str:
-    if len(land.plane.coords) and np.any(land.plane.coords):
-        return "weight units; trajectory span"
-    return f"the checkpoints do not extend along the plane: {UNIT_SPAN:g} direction length"
-
-
-def _surface_lines(key: str, land: Landscape, idx: dict) -> list[str]:
-    p = land.plane
-    critic = land.info["network"] == "critic"
-    residuals = (
-        f"median {np.median(p.residuals):.3f}, max {np.max(p.residuals):.3f}"
-        if p.kind in ("pca", "hessian")
-        else "none (a random plane is not fitted to the checkpoints)"
-    )
-    shown = REPORTED_CHECKPOINTS
-    return [
-        f"## {_title(key)}",
-        "",
-        f"- loss shown: {land.loss}{_critic_shown(land)}",
-        f"- plane: {plane_text(land)}",
-        f"- explained variance: {explained_variance_text(land)}",
-        f"- grid {len(land.alphas)}×{len(land.betas)}, "
-        f"α ∈ ±{land.alphas[-1]:.4g}, β ∈ ±{land.betas[-1]:.4g} "
-        f"({_span_text(land)} × {1 + land.info['margin']:.2f})",
-        f"- {land.info['samples']} {'samples' if critic else 'probe states'} "
-        f"spread over steps {land.sample_steps[0]}–{land.sample_steps[-1]}",
-        f"- loss range on the grid: {fmt(idx['min'])} … {fmt(idx['max'])}; "
-        f"at the origin {fmt(idx['loss_at_origin'])}"
-        f"; non-finite: {idx['nonfinite_fraction']:.1%}",
-        f"- off-plane residual ‖d − Pd‖/‖d‖: {residuals}",
-        f"- true loss vs loss at the projection (last {shown} checkpoints): "
-        + ", ".join(
-            f"{fmt(t)} vs {fmt(q)}"
-            for t, q in zip(land.checkpoint_values[-shown:], land.checkpoint_plane_values[-shown:])
-        ),
-        f"- sharpness {fmt(idx['sharpness'])}; curvature α {fmt(idx['curvature_alpha'])}, "
-        f"β {fmt(idx['curvature_beta'])}; anisotropy {anisotropy_text(idx)}; "
-        f"basin (≤ min + {BASIN_LEVEL:.0%} of range) {idx['basin_fraction']:.1%} of the grid",
-        f"- surface height shown as: {rerun_log.height_transform(land.values)[1]}",
-        "",
-    ]
-
-
-def _interpolation_lines(lines_by_network: dict[str, Interpolation]) -> list[str]:
-    """The paper's loss on the straight line from the first checkpoint to the last (Goodfellow et al.)."""
-    lines = ["## From the first checkpoint to the last, in a straight line", ""]
-    for network, line in lines_by_network.items():
-        barrier = "none (never above the worse end)" if line.barrier == 0 else fmt(line.barrier)
-        lines.append(
-            f"- {network} (steps {line.steps[0]} → {line.steps[1]}, ‖Δw‖ {fmt(line.distance)}): L(0) "
-            f"{fmt(line.loss_a)}, L(1) {fmt(line.loss_b)}, max over t ∈ [{line.t[0]:g}, {line.t[-1]:g}] "
-            f"{fmt(np.nanmax(line.values))}; "
-            f"barrier max L(t) − max(L(0), L(1)) on [0, 1]: {barrier}"
-        )
-    return [*lines, ""]
-
-
-def _curvature_lines(spectra: dict[str, HessianSpectrum]) -> list[str]:
-    """The Hessian at each network's final checkpoint, in words."""
-    lines = ["## Curvature at the final checkpoints (Hessian)", ""]
-    for network, h in spectra.items():
-        lines += [
-            f"- {network} (step {h.step}): λ_max {fmt(h.lambda_max)}, λ_min {fmt(h.lambda_min)}, "
-            f"λ_min/λ_max {fmt(h.ratio)}, trace {fmt(h.trace)} ± {fmt(h.trace_stderr)} (Hutchinson, "
-            f"{HESSIAN_TRACE_PROBES} probes); top {len(h.eigenvalues)}: "
-            + ", ".join(fmt(v) for v in h.eigenvalues),
-            f"  - of {h.description}; Lanczos to {HESSIAN_TOL:g} relative",
-        ]
-    return [*lines, ""]
-
-
-def _timeline_lines(tl: Timeline) -> list[str]:
-    """A table of one network's landscapes along training: step, sample window and indices."""
-    first, judged = tl.surfaces[0], tl.judge_steps is not None
-    header = "| step | samples from steps | loss at the checkpoint | sharpness | anisotropy | basin |"
-    if tl.hessian:
-        header += " λ_max | λ_min | λ_min/λ_max | trace |"
-    lines = [
-        f"## {tl.network.capitalize()} landscapes along training ({len(tl.steps)} checkpoints)",
-        "",
-        f"- loss: {first.loss}, each surface on the samples of its own window of the run (the steps nearer "
-        "to its checkpoint than to any other); all on the plane above, so they are comparable",
-        "",
-        header + (" judged by the critic of step |" if judged else ""),
-        "|---" * (header.count("|") - 1 + judged) + "|",
-    ]
-    for k, (land, idx) in enumerate(zip(tl.surfaces, tl.indices)):
-        row = (
-            f"| {tl.steps[k]} | {tl.windows[k][0]}–{tl.windows[k][1]} | {fmt(land.checkpoint_values[0])} | "
-            f"{fmt(idx['sharpness'])} | {anisotropy_text(idx)} | {idx['basin_fraction']:.1%} |"
-        )
-        if tl.hessian:
-            h = {name: tl.hessian[name][k] for name in ("lambda_max", "lambda_min", "ratio", "trace")}
-            row += " " + " | ".join(fmt(v) for v in h.values()) + " |"
-        lines.append(row + (f" {tl.judge_steps[k]} |" if judged else ""))
-    return [*lines, ""]
-
-
-def report_markdown(a: RunAnalysis) -> str:
-    """The run's report: the task, then per surface the loss it shows, its plane, explained
-    variance, span, grid range, residuals and indices, then the trajectories."""
-    lines = [
-        f"# Loss-landscape report: {a.label}",
-        "",
-        f"Recording `{a.recording_path}`, run id `{a.run_id}`.",
-        "",
-        _task_line(a.task),
-        "",
-        f"Checkpoints: {_checkpoint_set_text(a)}.",
-        "",
-    ]
-    for key, land, idx in a.surfaces():
-        lines += _surface_lines(key, land, idx)
-    if a.interpolations:
-        lines += _interpolation_lines(a.interpolations)
-    if a.curvature:
-        lines += _curvature_lines(a.curvature)
-    for tl in a.timelines():
-        lines += _timeline_lines(tl)
-    td = a.td_by_episode
-    last_time = a.traces["sim_time"][-1] if len(a.traces["sim_time"]) else 0.0
-    lines += [
-        "## TD and trajectories",
-        "",
-        f"- actor-weight PC1: {actor_pc1_text(a.actor_td)}",
-        f"- state PC1 explains {_percent(a.state_td.explained_variance, 'not finite')} of the state variance",
-        f"- TD by episode: first {fmt(td['mean_td'][0])} ± {fmt(td['std_td'][0])}, "
-        f"last {fmt(td['mean_td'][-1])} ± {fmt(td['std_td'][-1])} over {len(td['episode'])} episodes",
-        _last_episode_line(a, last_time),
-        *([_evaluation_line(a.evaluation)] if a.evaluation else []),
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def _checkpoint_set_text(a: RunAnalysis) -> str:
-    n = {"critic": len(a.critic.checkpoint_steps), "actor": len(a.actor.checkpoint_steps)}
-    which = "every recorded one"
-    if a.options.checkpoints != "all":
-        which = "the episode ends only (the paper's set)"
-    return f"{which}: {n['critic']} of the critic, {n['actor']} of the actor"
-
-
-def _evaluation_line(e: dict) -> str:
-    """The greedy evaluation episode's outcome, against the success criteria."""
-    c = trajectories.SuccessCriteria()
-    ended = "terminated" if e["terminated"] else "not terminated"
-    return (
-        f"- greedy evaluation episode (no noise, no learning; {e['steps']} steps): final attitude error "
-        f"{fmt(np.rad2deg(e['final_attitude_error']))}°, ‖ω‖ {fmt(e['final_angular_rate'])} rad/s, torque "
-        f"saturation {_percent(e['saturation_fraction'], 'n/a')}, {ended}: "
-        + ("**success**" if e["success"] else "not a success")
-        + f" (< {c.attitude_error_deg:g}°, < {c.angular_rate:g} rad/s, "
-        f"< {c.saturation_fraction:.0%} saturated, "
-        "no termination)"
-    )
-
-
-def _last_episode_line(a: RunAnalysis, last_time: float) -> str:
-    """The last episode's outcome: the spacecraft's attitude error and saturation, or a user agent's
-    total reward (each only where recorded)."""
-    td, ended = a.td_by_episode, "terminated" if a.td_by_episode["terminated"][-1] else "not terminated"
-    length = f"{last_time:.4g} {a.task.time_unit}" + (" simulated" if a.task.time_unit == "s" else "")
-    head = f"- last episode (episode {a.traces['episode']}, {length}):"
-    if "total_reward" in td:
-        return f"{head} total {a.objective} {fmt(td['total_reward'][-1])}, {ended}"
-    if not np.isfinite(td["final_attitude_error"][-1]):  # neither recorded: say what is known
-        return f"{head} {ended}"
-    return (
-        f"{head} final attitude error {fmt(np.rad2deg(td['final_attitude_error'][-1]))}°, torque saturation "
-        f"{_percent(td['saturation_fraction'][-1], 'not recorded')}{_saturation_rule(a.task)}, {ended}"
-    )
-
-
-#: The indices of each timeline surface saved as (K,) arrays (NaN where an index does not exist).
-TIMELINE_INDICES = ("sharpness", "anisotropy", "basin_fraction", "min", "max", "loss_at_origin")
-
-
-def _number(x) -> float:
-    return float("nan") if x is None else float(x)
-
-
-def save_arrays(a: RunAnalysis, path: Path) -> None:
-    """The results as ``.npz`` for scripts: per surface (prefix ``critic``, ``actor``, and with the
-    trained loss ``critic_trained``, ``actor_trained``) its grid, plane (``_plane_kind`` "pca" or
-    "random"), checkpoints and ``_loss`` (what it shows); then ``actor_td_``, ``state_td_``,
-    ``td_by_episode_``, ``last_episode_`` and (when recorded) ``evaluation_`` arrays."""
-    arrays = {}
-    for prefix, land, _ in a.surfaces():
-        arrays.update(
-            {
-                f"{prefix}_loss": np.asarray(land.loss),
-                f"{prefix}_plane_kind": np.asarray(land.plane.kind),
-                f"{prefix}_alphas": land.alphas,
-                f"{prefix}_betas": land.betas,
-                f"{prefix}_values": land.values,
-                f"{prefix}_finite": land.finite,
-                f"{prefix}_origin": land.plane.origin,
-                f"{prefix}_directions": land.plane.directions,
-                f"{prefix}_explained_variance_ratio": land.plane.explained_variance_ratio,
-                f"{prefix}_coords": land.plane.coords,
-                f"{prefix}_residuals": land.plane.residuals,
-                f"{prefix}_checkpoint_steps": land.checkpoint_steps,
-                f"{prefix}_checkpoint_values": land.checkpoint_values,
-                f"{prefix}_checkpoint_plane_values": land.checkpoint_plane_values,
-                f"{prefix}_sample_steps": land.sample_steps,
-            }
-        )
-    for tl in a.timelines():
-        prefix = f"timeline_{tl.network}"
-        arrays[f"{prefix}_steps"], arrays[f"{prefix}_windows"] = tl.steps, tl.windows
-        arrays[f"{prefix}_values"], arrays[f"{prefix}_coords"] = tl.values(), tl.coords
-        for name in ("checkpoint_values", "checkpoint_plane_values"):
-            arrays[f"{prefix}_{name}"] = np.array([getattr(land, name)[0] for land in tl.surfaces])
-        for name in TIMELINE_INDICES:
-            arrays[f"{prefix}_{name}"] = np.array([_number(idx[name]) for idx in tl.indices])
-        if tl.judge_steps is not None:
-            arrays[f"{prefix}_judge_steps"] = tl.judge_steps
-        for name, series in tl.hessian.items():
-            arrays[f"{prefix}_{name}"] = series
-    for network, line in (a.interpolations or {}).items():
-        for name in ("t", "values", "steps", "distance", "barrier"):
-            arrays[f"interpolation_{network}_{name}"] = np.asarray(getattr(line, name))
-    for network, h in (a.curvature or {}).items():
-        for name in (
-            "step",
-            "eigenvalues",
-            "lambda_max",
-            "lambda_min",
-            "trace",
-            "trace_stderr",
-            "sample_steps",
-        ):
-            arrays[f"hessian_{network}_{name}"] = np.asarray(getattr(h, name))
-        arrays[f"hessian_{network}_ratio"] = np.asarray(_number(h.ratio))
-    arrays.update({f"actor_td_{k}": np.asarray(v) for k, v in vars(a.actor_td).items()})
-    arrays.update({f"state_td_{k}": np.asarray(v) for k, v in vars(a.state_td).items()})
-    arrays.update({f"td_by_episode_{k}": np.asarray(v) for k, v in a.td_by_episode.items()})
-    arrays.update({f"last_episode_{k}": np.asarray(v) for k, v in a.traces.items()})
-    arrays.update({f"evaluation_{k}": np.asarray(v) for k, v in (a.evaluation or {}).items()})
-    np.savez_compressed(path, **arrays)
-
-
-def analysis_outputs(mcap: Path, out: str | Path | None, force: bool) -> Path:
-    """OUT.rrd of :func:`analyse_file` (default RUN.analysis.rrd); refuses, before any work, an
-    existing OUT.rrd, OUT.npz or OUT.md unless ``force``."""
-    out = Path(out) if out is not None else mcap.with_suffix(".analysis.rrd")
-    for path in (out, out.with_suffix(".npz"), out.with_suffix(".md")):
-        refuse_existing(path, force)
-    return out
-
-
-def analyse_file(
-    mcap: str | Path,
-    out: str | Path | None = None,
-    options: AnalysisOptions | None = None,
-    *,
-    force: bool = False,
-    executor: Executor | None = None,
-) -> tuple[RunAnalysis, Path]:
-    """``landscape analyze``: write OUT.rrd (same application and recording id as the training run),
-    OUT.npz and OUT.md (default OUT: RUN.analysis.rrd); returns the analysis and the .rrd path.
-    Refuses (before any work) to replace an existing output unless ``force``. ``executor``: as in
-    :func:`analyse` (``landscape analyze --ray``: :func:`analysis.distributed.analyse_file_on_ray`)."""
-    options = options or AnalysisOptions()
-    mcap = Path(mcap)
-    out = analysis_outputs(mcap, out, force)
-    with open_recording(mcap) as recording:
-        result = analyse(recording, options, executor=executor)
-    rec = rr.RecordingStream(result.application_id, recording_id=result.run_id)
-    with replaced_whole(out) as tmp:  # an interrupted analysis leaves no half file
-        timeline = tuple(rerun_log.timeline_series(result.critic_timeline)) if result.critic_timeline else ()
-        blueprint = rerun_log.blueprint(
-            ANALYSIS_ROOT,
-            result.label,
-            trained_loss=options.trained_loss,
-            traces=result.traces,
-            timeline=timeline,
-        )
-        rec.save(str(tmp), default_blueprint=blueprint)
-        rerun_log.log_run(rec, ANALYSIS_ROOT, result)
-        markdown = report_markdown(result)
-        rerun_log.log_report(rec, f"{ANALYSIS_ROOT}/{rerun_log.REPORT}", markdown)
-        rec.flush()
-        rec.disconnect()
-    save_arrays(result, out.with_suffix(".npz"))
-    out.with_suffix(".md").write_text(markdown)
-    return result, out

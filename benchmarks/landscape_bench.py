@@ -46,7 +46,8 @@ from analysis.networks import ProgramNetwork
 from analysis.planes import random_plane
 from analysis.programs import Program, export_program
 from analysis.recorded import spread
-from analysis.run import AnalysisOptions, analyse_file
+from analysis.run import AnalysisOptions
+from landscape.analyze import analyse_file
 from telemetry import FieldSpec, Recorder, open_recording
 
 HIDDEN, INPUTS, SAMPLES, RES = 64, 10, 2048, 51

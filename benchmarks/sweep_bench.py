@@ -4,15 +4,16 @@ in lockstep groups, in one invocation.
 
 The trials: 2 variants (target, stabilized) × 2 critic learning rates × 2 seeds, each trained for
 ``--episodes`` × ``--steps`` and analysed (21×21 grids, 512 samples, 128 probes), exactly as
-``sweep.run.run_trial`` runs them in a worker. First the learner alone: agent-steps/s of K = 1, 2, 4,
-8 agents trained in one lockstep on one thread (as a worker trains a group: ``sweep.run.train_lockstep``,
+``landscape.sweep.run_trial`` runs them in a worker. First the learner alone: agent-steps/s of K = 1, 2,
+4, 8 agents trained in one lockstep on one thread (as a worker trains a group:
+``landscape.sweep.train_lockstep``,
 ``--rate-steps`` steps after a warm-up, the median of 3 interleaved rounds), the measurement behind
 ``[resources] lockstep``'s default. Then prints, for each way of running the trials, the wall time
 and the throughput in agent-steps per second (training steps of all trials / wall time, analysis
 included), the scaling ratio 2 workers / 1 worker (target: ≥ 1.7×) end to end and over the
 trials' span (first start to last end, from the manifest: without Ray's start, its workers' imports
 and its stop), the ratio lockstep / one trial per task (groups by the default rule,
-``sweep.run.lockstep_size``), Ray's fixed cost per
+``landscape.sweep.lockstep_size``), Ray's fixed cost per
 sweep (starting and stopping the local cluster: a `--resume` of the finished sweep, which runs no
 trial) and the per-trial overhead ((1-worker sweep − fixed cost − sequential) / trials; target < 1 s).
 
@@ -28,8 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from sweep.config import LOCKSTEP, parse_sweep
-from sweep.run import lockstep_size, run_sweep, run_trial, train_lockstep, trial_spec
+from landscape.sweep import lockstep_size, run_sweep, run_trial, train_lockstep, trial_spec
+from landscape.sweep_file import LOCKSTEP, parse_sweep
 
 #: Lockstep sizes whose learner throughput is measured.
 KS = (1, 2, 4, 8)

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from study.report import FAIL_ERROR_DEG, SATURATION_SHARE
-from sweep.config import Sweep, load_sweep
-from sweep.report import BOOTSTRAP_RESAMPLES, bootstrap_ci, by_configuration
+from landscape.reports.study import FAIL_ERROR_DEG, SATURATION_SHARE
+from landscape.reports.sweep import BOOTSTRAP_RESAMPLES, bootstrap_ci, by_configuration
+from landscape.sweep_file import Sweep, load_sweep
 
 
 def _interval(values: list[float]) -> str:

@@ -21,10 +21,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def top_level_names() -> list[str]:
     """The import names the wheel installs: the packages listed in pyproject.toml."""
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib
+    import importlib
+
+    tomllib = importlib.import_module("tomllib" if sys.version_info >= (3, 11) else "tomli")
     tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     packages = tool.get("packages", [])
     if isinstance(packages, dict):  # [tool.setuptools.packages.find]

@@ -409,7 +409,7 @@ def test_divergence_in_lockstep_drops_only_that_agent(tmp_path, monkeypatch):
 
 def _cli(*args):
     return subprocess.run(
-        [sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True, timeout=300
     )
 
 

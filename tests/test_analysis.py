@@ -12,7 +12,7 @@ import pytest
 import torch
 from sklearn.decomposition import PCA
 
-import landscape_cli
+import landscape.cli
 from agents.config import VARIANTS
 from agents.networks import Actor, Critic
 from agents.train import output_paths, train_agents
@@ -34,8 +34,8 @@ from analysis import (
     state_td,
     streaming_pca_plane,
 )
-from analysis.rerun_log import run_rows, run_views
 from analysis.run import AnalysisOptions, analyse
+from landscape.views.analysis import run_rows, run_views
 from telemetry import FieldSpec, Recorder, open_recording
 
 RERUN = [sys.executable, "-m", "rerun"]
@@ -244,7 +244,7 @@ def test_grids_must_be_odd_and_recordings_must_have_checkpoints(tmp_path, run):
         (["analyze", str(run), "--resolution", "50", "-o", str(tmp_path / "x.rrd")], "odd"),
         (["analyze", str(tmp_path / "missing.mcap")], "no such file"),
     ):
-        out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
+        out = subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
         assert out.returncode == 2, out.stderr
         assert "Traceback" not in out.stderr and text in out.stderr.strip().splitlines()[-1]
 
@@ -266,7 +266,7 @@ def test_trajectories(run):
 def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path):
     out = tmp_path / "analysis.rrd"
     assert (
-        landscape_cli.main(["analyze", str(run), "-o", str(out), "--resolution", "21", "--samples", "256"])
+        landscape.cli.main(["analyze", str(run), "-o", str(out), "--resolution", "21", "--samples", "256"])
         == 0
     )
     verify = subprocess.run([*RERUN, "rrd", "verify", str(out)], capture_output=True, text=True)
@@ -288,7 +288,7 @@ def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path)
     report = out.with_suffix(".md").read_text()
     assert "explained variance" in report and "sharpness" in report
     again = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "analyze", str(run), "-o", str(out)],
+        [sys.executable, "-m", "landscape.cli", "analyze", str(run), "-o", str(out)],
         capture_output=True,
         text=True,
     )
@@ -312,7 +312,7 @@ def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path)
 def test_bad_analyze_flags_are_usage_errors_that_write_nothing(run, tmp_path, flag, value, text):
     out = tmp_path / "bad.rrd"
     done = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "analyze", str(run), "-o", str(out), flag, value],
+        [sys.executable, "-m", "landscape.cli", "analyze", str(run), "-o", str(out), flag, value],
         capture_output=True,
         text=True,
     )
@@ -329,7 +329,7 @@ def test_bad_analyze_flags_are_usage_errors_that_write_nothing(run, tmp_path, fl
 def test_resolution_rule_is_shared_by_the_cli_type():
     import argparse
 
-    from analysis.cli import resolution_arg
+    from landscape.commands.analyze import resolution_arg
 
     assert resolution_arg("5") == 5
     for bad in ("4", "2", "-3", "x"):
@@ -381,7 +381,7 @@ def test_sharpness_does_not_depend_on_the_resolution():
 
 
 def test_anisotropy_of_a_surface_flat_in_one_direction_is_stated_not_infinite():
-    from analysis.run import anisotropy_text
+    from landscape.reports.analysis import anisotropy_text
 
     a, b = _axes(11)
     flat_beta = landscape_indices(_surface(a, b, np.repeat((2 + a**2)[:, None], 11, axis=1)))
@@ -442,7 +442,7 @@ def test_trained_loss_needs_a_recording_that_states_it(tmp_path):
             analyse(rec, AnalysisOptions(resolution=5, trained_loss=True))
     out = tmp_path / "old.analysis.rrd"
     done = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "--trained-loss", "-o", str(out)],
+        [sys.executable, "-m", "landscape.cli", "analyze", str(path), "--trained-loss", "-o", str(out)],
         capture_output=True,
         text=True,
     )
@@ -469,7 +469,7 @@ _NOT_A_NUMBER = re.compile(r"\b(?:nan|[-+]?inf(?:inity)?)\b", re.IGNORECASE)
 def test_a_frozen_actor_is_stated_in_words_never_as_nan(frozen_run, tmp_path, capsys):
     out = tmp_path / "frozen.rrd"
     argv = ["analyze", str(frozen_run), "-o", str(out), "--resolution", "11", "--samples", "128"]
-    assert landscape_cli.main([*argv, "--probes", "64", "--trained-loss"]) == 0
+    assert landscape.cli.main([*argv, "--probes", "64", "--trained-loss"]) == 0
     stdout = capsys.readouterr().out
     report = out.with_suffix(".md").read_text()
     for text in (stdout, report):
@@ -634,7 +634,7 @@ def test_a_user_recording_analyses_end_to_end_without_spacecraft_facts(tmp_path)
     _program_recording(path, "reward")
     out = tmp_path / "user.analysis.rrd"
     done = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "-o", str(out), "--resolution", "9"],
+        [sys.executable, "-m", "landscape.cli", "analyze", str(path), "-o", str(out), "--resolution", "9"],
         capture_output=True,
         text=True,
     )
@@ -673,7 +673,7 @@ def test_a_tampered_program_attachment_is_refused_and_nothing_runs(tmp_path, tam
     rec.close()
     out = tmp_path / "bad.analysis.rrd"
     done = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "-o", str(out)],
+        [sys.executable, "-m", "landscape.cli", "analyze", str(path), "-o", str(out)],
         capture_output=True,
         text=True,
     )
@@ -793,7 +793,7 @@ def test_evaluation_success_is_computed_from_the_recorded_stream(tmp_path):
     from types import SimpleNamespace
 
     from analysis.trajectories import evaluation_outcome
-    from study.report import _evaluation_lines
+    from landscape.reports.study import _evaluation_lines
 
     # (final error °, final ‖ω‖, terminated, saturated steps of 100 → 1/3 of their components) → success
     cases = {
@@ -828,7 +828,7 @@ def test_the_report_sets_a_working_variant_beside_the_papers_explanation():
     saturation are below the paper variants' (the paper's explanation), from the numbers given."""
     from types import SimpleNamespace
 
-    from study.report import _why_it_works
+    from landscape.reports.study import _why_it_works
 
     def run(success: bool, anisotropy: float, saturation: float):
         td = {"saturation_fraction": np.array([saturation])}

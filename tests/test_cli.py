@@ -8,12 +8,12 @@ import sys
 
 import pytest
 
-import landscape_cli
+import landscape.cli
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
     exe = shutil.which("landscape")
-    cmd = [exe, *args] if exe else [sys.executable, "-m", "landscape_cli", *args]
+    cmd = [exe, *args] if exe else [sys.executable, "-m", "landscape.cli", *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
 
 
@@ -24,7 +24,7 @@ def test_help_lists_subcommands():
 
 
 def test_simulate_demo_converges_under_pd_control(capsys):
-    assert landscape_cli.main(["simulate", "--steps", "1500"]) == 0
+    assert landscape.cli.main(["simulate", "--steps", "1500"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     final_error_deg = float(lines[-2].split()[1])
     assert final_error_deg < 0.01  # PD feedback brings the paper's 20° error to ~0

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-import landscape_cli
+import landscape.cli
 from agents.config import VARIANTS
 from agents.networks import Critic
 from agents.train import output_paths, train_agents
@@ -34,7 +34,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("compare")
     args = ["train", "--variant", "basic", "--seeds", "0-1", "--episodes", "2", "--steps", "200",
             "--weights-every", "40", "--no-rrd", "--no-progress", "--out", str(out)]  # fmt: skip
-    assert landscape_cli.main(args) == 0
+    assert landscape.cli.main(args) == 0
     narrow = output_paths(out, [VARIANTS["basic"].replace(name="narrow", hidden=16)], [0])
     train_agents(narrow, episodes=1, steps=150, weights_every=40, rrd=False, progress=False)
     return {"a": out / "basic-seed0.mcap", "b": out / "basic-seed1.mcap", "narrow": narrow[0].path}
@@ -45,7 +45,7 @@ def compared(runs, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("compared") / "cmp.rrd"
     small = ["--resolution", "9", "--samples", str(SAMPLES), "--probes", str(PROBES), "--points", "11"]
     args = ["compare", str(runs["a"]), str(runs["b"]), "-o", str(out), *small, "--no-progress"]
-    assert landscape_cli.main(args) == 0
+    assert landscape.cli.main(args) == 0
     return out
 
 
@@ -129,7 +129,7 @@ def test_bad_input_is_refused_before_any_work(runs, tmp_path, capsys):
     ]
     for paths, words in cases:
         target = out if "exists" in words else tmp_path / "other.rrd"
-        assert landscape_cli.main(["compare", *paths, "-o", str(target), "--no-progress"]) == 2
+        assert landscape.cli.main(["compare", *paths, "-o", str(target), "--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("landscape compare: error:") and words in err[0], err
     assert out.read_text() == "keep" and sorted(p.name for p in tmp_path.iterdir()) == ["cmp.rrd"]

@@ -19,14 +19,15 @@ import pytest
 import torch
 from threadpoolctl import threadpool_limits
 
-import landscape_cli
+import landscape.cli
 from agents.config import VARIANTS
 from agents.train import output_paths, train_agents
 from analysis import AnalysisError, GridOptions, actor_landscape, check_resolution, critic_landscape
-from analysis.distributed import RayExecutor, ray_executor
 from analysis.executor import hold_threads
 from analysis.grids import grid_spans
-from analysis.run import AnalysisOptions, analyse_file
+from analysis.run import AnalysisOptions
+from landscape.analyze import analyse_file
+from landscape.ray_analysis import RayExecutor, ray_executor
 from telemetry import open_recording
 
 SMALL = dict(resolution=7, samples=128, probes=64)
@@ -96,9 +97,9 @@ def test_a_grid_cut_into_uneven_spans_equals_the_grid_in_one_piece(run, executor
     five = RayExecutor(ray, parts=5)
     with open_recording(run) as rec, one_thread():
         grid = GridOptions(resolution=(9, 7), memory_budget=4 * (4 * 96 * 129))
-        for landscape, n in ((critic_landscape, dict(samples=96)), (actor_landscape, dict(probes=96))):
-            here = landscape(rec, grid, **n)
-            there = landscape(rec, grid, **n, executor=five)
+        for make_landscape, n in ((critic_landscape, dict(samples=96)), (actor_landscape, dict(probes=96))):
+            here = make_landscape(rec, grid, **n)
+            there = make_landscape(rec, grid, **n, executor=five)
             np.testing.assert_array_equal(here.values, there.values, strict=True)
             np.testing.assert_array_equal(here.checkpoint_values, there.checkpoint_values, strict=True)
 
@@ -133,14 +134,14 @@ def test_the_cli_flag_writes_the_same_npz_and_joins_a_cluster_at_an_address(run,
 
     args = ["analyze", str(run), "--resolution", "7", "--samples", "128", "--probes", "64", "--no-progress"]
     with one_thread():
-        assert landscape_cli.main([*args, "-o", str(tmp_path / "local.rrd")]) == 0
+        assert landscape.cli.main([*args, "-o", str(tmp_path / "local.rrd")]) == 0
         # this process is connected already (the module's cluster): --ray uses that connection
-        assert landscape_cli.main([*args, "-o", str(tmp_path / "ray.rrd"), "--ray"]) == 0
+        assert landscape.cli.main([*args, "-o", str(tmp_path / "ray.rrd"), "--ray"]) == 0
     assert_same_npz(tmp_path / "local.npz", tmp_path / "ray.npz")
     # a fresh process joins the cluster at its address, then disconnects (the cluster stays up)
     address = ray.get_runtime_context().gcs_address
     env = os.environ | {"OMP_NUM_THREADS": "1"}
-    joined = [sys.executable, "-m", "landscape_cli", *args, "-o", str(tmp_path / "joined.rrd")]
+    joined = [sys.executable, "-m", "landscape.cli", *args, "-o", str(tmp_path / "joined.rrd")]
     done = subprocess.run(
         [*joined, "--ray", "--address", address], capture_output=True, text=True, env=env, timeout=300
     )
@@ -158,7 +159,7 @@ def test_a_tasks_analysis_error_comes_back_as_itself(executor):
 def test_without_ray_the_flag_says_how_to_install_it(run, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as where Ray is not installed
     out = tmp_path / "x.rrd"
-    assert landscape_cli.main(["analyze", str(run), "-o", str(out), "--ray"]) == 2
+    assert landscape.cli.main(["analyze", str(run), "-o", str(out), "--ray"]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [
         'landscape analyze: error: landscape analyze --ray needs Ray: pip install "rl-landscape[ray]"'
     ]
@@ -170,7 +171,7 @@ def test_without_ray_the_flag_says_how_to_install_it(run, tmp_path, monkeypatch,
     [(["--address", "auto"], "add --ray"), (["--ray", "--device", "cuda"], "leave out --device cuda")],
 )
 def test_bad_ray_flags_are_one_line_usage_errors(run, tmp_path, capsys, flags, text):
-    assert landscape_cli.main(["analyze", str(run), "-o", str(tmp_path / "x.rrd"), *flags]) == 2
+    assert landscape.cli.main(["analyze", str(run), "-o", str(tmp_path / "x.rrd"), *flags]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("landscape analyze: error:") and text in err[0], err
     assert not list(tmp_path.iterdir())
@@ -178,19 +179,19 @@ def test_bad_ray_flags_are_one_line_usage_errors(run, tmp_path, capsys, flags, t
 
 @pytest.mark.parametrize("bad", ["existing output", "damaged recording"])
 def test_bad_input_is_refused_before_ray_is_reached(run, tmp_path, monkeypatch, capsys, bad):
-    import analysis.distributed
+    import landscape.ray_analysis
 
     def no_ray(*args, **kwargs):
         raise AssertionError("Ray was reached before the input was checked")
 
-    monkeypatch.setattr(analysis.distributed, "ray_executor", no_ray)
+    monkeypatch.setattr(landscape.ray_analysis, "ray_executor", no_ray)
     mcap, out = run, tmp_path / "x.rrd"
     if bad == "existing output":
         out.with_suffix(".md").write_text("an earlier analysis\n")
     else:
         mcap = tmp_path / "damaged.mcap"
         mcap.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
-    assert landscape_cli.main(["analyze", str(mcap), "-o", str(out), "--ray"]) == 2
+    assert landscape.cli.main(["analyze", str(mcap), "-o", str(out), "--ray"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("landscape analyze: error:"), err
     assert (out.with_suffix(".md").name if bad == "existing output" else mcap.name) in err[0]
@@ -204,7 +205,7 @@ def test_a_task_holds_torch_blas_and_numbas_pools_to_one_thread():
     import numba
     from threadpoolctl import threadpool_info
 
-    from analysis.distributed import _one_thread
+    from landscape.ray_analysis import _one_thread
 
     def pools() -> tuple:
         return torch.get_num_threads(), numba.get_num_threads(), {p["num_threads"] for p in threadpool_info()}

@@ -55,7 +55,7 @@ def test_td3_example_rrd_passes_rerun_verify(td3_run):
 
 
 def test_landscape_analyze_works_on_the_td3_recording(td3_run):
-    cmd = [sys.executable, "-m", "landscape_cli", "analyze", str(td3_run), "--resolution", "5"]
+    cmd = [sys.executable, "-m", "landscape.cli", "analyze", str(td3_run), "--resolution", "5"]
     cmd += ["--samples", "64", "--probes", "32"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -75,7 +75,7 @@ def test_landscape_analyze_works_on_the_td3_recording(td3_run):
 
 def test_the_twin_critic_on_request(td3_run, tmp_path):
     def analyze(out, *extra):
-        cmd = [sys.executable, "-m", "landscape_cli", "analyze", str(td3_run), "-o", str(out)]
+        cmd = [sys.executable, "-m", "landscape.cli", "analyze", str(td3_run), "-o", str(out)]
         cmd += ["--resolution", "5", "--samples", "64", "--probes", "32", *extra]
         return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
 

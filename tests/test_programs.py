@@ -12,9 +12,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from agents.networks import Critic, layout
-from analysis.errors import AnalysisError
 from analysis.networks import MLPSpec
-from analysis.programs import SUPPORTED_OPS, Program, ProgramError, _resolve, export_program
+from analysis.programs import SUPPORTED_OPS, Program, ProgramError, export_program
+from landscape.cli import input_errors
+from telemetry.programs import _resolve
 
 #: Relative tolerance of program values against the module's own (float32, different op order).
 RTOL = 1e-5
@@ -175,7 +176,7 @@ def test_every_supported_op_resolves_to_an_aten_overload():
 def one_line(exc: pytest.ExceptionInfo, *words: str) -> None:
     text = str(exc.value)
     assert "\n" not in text
-    assert isinstance(exc.value, AnalysisError)
+    assert isinstance(exc.value, input_errors())  # the CLI reports it in one line, exit 2
     for word in words:
         assert word in text, text
 

@@ -7,7 +7,7 @@ import os
 import psutil
 import pytest
 
-from ray_cluster import LOCAL_ONLY_ENV, start_ray
+from landscape.ray_cluster import LOCAL_ONLY_ENV, start_ray
 
 ray = pytest.importorskip("ray")
 LOOPBACK = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}

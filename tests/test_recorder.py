@@ -350,7 +350,7 @@ def test_inspect_and_recover_work_on_a_user_recording_and_the_recovered_copy_ana
             rec.record(s, a, r, s2, term, trunc)
 
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
+        return subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
 
     shown = cli("inspect", str(path))
     assert shown.returncode == 0, shown.stderr

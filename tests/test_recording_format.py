@@ -23,7 +23,7 @@ RTOL = 2e-5
 
 
 def _landscape(*args: str) -> None:
-    out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
 
 

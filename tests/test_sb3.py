@@ -81,7 +81,7 @@ def test_landscape_analyze_works_on_an_sb3_recording(learned):
     _, _, path = learned
     out = path.with_suffix(".analysis.rrd")
     done = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "analyze", str(path), "--resolution", "9", "--samples", "256",
+        [sys.executable, "-m", "landscape.cli", "analyze", str(path), "--resolution", "9", "--samples", "256",
          "--probes", "64"],
         capture_output=True,
         text=True,
@@ -98,7 +98,7 @@ def test_the_second_q_head_on_request_and_a_missing_one_refused(learned, tmp_pat
     _, _, path = learned
 
     def analyze(out, *extra):
-        cmd = [sys.executable, "-m", "landscape_cli", "analyze", str(path), "-o", str(out)]
+        cmd = [sys.executable, "-m", "landscape.cli", "analyze", str(path), "-o", str(out)]
         cmd += ["--resolution", "9", "--samples", "256", "--probes", "64", *extra]
         return subprocess.run(cmd, capture_output=True, text=True)
 
@@ -169,7 +169,7 @@ def test_sac_with_gsde_records_its_mean_action_and_no_distribution(tmp_path):
     with open_recording(path) as rec:
         assert rec.config["user"]["policy_distribution"] == "none (gSDE)"
         assert "entropy_coef" not in rec.scalars("train") and "distribution" not in rec.layouts["actor"]
-    base = [sys.executable, "-m", "landscape_cli", "analyze", str(path), "--resolution", "5",
+    base = [sys.executable, "-m", "landscape.cli", "analyze", str(path), "--resolution", "5",
             "--samples", "64", "--probes", "16", "--no-progress"]  # fmt: skip
     done = subprocess.run([*base, "-o", str(tmp_path / "ok.rrd")], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-import landscape_cli
-from study import run
+import landscape.cli
+from landscape import study as run
 
 RERUN = [sys.executable, "-m", "rerun"]
 
@@ -18,7 +18,7 @@ RERUN = [sys.executable, "-m", "rerun"]
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("s") / "study"
-    code = landscape_cli.main(
+    code = landscape.cli.main(
         [
             "study",
             "--episodes",
@@ -264,7 +264,7 @@ def test_report_has_a_row_per_variant_with_finite_numbers(study):
 
 def test_study_refuses_unknown_variants_and_a_previous_study(study, tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "study", "--variants", "nope", "--out", str(tmp_path / "x")],
+        [sys.executable, "-m", "landscape.cli", "study", "--variants", "nope", "--out", str(tmp_path / "x")],
         capture_output=True,
         text=True,
     )
@@ -274,7 +274,7 @@ def test_study_refuses_unknown_variants_and_a_previous_study(study, tmp_path):
         [
             sys.executable,
             "-m",
-            "landscape_cli",
+            "landscape.cli",
             "study",
             "--episodes",
             "1",
@@ -293,7 +293,7 @@ def test_study_refuses_unknown_variants_and_a_previous_study(study, tmp_path):
 
 def test_a_bad_resolution_is_a_usage_error_and_writes_nothing(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "study", "--resolution", "4", "--out", str(tmp_path / "s")],
+        [sys.executable, "-m", "landscape.cli", "study", "--resolution", "4", "--out", str(tmp_path / "s")],
         capture_output=True,
         text=True,
     )
@@ -305,7 +305,8 @@ def test_a_bad_resolution_is_a_usage_error_and_writes_nothing(tmp_path):
 def test_a_viewer_that_does_not_come_up_is_a_viewer_error_not_an_existing_recording(tmp_path, monkeypatch):
     import rerun as rr
 
-    from study import ViewerError, run
+    from landscape import study as run
+    from landscape.study import ViewerError
     from telemetry import RecordingExistsError
 
     monkeypatch.setattr(rr, "spawn", lambda **kwargs: None)  # no viewer starts (no display)
@@ -315,7 +316,7 @@ def test_a_viewer_that_does_not_come_up_is_a_viewer_error_not_an_existing_record
         run.run_study(["basic"], [0], episodes=1, steps=10, out=tmp_path / "s", spawn=True)
     assert not isinstance(err.value, RecordingExistsError)
     assert not (tmp_path / "s").exists() and not list(tmp_path.glob("s.partial-*"))
-    code = landscape_cli.main(
+    code = landscape.cli.main(
         ["study", "--spawn", "--episodes", "1", "--steps", "10", "--out", str(tmp_path / "s")]
     )
     assert code == 2
@@ -332,7 +333,7 @@ def test_sigterm_ends_a_parallel_study_leaving_the_previous_one_and_no_worker(tm
     out = tmp_path / "study"
     out.mkdir()
     (out / "report.md").write_text("the previous study\n")
-    cmd = [sys.executable, "-m", "landscape_cli", "study", "--episodes", "1000", "--workers", "2"]
+    cmd = [sys.executable, "-m", "landscape.cli", "study", "--episodes", "1000", "--workers", "2"]
     proc = subprocess.Popen(
         [*cmd, "--out", str(out), "--force", "--no-progress"], stderr=subprocess.PIPE, text=True
     )

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import landscape_cli
-from sweep.config import load_sweep, parse_sweep
-from sweep.run import MANIFEST, lockstep_groups, lockstep_size, run_sweep, train_lockstep
+import landscape.cli
+from landscape.sweep import MANIFEST, lockstep_groups, lockstep_size, run_sweep, train_lockstep
+from landscape.sweep_file import load_sweep, parse_sweep
 from telemetry import open_recording
 
 pytest.importorskip("ray")
@@ -39,7 +39,7 @@ lockstep = 2
 
 
 def _sweep(*args: str) -> int:
-    return landscape_cli.main(["sweep", *args, "--num-cpus", "2", "--no-progress"])
+    return landscape.cli.main(["sweep", *args, "--num-cpus", "2", "--no-progress"])
 
 
 def _manifest(out: Path) -> dict:
@@ -94,7 +94,8 @@ def test_a_trial_equals_training_and_analysing_it_alone(swept, tmp_path):
     alone = f"""
 from agents.config import ADHDPConfig
 from agents.train import AgentSpec, train_agents
-from analysis.run import AnalysisOptions, analyse_file
+from analysis.run import AnalysisOptions
+from landscape.analyze import analyse_file
 from pathlib import Path
 agent = AgentSpec(ADHDPConfig(**{record["config"]!r}), {record["seed"]}, Path({str(mcap)!r}))
 train_agents([agent], episodes=2, steps=100, weights_every={stride}, progress=False)
@@ -182,7 +183,7 @@ def test_bad_sweep_files_give_one_line_naming_the_key_and_create_nothing(text, k
     path = tmp_path / "bad.toml"
     path.write_text(text)
     out = tmp_path / "out"
-    assert landscape_cli.main(["sweep", str(path), "--out", str(out)]) == 2
+    assert landscape.cli.main(["sweep", str(path), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("landscape sweep: error:"), err
     assert key in err[0]
@@ -193,8 +194,8 @@ def test_without_ray_the_sweep_says_how_to_install_it(tmp_path):
     path = tmp_path / "grid.toml"
     path.write_text(SWEEP)
     code = (  # `import ray` fails as it does where Ray is not installed
-        "import sys; sys.modules['ray'] = None; import landscape_cli; "
-        "sys.exit(landscape_cli.main(sys.argv[1:]))"
+        "import sys; sys.modules['ray'] = None; import landscape.cli; "
+        "sys.exit(landscape.cli.main(sys.argv[1:]))"
     )
     out = subprocess.run(
         [sys.executable, "-c", code, "sweep", str(path), "--out", str(tmp_path / "out")],
@@ -272,7 +273,7 @@ def test_a_trial_in_a_lockstep_of_three_records_what_it_records_alone(tmp_path):
 
 
 def test_sigterm_finishes_a_training_runs_files_as_ctrl_c_does(tmp_path):
-    cmd = [sys.executable, "-m", "landscape_cli", "train", "--variant", "basic", "--episodes", "5000"]
+    cmd = [sys.executable, "-m", "landscape.cli", "train", "--variant", "basic", "--episodes", "5000"]
     proc = subprocess.Popen(
         [*cmd, "--out", str(tmp_path), "--no-progress"], stderr=subprocess.PIPE, text=True
     )

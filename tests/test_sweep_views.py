@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sweep.config import parse_sweep
-from sweep.report import COLUMNS, by_configuration, report
-from sweep.views import SWEEP_RRD, write_sweep_rrd
+from landscape.reports.sweep import COLUMNS, by_configuration, report
+from landscape.sweep_file import parse_sweep
+from landscape.views.sweep import SWEEP_RRD, write_sweep_rrd
 
 rr = pytest.importorskip("rerun")
 
@@ -238,7 +238,7 @@ def test_a_rewrite_replaces_the_file_and_a_failed_write_leaves_the_old_one(swept
     sweep, records, out, _ = swept
     rrd = out / SWEEP_RRD
     before = rrd.read_bytes()
-    import sweep.views as views
+    import landscape.views.sweep as views
 
     def boom(*_):
         raise RuntimeError("killed mid-write")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import landscape_cli
+import landscape.cli
 from telemetry import (
     CorruptRecordingError,
     FieldSpec,
@@ -387,7 +387,7 @@ def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
     with pytest.raises(TruncatedRecordingError):
         open_recording(path, salvage=False)
     fixed = tmp_path / "fixed.mcap"
-    assert landscape_cli.main(["recover", str(path), "-o", str(fixed)]) == 0
+    assert landscape.cli.main(["recover", str(path), "-o", str(fixed)]) == 0
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         with open_recording(fixed) as rec:
@@ -491,7 +491,7 @@ def test_bad_recordings_give_one_line_and_exit_2_from_the_cli(kind, run, tmp_pat
     _, text, make = BAD_INPUTS[kind]
     path = make(tmp_path / f"bad-{kind}.mcap", run[0])
     for args in (["inspect", str(path)], ["recover", str(path), "-o", str(tmp_path / "out.mcap")]):
-        out = subprocess.run([sys.executable, "-m", "landscape_cli", *args], capture_output=True, text=True)
+        out = subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
         if kind == "flipped" and args[0] == "recover":
             assert out.returncode == 0  # recovery drops the damaged chunk and keeps the rest
             assert "dropped 1 damaged" in out.stdout
@@ -512,7 +512,7 @@ def test_truncated_recording_salvages_in_python_and_exits_2_in_inspect(tmp_path)
         n = len(rec.scalars("train")["step"])
     assert len(caught) == 1 and 256 <= n < 3000
     out = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "inspect", str(path)], capture_output=True, text=True
+        [sys.executable, "-m", "landscape.cli", "inspect", str(path)], capture_output=True, text=True
     )
     assert out.returncode == 2 and "no footer" in out.stderr and "Traceback" not in out.stderr
 
@@ -648,12 +648,12 @@ def test_nothing_is_overwritten_without_being_asked(run, tmp_path):
     with pytest.raises(RecordingExistsError, match="input"):
         recover_recording(run[0], run[0], overwrite=True)
     out = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "recover", str(run[0]), "-o", str(path)],
+        [sys.executable, "-m", "landscape.cli", "recover", str(run[0]), "-o", str(path)],
         capture_output=True,
         text=True,
     )
     assert out.returncode == 2 and path.read_bytes() == b"precious"
-    assert landscape_cli.main(["recover", str(run[0]), "-o", str(path), "--force"]) == 0
+    assert landscape.cli.main(["recover", str(run[0]), "-o", str(path), "--force"]) == 0
     with open_recording(path) as rec:
         assert len(rec.scalars("train")["step"]) == 300
 

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-import landscape_cli
+import landscape.cli
 from agents.config import VARIANTS
 from agents.networks import Actor, Critic
 from agents.train import output_paths, train_agents
-from analysis.rerun_log import colormap, height_transform
+from landscape.views.analysis import colormap, height_transform
 from telemetry import open_recording
 
 RERUN = [sys.executable, "-m", "rerun"]
@@ -31,7 +31,7 @@ def analysed(tmp_path_factory) -> tuple[Path, Path]:
     rrd = out / "analysis.rrd"
     argv = ["analyze", str(agents[0].path), "-o", str(rrd), "--resolution", str(RES), "--samples", "200",
             "--probes", "64", "--timeline", str(K), "--no-progress"]  # fmt: skip
-    assert landscape_cli.main(argv) == 0
+    assert landscape.cli.main(argv) == 0
     return agents[0].path, rrd
 
 
@@ -152,7 +152,7 @@ def test_a_timeline_of_one_landscape_is_refused_and_writes_nothing(analysed, tmp
     mcap, _ = analysed
     out = tmp_path / "one.rrd"
     done = subprocess.run(
-        [sys.executable, "-m", "landscape_cli", "analyze", str(mcap), "-o", str(out), "--timeline", "1"],
+        [sys.executable, "-m", "landscape.cli", "analyze", str(mcap), "-o", str(out), "--timeline", "1"],
         capture_output=True,
         text=True,
     )

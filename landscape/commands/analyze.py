@@ -8,7 +8,7 @@ from pathlib import Path
 from analysis.errors import AnalysisError
 from analysis.grids import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, check_resolution
 from analysis.networks import DEVICES
-from landscape_args import UsageError, positive_int
+from landscape.args import UsageError, positive_int
 
 
 def resolution_arg(text: str) -> int:
@@ -136,7 +136,9 @@ def run_analyze(args: argparse.Namespace) -> int:
     import functools
     import time
 
-    from analysis.run import AnalysisOptions, analyse_file, summary_lines
+    from analysis.run import AnalysisOptions
+    from landscape.analyze import analyse_file
+    from landscape.reports.analysis import summary_lines
 
     options = AnalysisOptions(
         resolution=args.resolution,
@@ -157,7 +159,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         raise UsageError("--address joins a Ray cluster for --ray: add --ray")
     analyse = analyse_file
     if args.ray:  # the same call, its grids, timeline and Hessians as Ray tasks
-        from analysis.distributed import analyse_file_on_ray
+        from landscape.ray_analysis import analyse_file_on_ray
 
         analyse = functools.partial(analyse_file_on_ray, address=args.address)
     t0 = time.perf_counter()

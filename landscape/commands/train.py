@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from agents.config import DEFAULT_VARIANTS, VARIANTS
-from landscape_args import UsageError, parse_seeds, positive_int
+from landscape.args import UsageError, parse_seeds, positive_int
 from telemetry import DEFAULT_WEIGHTS_EVERY
 
 

@@ -16,24 +16,25 @@ __all__ = ["main"]
 
 #: (module, function) of each subcommand; every package keeps its own beside its code.
 _SUBCOMMANDS = [
-    ("study.cli", "add_study"),
-    ("sweep.cli", "add_sweep"),
-    ("agents.cli", "add_train"),
-    ("analysis.cli", "add_analyze"),
-    ("analysis.compare", "add_compare"),
-    ("telemetry.cli", "add_inspect"),
-    ("telemetry.cli", "add_recover"),
-    ("dynamics.cli", "add_simulate"),
+    ("landscape.commands.study", "add_study"),
+    ("landscape.commands.sweep", "add_sweep"),
+    ("landscape.commands.train", "add_train"),
+    ("landscape.commands.analyze", "add_analyze"),
+    ("landscape.commands.compare", "add_compare"),
+    ("landscape.commands.inspect", "add_inspect"),
+    ("landscape.commands.inspect", "add_recover"),
+    ("landscape.commands.simulate", "add_simulate"),
 ]
 
 
-def _input_errors() -> tuple[type[Exception], ...]:
+def input_errors() -> tuple[type[Exception], ...]:
     """Exceptions that mean "bad input" from the packages: reported in one line, exit 2."""
-    from analysis import AnalysisError
-    from landscape_args import UsageError
-    from telemetry import RecordingError
+    from analysis.errors import AnalysisError
+    from landscape.args import UsageError
+    from telemetry.errors import RecordingError
+    from telemetry.programs import ProgramError
 
-    return (RecordingError, UsageError, AnalysisError)
+    return (RecordingError, UsageError, AnalysisError, ProgramError)
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, Callable[[argparse.Namespace], int]]]:
@@ -58,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return handlers[args.command](args)
-    except _input_errors() as exc:
+    except input_errors() as exc:
         print(f"landscape {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

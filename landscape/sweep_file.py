@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.config import VARIANTS, ADHDPConfig
-from landscape_args import UsageError, parse_seeds
+from landscape.args import UsageError, parse_seeds
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -111,7 +111,7 @@ class Resources:
     #: Ray retries of a trial whose worker died (the trial runs at most 1 + max_retries times).
     max_retries: int = 2
     #: At most this many trials per Ray task, trained in one lockstep (1: one trial per task); fewer
-    #: where the sweep has too few trials to keep every worker busy (``sweep.run.lockstep_size``).
+    #: where the sweep has too few trials to keep every worker busy (``landscape.sweep.lockstep_size``).
     lockstep: int = LOCKSTEP
 
 

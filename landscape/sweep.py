@@ -33,9 +33,9 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from landscape_args import UsageError
-from ray_cluster import start_ray
-from sweep.config import Sweep, Trial
+from landscape.args import UsageError
+from landscape.ray_cluster import start_ray
+from landscape.sweep_file import Sweep, Trial
 from telemetry.files import replaced_whole
 
 MANIFEST = "manifest.json"
@@ -73,7 +73,7 @@ def lockstep_key(trial: Trial) -> tuple:
 
 def lockstep_size(sweep: Sweep, trials: int, slots: int) -> int:
     """How many trials one task trains in lockstep: at most ``[resources] lockstep`` (default: the
-    measured best, :data:`sweep.config.LOCKSTEP`), and as many groups as fill every worker in every
+    measured best, :data:`landscape.sweep_file.LOCKSTEP`), and as many groups as fill every worker in every
     round (a multiple of ``slots``), so that no worker idles while another trains: on 2 workers, 8
     trials are 2 groups of 4, and 20 are 4 groups of 5 (not 8 + 8 + 4: a last round of one group)."""
     slots = max(slots, 1)
@@ -213,7 +213,8 @@ def _failure(exc: Exception) -> dict:
 
 def _analysed(spec: dict, mcap: Path, summary, train_s: float) -> dict:
     """Analyse one trained trial; the rest of its record (or its failure)."""
-    from analysis.run import AnalysisOptions, analyse_file
+    from analysis.run import AnalysisOptions
+    from landscape.analyze import analyse_file
 
     try:
         t0 = time.perf_counter()
@@ -315,7 +316,7 @@ def _prepare_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict:
         for trial_id in manifest["trials"]:
             if trial_id and "/" not in trial_id and (out / trial_id).is_dir():
                 shutil.rmtree(out / trial_id)
-        from sweep.views import SWEEP_RRD
+        from landscape.views.sweep import SWEEP_RRD
 
         for name in (MANIFEST, REPORT, SWEEP_RRD):
             (out / name).unlink(missing_ok=True)
@@ -365,8 +366,8 @@ def run_sweep(
     finally:
         if address is None:
             ray.shutdown()
-    from sweep.report import report
-    from sweep.views import SWEEP_RRD, write_sweep_rrd
+    from landscape.reports.sweep import report
+    from landscape.views.sweep import SWEEP_RRD, write_sweep_rrd
 
     markdown = report(sweep, manifest["trials"])
     with replaced_whole(out / REPORT) as tmp:

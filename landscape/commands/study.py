@@ -7,9 +7,9 @@ import os
 import time
 from pathlib import Path
 
-from analysis.cli import resolution_arg
-from landscape_args import parse_seeds, positive_int
-from study.run import QUICK
+from landscape.args import parse_seeds, positive_int
+from landscape.commands.analyze import resolution_arg
+from landscape.study import QUICK
 
 #: The paper's protocol (Section 3.2): 100 episodes of up to 5000 steps.
 PAPER_EPISODES, PAPER_STEPS = 100, 5000
@@ -75,9 +75,9 @@ def usable_cpus() -> int:
 
 
 def run_study_command(args: argparse.Namespace) -> int:
-    from agents.cli import parse_variants
     from analysis.run import AnalysisOptions
-    from study.run import run_study
+    from landscape.commands.train import parse_variants
+    from landscape.study import run_study
 
     variants = parse_variants(args.variants)
     seeds = parse_seeds(args.seeds)

@@ -10,17 +10,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
 from analysis.grids import Landscape
+from analysis.run import RunAnalysis
 from analysis.trajectories import ActorTDTrajectory, StateTD
-
-if TYPE_CHECKING:  # analysis.run imports this module
-    from analysis.run import RunAnalysis
 
 # --- entities and titles of one run (under its root) -------------------------------------------------
 

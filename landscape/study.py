@@ -17,7 +17,7 @@ from pathlib import Path
 from agents.config import VARIANTS
 from agents.train import format_summary, output_paths, train_agents
 from analysis.run import AnalysisOptions, RunAnalysis, analyse
-from landscape_args import UsageError
+from landscape.args import UsageError
 from telemetry import RecordingExistsError, open_recording
 
 #: The quick look: long enough for the delayed actors to leave their 10,000-step freeze.
@@ -138,8 +138,8 @@ def _spawn_viewer() -> str:
 def _build(
     variants, seeds, episodes, steps, work: Path, out: Path, options, progress, live_url, workers
 ) -> StudyResult:
-    from study.report import report
-    from study.views import write_study_rrd
+    from landscape.reports.study import report
+    from landscape.views.study import write_study_rrd
 
     agents = output_paths(work, [VARIANTS[v] for v in variants], seeds)
     from agents.train import learner_key

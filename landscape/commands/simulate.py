@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from landscape_args import positive_int
+from landscape.args import positive_int
 
 
 def add_simulate(sub: argparse._SubParsersAction):

@@ -9,7 +9,7 @@ import contextlib
 import os
 import sys
 
-from landscape_args import UsageError
+from landscape.args import UsageError
 
 __all__ = ["OBJECT_STORE_BYTES", "import_ray", "install_hint", "start_ray"]
 

@@ -41,8 +41,9 @@ import torch
 
 from analysis.errors import AnalysisError
 from analysis.executor import hold_threads
-from ray_cluster import import_ray, install_hint, start_ray
+from landscape.ray_cluster import import_ray, install_hint, start_ray
 from telemetry import open_recording
+from telemetry.programs import ProgramError
 
 if TYPE_CHECKING:  # analysis.run loads Rerun, which the workers do not need
     from analysis.run import RunAnalysis
@@ -91,7 +92,7 @@ class RayExecutor:
         try:
             return self._ray.get(refs)
         except self._ray.exceptions.RayTaskError as exc:
-            if isinstance(exc.cause, AnalysisError):
+            if isinstance(exc.cause, (AnalysisError, ProgramError)):
                 raise exc.cause from None
             raise
 
@@ -127,7 +128,8 @@ def analyse_file_on_ray(
 ) -> tuple[RunAnalysis, Path]:
     """:func:`analysis.run.analyse_file` (same arguments, same files, same numbers) with its grids,
     timeline and Hessians as Ray tasks on :func:`ray_executor`'s cluster (``address``, ``num_cpus``)."""
-    from analysis.run import AnalysisOptions, analyse_file, analysis_outputs
+    from analysis.run import AnalysisOptions
+    from landscape.analyze import analyse_file, analysis_outputs
 
     options = options or AnalysisOptions()
     if options.device != "cpu":

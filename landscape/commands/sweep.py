@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from landscape_args import positive_int
+from landscape.args import positive_int
 
 
 def add_sweep(sub: argparse._SubParsersAction):
@@ -39,8 +39,8 @@ def add_sweep(sub: argparse._SubParsersAction):
 
 
 def run_sweep_command(args: argparse.Namespace) -> int:
-    from sweep.config import load_sweep
-    from sweep.run import run_sweep
+    from landscape.sweep import run_sweep
+    from landscape.sweep_file import load_sweep
 
     sweep = load_sweep(args.sweep_file)
     out = args.out if args.out is not None else Path("runs/sweep") / args.sweep_file.stem

@@ -1,10 +1,10 @@
 """``sweep.rrd``: a sweep in the Rerun viewer: a comparison tab, one tab per configuration, the report.
 
 * **comparison**: mean |TD| by episode of every configuration, the mean over its seeds with its 95 %
-  bootstrap band (:func:`sweep.report.bootstrap_ci` per episode), on one log axis; the landscape
-  indices of sweep.md (:data:`sweep.report.COLUMNS`) as bars (the mean over seeds) with their
+  bootstrap band (:func:`landscape.reports.sweep.bootstrap_ci` per episode), on one log axis; the landscape
+  indices of sweep.md (:data:`landscape.reports.sweep.COLUMNS`) as bars (the mean over seeds) with their
   intervals, labelled by configuration; a note of the trials left out and why.
-* **one tab per configuration** (:func:`sweep.report.by_configuration`): its seeds' TD-by-episode
+* **one tab per configuration** (:func:`landscape.reports.sweep.by_configuration`): its seeds' TD-by-episode
   curves, each index per seed as a bar, and a table of its trials.
 
 Means and intervals are over the trials that finished without diverging (failed, diverged and unrun
@@ -31,7 +31,17 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from analysis.errors import AnalysisError
-from analysis.rerun_log import (
+from landscape.reports.sweep import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    COLUMNS,
+    ConfigurationTrials,
+    bootstrap_ci,
+    by_configuration,
+    exclusion,
+)
+from landscape.sweep_file import Configuration, Sweep
+from landscape.views.analysis import (
     PLOT_HEIGHT,
     WIDE_PLOT_WIDTH,
     Axes2D,
@@ -41,24 +51,14 @@ from analysis.rerun_log import (
     log_text,
     plot_strips,
 )
-from study.views import BAR_PLOT_WIDTH, SEED_DOT, TEXT
-from sweep.config import Configuration, Sweep
-from sweep.report import (
-    BOOTSTRAP_RESAMPLES,
-    BOOTSTRAP_SEED,
-    COLUMNS,
-    ConfigurationTrials,
-    bootstrap_ci,
-    by_configuration,
-    exclusion,
-)
+from landscape.views.study import BAR_PLOT_WIDTH, SEED_DOT, TEXT
 from telemetry import RecordingError, open_recording
 from telemetry.files import replaced_whole
 from telemetry.format import APPLICATION_ID
 from telemetry.rerun_sink import PALETTE
 
 SWEEP_RRD = "sweep.rrd"
-#: A trial folder's files the TD curve is read from (as :func:`sweep.run.run_trial` names them).
+#: A trial folder's files the TD curve is read from (as :func:`landscape.sweep.run_trial` names them).
 ANALYSIS_NPZ, RUN_MCAP = "run.analysis.npz", "run.mcap"
 #: Entity roots: the comparison, the configurations' tabs, the report.
 COMPARISON, CONFIGURATIONS, REPORT = "comparison", "configurations", "report"
@@ -172,7 +172,7 @@ def td_curve(out: Path, record: dict) -> Curve | None:
 
 def td_band(curves: list[Curve]) -> Band | None:
     """The bootstrap band of ``curves`` (one per seed) over their common episodes (one
-    :func:`sweep.report.bootstrap_ci` per episode); None for no curve or no episode."""
+    :func:`landscape.reports.sweep.bootstrap_ci` per episode); None for no curve or no episode."""
     n = min((len(c.mean_abs_td) for c in curves), default=0)
     if n == 0:
         return None

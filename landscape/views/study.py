@@ -1,4 +1,4 @@
-"""``study.rrd``: every run's figure set (the per-run views of :mod:`analysis.rerun_log`), one tab per
+"""``study.rrd``: every run's figure set (the per-run views of :mod:`landscape.views.analysis`), one tab per
 variant, a comparison tab and the report."""
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from analysis.rerun_log import (
+from landscape.study import StudyResult
+from landscape.views.analysis import (
     PLOT_HEIGHT,
     WIDE_PLOT_WIDTH,
     Axes2D,
@@ -23,7 +24,6 @@ from analysis.rerun_log import (
     plot_view,
     run_rows,
 )
-from study.run import StudyResult
 from telemetry.rerun_sink import PALETTE
 
 #: Opacity of the ± spread lines drawn around a mean curve.

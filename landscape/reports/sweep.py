@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sweep.config import Configuration, Sweep
+from landscape.sweep_file import Configuration, Sweep
 
 #: Bootstrap resamples of each mean, and the fixed seed that makes the report reproducible.
 BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 10_000, 0

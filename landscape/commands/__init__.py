@@ -1,0 +1,1 @@
+"""One module per ``landscape`` subcommand: its arguments (``add_*``) and its handler (``run_*``)."""

@@ -1,0 +1,1 @@
+"""The Rerun views the application logs: one run's analysis, a comparison, the study, a sweep."""
