@@ -36,11 +36,6 @@ from agents.stacked import StackedADHDP
 from dynamics import ACTION_DIM, STATE_DIM
 
 
-def lockstep_key(config: ADHDPConfig) -> tuple:
-    """What agents trained in one lockstep of this learner must share: the actor's shape, the limit."""
-    return ("quadratic", config.actor_hidden, config.max_torque)
-
-
 @dataclass
 class QuadraticState:
     """Per agent: the actor (K, P) float32 and its Adam state, as ADHDP's; the critic's weights w
@@ -99,7 +94,7 @@ class StackedQuadraticLSTD(StackedADHDP):
     ) -> None:
         if not configs or not all(c.quadratic for c in configs):
             raise ValueError("every config must have critic_form 'quadratic'")
-        if len({lockstep_key(c) for c in configs}) != 1:
+        if len({c.learner_key for c in configs}) != 1:
             raise ValueError("agents trained in lockstep must share the actor's shape and max_torque")
         if len(configs) == len(seeds) and state is None:
             state = QuadraticState.initial(configs, seeds)

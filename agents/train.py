@@ -276,9 +276,7 @@ LEARNERS = {
 
 def learner_key(config: ADHDPConfig) -> tuple | None:
     """Agents with equal keys train in one lockstep (None: ADHDP's compiled learner)."""
-    if config.quadratic:
-        return quadratic.lockstep_key(config)
-    return None
+    return config.learner_key
 
 
 def train_agents(

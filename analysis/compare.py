@@ -36,7 +36,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-from sklearn.decomposition import PCA
 
 from analysis.errors import AnalysisError
 from analysis.grids import (
@@ -198,6 +197,8 @@ def shared_pca_plane(weights: Sequence[np.ndarray], paths: Sequence[str] = ()) -
             f"all {len(union)} checkpoints of {', '.join(map(str, paths)) or 'the runs'} are identical: "
             "the networks never moved and start alike, so there is no plane"
         )
+    from sklearn.decomposition import PCA  # imported where used: it takes seconds
+
     pca = PCA(n_components=2, svd_solver="full").fit(union - origin)
     directions = pca.components_ / np.linalg.norm(pca.components_, axis=1, keepdims=True)
     return plane_through(origin, directions, union, "pca")

@@ -14,7 +14,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-from sklearn.decomposition import PCA
 
 from analysis.errors import AnalysisError
 from analysis.networks import MLPSpec
@@ -71,6 +70,8 @@ def pca_plane(vectors: np.ndarray, origin: Literal["final", "mean"] = "final") -
     d = w - base
     if not np.any(d - d.mean(axis=0)):
         raise AnalysisError(f"all {len(w)} checkpoints are identical: the network never moved (frozen?)")
+    from sklearn.decomposition import PCA  # imported where used: it takes seconds
+
     pca = PCA(n_components=2, svd_solver="full").fit(d)
     directions = pca.components_ / np.linalg.norm(pca.components_, axis=1, keepdims=True)
     coords, residuals = _project(d, directions)

@@ -8,7 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.decomposition import PCA
 
 from analysis.errors import AnalysisError
 from analysis.planes import pca_plane
@@ -96,6 +95,8 @@ def state_td(recording: Recording, max_points: int = STATE_TD_MAX_POINTS) -> Sta
     ok = np.isfinite(states).all(axis=1)
     if ok.sum() < _MIN_STATES:
         raise AnalysisError(f"{recording.path}: fewer than {_MIN_STATES} finite states")
+    from sklearn.decomposition import PCA  # imported where used: it takes seconds
+
     pca = PCA(n_components=1).fit(states[ok])
     idx = spread(len(states), max_points)
     idx = idx[ok[idx]]

@@ -11,6 +11,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from agents.config import VARIANTS
 from agents.train import format_summary, output_paths, train_agents
 from analysis.run import AnalysisOptions, RunAnalysis, analyse
 from landscape.args import UsageError
+from landscape.planner import lockstep_groups, lockstep_key
 from telemetry import RecordingExistsError, open_recording
 
 #: The quick look: long enough for the delayed actors to leave their 10,000-step freeze.
@@ -92,7 +94,7 @@ def run_study(
     workers: int = 1,
 ) -> StudyResult:
     """Train, analyse and report into ``out``; returns where everything went. ``workers``: processes
-    that train lockstep groups and analyse in parallel (:func:`lockstep_groups`; 1: all here)."""
+    that train lockstep groups and analyse in parallel (:func:`study_groups`; 1: all here)."""
     if out.exists() and not out.is_dir():
         raise RecordingExistsError(out, "exists and is not a directory")
     if previous_study(out) and not force:
@@ -142,10 +144,7 @@ def _build(
     from landscape.views.study import write_study_rrd
 
     agents = output_paths(work, [VARIANTS[v] for v in variants], seeds)
-    from agents.train import learner_key
-
-    kinds = [learner_key(VARIANTS[v]) for v in variants]
-    groups = lockstep_groups(len(variants), len(seeds), workers, kinds)
+    groups = study_groups(variants, seeds, workers)
     print(
         f"[1/3] training {len(agents)} runs in lockstep ({len(variants)} variants × {len(seeds)} seeds, "
         f"{episodes} episodes × {steps} steps"
@@ -175,33 +174,20 @@ def _build(
     return result
 
 
-def lockstep_groups(variants: int, seeds: int, workers: int, kinds=None) -> list[list[int]]:
+def study_groups(variants: Sequence[str], seeds: Sequence[int], workers: int) -> list[list[int]]:
     """The study's runs (variant-major, as :func:`agents.train.output_paths` orders them) in at most
-    ``workers`` lockstep groups, trained in parallel: run (variant i, seed j) goes to group
-    (i + j) mod workers, so each group mixes variants and seeds and the long runs spread evenly. Each
-    group is one lockstep (the learner's rows are independent, but the simulator steps one or two
-    spacecraft on floats and more with numpy, the last bit apart: the runs' numbers are reproducible
-    for the same variants, seeds and workers).
-
-    ``kinds`` (one per variant: its learner, :func:`agents.train.learner_key`): one process trains
-    the locksteps of different learners one after the other, so with a worker for each kind, each
-    kind's runs get groups of their own — one each, the rest by its share of the runs — and run
-    (i, j) goes to its kind's group (i + j) mod that kind's groups."""
-    count = max(1, min(workers, variants * seeds))
-    kinds = [None] * variants if kinds is None else list(kinds)
-    distinct = list(dict.fromkeys(kinds))
-    if len(distinct) > count or len(distinct) == 1:
-        distinct, kinds = [None], [None] * variants
-    runs = {k: kinds.count(k) * seeds for k in distinct}
-    shares = {k: 1 for k in distinct}
-    for _ in range(count - len(distinct)):  # the spare workers, one at a time to the most runs per group
-        shares[max(distinct, key=lambda k: runs[k] / shares[k])] += 1
-    groups: dict = {k: [[] for _ in range(shares[k])] for k in distinct}
-    for i in range(variants):
-        for j in range(seeds):
-            own = groups[kinds[i]]
-            own[(i + j) % len(own)].append(i * seeds + j)
-    return [g for k in distinct for g in groups[k] if g]
+    ``workers`` lockstep groups (:func:`landscape.planner.lockstep_groups`), trained in parallel: run
+    (variant i, seed j) goes to its learner's group (i + j) mod that learner's groups, so each group
+    mixes variants and seeds and the long runs spread evenly. With fewer workers than learners, one
+    process trains them all, each learner's lockstep in turn. Each group is one lockstep per learner
+    (the learner's rows are independent, but the simulator steps one or two spacecraft on floats and
+    more with numpy, the last bit apart: the runs' numbers are reproducible for the same variants,
+    seeds and workers)."""
+    keys = [lockstep_key(VARIANTS[v]) for v in variants for _ in seeds]
+    if len(set(keys)) > workers:
+        keys = [None] * len(keys)
+    spread = [i + j for i in range(len(variants)) for j in range(len(seeds))]
+    return lockstep_groups(keys, workers=workers, spread=spread)
 
 
 def _in_process(agents, train: dict, options, progress: bool, out: Path):

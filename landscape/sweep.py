@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import shutil
 import signal
@@ -34,6 +33,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from landscape.args import UsageError
+from landscape.planner import group_size, lockstep_groups, lockstep_key
 from landscape.ray_cluster import start_ray
 from landscape.sweep_file import Sweep, Trial
 from telemetry.files import replaced_whole
@@ -63,35 +63,17 @@ class SweepResult:
 # Lockstep groups
 
 
-def lockstep_key(trial: Trial) -> tuple:
-    """Trials with the same key can train in one lockstep (``StackedADHDP`` needs one network size
-    and one torque limit, the simulator one torque limit; episodes, steps, stride and rrd are the
-    sweep's, the same for every trial)."""
-    config = trial.configuration.config
-    return config.hidden, config.max_torque
-
-
 def lockstep_size(sweep: Sweep, trials: int, slots: int) -> int:
-    """How many trials one task trains in lockstep: at most ``[resources] lockstep`` (default: the
-    measured best, :data:`landscape.sweep_file.LOCKSTEP`), and as many groups as fill every worker in every
-    round (a multiple of ``slots``), so that no worker idles while another trains: on 2 workers, 8
-    trials are 2 groups of 4, and 20 are 4 groups of 5 (not 8 + 8 + 4: a last round of one group)."""
-    slots = max(slots, 1)
-    groups = slots * math.ceil(trials / (slots * sweep.resources.lockstep))
-    return max(1, math.ceil(trials / max(groups, 1)))
+    """How many trials one task trains in lockstep (:func:`landscape.planner.group_size`): at most
+    ``[resources] lockstep`` (default: the measured best, :data:`landscape.sweep_file.LOCKSTEP`)."""
+    return group_size(trials, slots, sweep.resources.lockstep)
 
 
-def lockstep_groups(trials: list[Trial], size: int) -> list[list[Trial]]:
-    """``trials`` in groups of at most ``size`` that can share a lockstep, in the sweep's order; each
-    key's trials are split into groups as even as can be (5 at size 4: 2 + 3, not 4 + 1)."""
-    by_key: dict[tuple, list[Trial]] = {}
-    for trial in trials:
-        by_key.setdefault(lockstep_key(trial), []).append(trial)
-    groups = []
-    for members in by_key.values():
-        n = math.ceil(len(members) / size)
-        groups += [members[i * len(members) // n : (i + 1) * len(members) // n] for i in range(n)]
-    return groups
+def trial_groups(trials: list[Trial], size: int) -> list[list[Trial]]:
+    """``trials`` in lockstep groups of at most ``size`` (:func:`landscape.planner.lockstep_groups`),
+    in the sweep's order: each learner's trials of one network size and torque limit apart."""
+    keys = [lockstep_key(trial.configuration.config) for trial in trials]
+    return [[trials[i] for i in group] for group in lockstep_groups(keys, size=size)]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -348,7 +330,7 @@ def run_sweep(
     crash_first_attempt: bool = False,
 ) -> SweepResult:
     """Run every trial of ``sweep`` not yet finished in ``out`` as Ray tasks of lockstep groups
-    (:func:`lockstep_groups`), write the manifest as they finish and the report at the end.
+    (:func:`trial_groups`), write the manifest as they finish and the report at the end.
     ``num_cpus`` sizes a local cluster (default: the machine's); ``crash_first_attempt`` makes each
     group's first attempt kill its worker (tests)."""
     t_start = time.perf_counter()
@@ -400,7 +382,7 @@ def _run_tasks(ray, sweep, out, manifest, todo, max_parallel, progress, crash_fi
     cpus = sweep.resources.cpus_per_trial
     remote = ray.remote(num_cpus=cpus, max_retries=sweep.resources.max_retries)(run_group)
     slots = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)) // cpus)
-    queue = lockstep_groups(todo, lockstep_size(sweep, len(todo), slots))
+    queue = trial_groups(todo, lockstep_size(sweep, len(todo), slots))
     running: dict = {}  # object ref -> its group of trials
     failed = 0
     bar = tqdm(total=len(todo), unit="trial", desc="sweep", disable=not progress, file=sys.stderr)
@@ -447,13 +429,13 @@ def _attempts(trial_dir: Path) -> int:
 
 __all__ = [
     "SweepResult",
-    "lockstep_groups",
     "lockstep_size",
     "read_manifest",
     "run_group",
     "run_sweep",
     "run_trial",
     "train_lockstep",
+    "trial_groups",
     "trial_spec",
     "verify_trial",
 ]

@@ -40,24 +40,6 @@ def study(tmp_path_factory):
     return out
 
 
-def test_lockstep_groups_hold_every_run_once_and_spread_each_variants_seeds():
-    groups = run.lockstep_groups(5, 8, 2)
-    assert sorted(i for g in groups for i in g) == list(range(40))
-    for i in range(5):  # variant i's 8 seeds: 4 in each group
-        assert [sum(i * 8 <= r < (i + 1) * 8 for r in g) for g in groups] == [4, 4]
-    assert run.lockstep_groups(5, 1, 2) == [[0, 2, 4], [1, 3]]
-    assert run.lockstep_groups(2, 1, 8) == [[0], [1]]  # never an empty group
-    assert run.lockstep_groups(3, 2, 1) == [list(range(6))]
-    # the study's kinds: ADHDP's four and remedy's learner, each kind its own groups
-    kinds = ["adhdp"] * 4 + ["quadratic"]
-    assert run.lockstep_groups(5, 1, 2, kinds) == [[0, 1, 2, 3], [4]]
-    assert run.lockstep_groups(5, 1, 1, kinds) == [[0, 1, 2, 3, 4]]  # one worker: one group
-    groups = run.lockstep_groups(5, 8, 4, kinds)  # 32 ADHDP runs get the 2 spare workers
-    assert [len(g) for g in groups] == [11, 11, 10, 8]
-    assert sorted(i for g in groups for i in g) == list(range(40))
-    assert groups[-1] == list(range(32, 40))
-
-
 def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(study, tmp_path):
     """The study trained 2 groups in 2 processes: each run's recording equals training its group in
     this process, so no run was mixed up with another between processes."""
@@ -67,7 +49,7 @@ def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(stu
 
     variants, seeds = list(DEFAULT_VARIANTS), [0, 1]
     agents = output_paths(tmp_path, [VARIANTS[v] for v in variants], seeds)
-    for group in run.lockstep_groups(len(variants), len(seeds), 2):
+    for group in run.study_groups(variants, seeds, 2):
         mine = [agents[i] for i in group]
         train_agents(mine, episodes=2, steps=150, weights_every=run.weights_every(2, 150), progress=False)
         for agent in mine:

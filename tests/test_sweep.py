@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import landscape.cli
-from landscape.sweep import MANIFEST, lockstep_groups, lockstep_size, run_sweep, train_lockstep
+from landscape.sweep import MANIFEST, lockstep_size, run_sweep, train_lockstep, trial_groups
 from landscape.sweep_file import load_sweep, parse_sweep
 from telemetry import open_recording
 
@@ -238,14 +238,22 @@ def test_lockstep_groups_share_a_network_size_and_keep_every_worker_busy():
     sweep = parse_sweep(
         {"variants": ["target"], "seeds": "0-4", "grid": {"hidden": [16, 32]}, "resources": {"lockstep": 4}}
     )
-    groups = lockstep_groups(sweep.trials, 4)
+    groups = trial_groups(sweep.trials, 4)
     assert [len(g) for g in groups] == [2, 3, 2, 3]  # 5 of each size: as even as can be, in order
     assert all(len({t.configuration.config.hidden for t in g}) == 1 for g in groups)
     assert [t for g in groups for t in g] == sweep.trials
-    assert all(len(g) == 1 for g in lockstep_groups(sweep.trials, 1))
+    assert all(len(g) == 1 for g in trial_groups(sweep.trials, 1))
     # at most [resources] lockstep, in rounds that fill every worker
     assert [lockstep_size(sweep, n, 2) for n in (1, 3, 4, 8, 9, 20)] == [1, 2, 2, 4, 3, 4]
     assert lockstep_size(sweep, 8, 1) == 4 and lockstep_size(sweep, 2, 8) == 1
+
+
+def test_a_sweep_mixing_remedy_with_adhdp_variants_gives_each_learner_groups_of_its_own():
+    sweep = parse_sweep({"variants": ["basic", "remedy", "target"], "seeds": "0-3"})
+    groups = trial_groups(sweep.trials, 8)
+    learners = [{t.configuration.config.critic_form for t in g} for g in groups]
+    assert learners == [{"q"}, {"quadratic"}]  # never one task training both learners in turn
+    assert sorted(t.id for g in groups for t in g) == sorted(t.id for t in sweep.trials)
 
 
 def test_a_trial_in_a_lockstep_of_three_records_what_it_records_alone(tmp_path):
