@@ -112,12 +112,6 @@ class ADHDPConfig:
         return 0 if self.actor_form == "linear" else self.hidden
 
     @property
-    def learner_key(self) -> tuple | None:
-        """Agents with equal keys train in one lockstep of one learner (None: ADHDP's compiled
-        learner; the quadratic critic's needs one actor shape and one torque limit)."""
-        return ("quadratic", self.actor_hidden, self.max_torque) if self.quadratic else None
-
-    @property
     def quadratic(self) -> bool:
         """Is the critic the quadratic one fitted by RLS-TD (:mod:`agents.quadratic`)?"""
         return self.critic_form == "quadratic"

@@ -1,18 +1,18 @@
 """The ADHDP update as one compiled (numba) pass per agent: explicit forward/backward, fused Adam.
 
 Why compiled: the networks are tiny (64 hidden units), so the work of a step is a few thousand
-multiply-adds per network. Run as ~60 separate torch ops, the step costs ~1 µs of dispatch per op and
-~15 passes over the stacked parameters, optimiser state and gradients (several MB for 32 agents, so
-each pass goes out to L3). Here one call runs the whole step for every agent, each agent's arrays
-staying in L1/L2 for its update: gradients are formed in a small scratch buffer, clipped, and Adam
-and the Polyak update touch every weight once.
+multiply-adds per network. Run as dozens of separate torch ops, the step would cost a dispatch per op
+and a dozen passes over the stacked parameters, optimiser state and gradients (several MB for 32
+agents, so each pass goes out to L3; docs/benchmarks.md has the measurements). Here one call runs
+the whole step for every agent, each agent's arrays staying in L1/L2 for its update: gradients are
+formed in a small scratch buffer, clipped, and Adam and the Polyak update touch every weight once.
 
 The math is :mod:`agents.reference` (autograd + ``torch.optim.Adam``) written out; tests hold the two
 to a tight tolerance. The networks compute in float32 like the torch ones (states, torques and costs
 come in as float64 and are rounded where torch would round them). ``fastmath`` allows only
 reassociation and fused multiply-add, so that dot products vectorise; one compiled function gives
-the same bits on every run. numba caches the compiled code beside this file (the first run on a
-machine compiles for ~35 s; :func:`agents.stacked.compile_kernels` does it up front).
+the same bits on every run. numba caches the compiled code beside this file (a machine's first run
+compiles it; :func:`agents.stacked.compile_kernels` does it up front).
 
 Flat parameter vectors are in torch ``parameters_to_vector`` order (see :mod:`agents.networks`):
 ``W1 (H, n_in), b1 (H), W2 (H, H), b2 (H), W3 (n_out, H), b3 (n_out)``, row-major.

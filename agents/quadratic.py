@@ -23,6 +23,8 @@ w after t steps solves the forgetting-weighted TD fixed point (Σ λ_f^{t−i} �
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -30,9 +32,9 @@ import numpy as np
 
 from agents import kernels
 from agents.config import ADHDPConfig
-from agents.networks import initial_parameters
+from agents.networks import QuadraticCritic, initial_parameters
 from agents.noise import StackedNoise, agent_generator
-from agents.stacked import StackedADHDP
+from agents.stacked import StackedADHDP, compile_kernels
 from dynamics import ACTION_DIM, STATE_DIM
 
 
@@ -94,7 +96,7 @@ class StackedQuadraticLSTD(StackedADHDP):
     ) -> None:
         if not configs or not all(c.quadratic for c in configs):
             raise ValueError("every config must have critic_form 'quadratic'")
-        if len({c.learner_key for c in configs}) != 1:
+        if len({QUADRATIC.key(c) for c in configs}) != 1:
             raise ValueError("agents trained in lockstep must share the actor's shape and max_torque")
         if len(configs) == len(seeds) and state is None:
             state = QuadraticState.initial(configs, seeds)
@@ -135,3 +137,66 @@ def quadratic_matrix(weights: np.ndarray) -> np.ndarray:
     upper = np.zeros((n, n))
     upper[np.triu_indices(n)] = np.asarray(weights, np.float64)[:-1]
     return 0.5 * (upper + upper.T)
+
+
+#: How the recorded critic computes J (its layout's ``form``).
+CRITIC_FORM = "quadratic: J(x, u) = sum_{i<=j} w_ij z_i z_j + b, z = [sign(q0) q1..q3, w, u/max_torque]"
+#: The attachment that holds the critic's network program.
+CRITIC_PROGRAM = "program/critic.json"
+
+
+@functools.cache
+def critic_program(max_torque: float) -> bytes:
+    """The quadratic critic J(x, u) as a network program (JSON; :mod:`telemetry.programs`): the
+    function the analyzers evaluate at each critic vector."""
+    import torch
+
+    from telemetry.programs import export_program
+
+    module = QuadraticCritic(max_torque)
+    program = export_program(module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic")
+    return json.dumps(program, separators=(",", ":")).encode()
+
+
+class QuadraticLearner:
+    """The quadratic critic's learner (``critic_form`` "quadratic", :class:`StackedQuadraticLSTD`);
+    its critic is recorded as a network program."""
+
+    description = "a quadratic critic fitted by recursive least-squares TD"
+
+    def key(self, config: ADHDPConfig) -> tuple:
+        return ("quadratic", config.actor_hidden, config.max_torque)
+
+    def make(self, configs: Sequence[ADHDPConfig], seeds: Sequence[int]) -> StackedQuadraticLSTD:
+        return StackedQuadraticLSTD(configs, seeds)
+
+    def compile(self, config: ADHDPConfig) -> None:
+        compile_kernels(config, StackedQuadraticLSTD)
+
+    def critic_training_loss(self, config: ADHDPConfig) -> dict:
+        # the TD fixed point of ½e² over all transitions so far, by least squares
+        return {
+            "kind": "half_squared",
+            "fitted_by": "recursive least-squares TD",
+            "forgetting": config.critic_forgetting,
+        }
+
+    def critic_layout(self, config: ADHDPConfig, name: str) -> tuple[dict, dict[str, bytes]]:
+        data = critic_program(config.max_torque)
+        program = json.loads(data)
+        layout = {
+            "network": name,
+            "kind": "program",
+            "program": CRITIC_PROGRAM,
+            "form": CRITIC_FORM,
+            "tensors": program["tensors"],
+            "dim": int(program["dim"]),
+            "dtype": "float32",
+            "order": "torch parameters_to_vector",
+            "inputs": ["state", "action"],
+            "input_shapes": [[1, STATE_DIM], [1, ACTION_DIM]],
+        }
+        return layout, {CRITIC_PROGRAM: data}
+
+
+QUADRATIC = QuadraticLearner()

@@ -28,7 +28,7 @@ import numpy as np
 
 from agents import kernels
 from agents.config import ADHDPConfig
-from agents.networks import initial_parameters
+from agents.networks import initial_parameters, layout
 from agents.noise import StackedNoise, agent_generator
 from dynamics import ACTION_DIM, STATE_DIM
 
@@ -274,3 +274,30 @@ def compile_kernels(config: ADHDPConfig, learner_class: type | None = None) -> N
     state[0, 0] = 1.0
     actions, _ = learner.act(state, 0)
     learner.update(state, actions, np.zeros(1), state, np.zeros(1, bool), 0)
+
+
+class ADHDPLearner:
+    """ADHDP's learner (``critic_form`` "q"): the paper's MLP critic trained online, one compiled pass
+    per agent and step (:class:`StackedADHDP`)."""
+
+    description = "an MLP critic trained online"
+
+    def key(self, config: ADHDPConfig) -> tuple:
+        return ("q", config.hidden, config.max_torque)
+
+    def make(self, configs: Sequence[ADHDPConfig], seeds: Sequence[int]) -> StackedADHDP:
+        return StackedADHDP(configs, seeds)
+
+    def compile(self, config: ADHDPConfig) -> None:
+        compile_kernels(config)
+
+    def critic_training_loss(self, config: ADHDPConfig) -> dict:
+        if config.critic_loss == "huber":
+            return {"kind": "huber", "kappa": config.huber_kappa}
+        return {"kind": "half_squared"}
+
+    def critic_layout(self, config: ADHDPConfig, name: str) -> tuple[dict, dict[str, bytes]]:
+        return layout(name, config.hidden, config.max_torque), {}
+
+
+ADHDP = ADHDPLearner()

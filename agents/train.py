@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
-import json
 import signal
 import sys
 import threading
@@ -30,10 +28,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents import kernels, quadratic
+from agents import kernels
 from agents.config import ADHDPConfig
-from agents.networks import QuadraticCritic, layout
-from agents.stacked import StackedADHDP, compile_kernels
+from agents.learners import Learner, learner_kind
+from agents.networks import layout
 from agents.views import adhdp_views
 from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
 from telemetry import DEFAULT_WEIGHTS_EVERY, FieldSpec, Recorder, RecorderGroup
@@ -175,15 +173,7 @@ def training_loss(config: ADHDPConfig, network: str) -> dict:
                 saturation_margin=config.saturation_margin,
             )
         return loss
-    if config.quadratic:  # the TD fixed point of ½e² over all transitions so far, by least squares
-        return {
-            "kind": "half_squared",
-            "fitted_by": "recursive least-squares TD",
-            "forgetting": config.critic_forgetting,
-        }
-    if config.critic_loss == "huber":
-        return {"kind": "huber", "kappa": config.huber_kappa}
-    return {"kind": "half_squared"}
+    return learner_kind(config).critic_training_loss(config)
 
 
 def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, lockstep: list[str]) -> Recorder:
@@ -220,63 +210,22 @@ def _recorder(agent: AgentSpec, task: AttitudeTask, options: TrainOptions, locks
     if options.evaluate:
         rec.add_step_stream("evaluation", EVALUATION_FIELDS)
     for name in networks:
-        if c.quadratic and name != "actor":
-            kind_layout = critic_program_layout(c, name)
-            if kind_layout["program"] not in rec.attachments:  # one program for critic and target
-                rec.add_attachment(kind_layout["program"], "application/json", critic_program(c))
+        if name == "actor":
+            kind_layout = layout(name, c.actor_hidden, c.max_torque, c.actor_scale, c.state_scale)
         else:
-            hidden = c.actor_hidden if name == "actor" else c.hidden
-            kind_layout = layout(name, hidden, c.max_torque, c.actor_scale, c.state_scale)
+            kind_layout, attachments = learner_kind(c).critic_layout(c, name)
+            for attachment, data in attachments.items():
+                if attachment not in rec.attachments:  # one program for critic and target
+                    rec.add_attachment(attachment, "application/json", data)
         kind_layout["timing"] = "after the update of the recorded step"
         kind_layout["training_loss"] = training_loss(c, name)
         rec.add_vector_stream(name, kind_layout["dim"], kind_layout)
     return rec.start()
 
 
-#: How each critic form that is recorded as a program computes J (the layout's ``form``).
-CRITIC_FORMS = {
-    "quadratic": "quadratic: J(x, u) = sum_{i<=j} w_ij z_i z_j + b, z = [sign(q0) q1..q3, w, u/max_torque]",
-}
-
-
-@functools.cache
-def critic_program(config: ADHDPConfig) -> bytes:
-    """The quadratic critic J(x, u) as a network program (JSON;
-    :mod:`telemetry.programs`): the function the analyzers evaluate at each critic vector."""
-    from telemetry.programs import export_program
-
-    module = QuadraticCritic(config.max_torque)
-    program = export_program(module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic")
-    return json.dumps(program, separators=(",", ":")).encode()
-
-
-def critic_program_layout(config: ADHDPConfig, name: str) -> dict:
-    """The layout of a critic recorded as a program: the program it names, its tensor table."""
-    program = json.loads(critic_program(config))
-    return {
-        "network": name,
-        "kind": "program",
-        "program": "program/critic.json",
-        "form": CRITIC_FORMS[config.critic_form],
-        "tensors": program["tensors"],
-        "dim": int(program["dim"]),
-        "dtype": "float32",
-        "order": "torch parameters_to_vector",
-        "inputs": ["state", "action"],
-        "input_shapes": [[1, STATE_DIM], [1, ACTION_DIM]],
-    }
-
-
-#: The lockstep learner of each critic form's group (:func:`learner_key`'s first item; None: ADHDP's).
-LEARNERS = {
-    None: StackedADHDP,
-    "quadratic": quadratic.StackedQuadraticLSTD,
-}
-
-
-def learner_key(config: ADHDPConfig) -> tuple | None:
-    """Agents with equal keys train in one lockstep (None: ADHDP's compiled learner)."""
-    return config.learner_key
+def learner_key(config: ADHDPConfig) -> tuple:
+    """Agents with equal keys train in one lockstep of one learner."""
+    return learner_kind(config).key(config)
 
 
 def train_agents(
@@ -361,19 +310,17 @@ def prepare_kernels(configs: Sequence[ADHDPConfig]) -> None:
     notice.start()
     try:
         for config in {learner_key(c): c for c in configs}.values():
-            compile_kernels(config, quadratic.StackedQuadraticLSTD if config.quadratic else None)
+            learner_kind(config).compile(config)
     finally:
         notice.cancel()
 
 
 def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
     task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
-    # One torque limit (one simulator); one hidden size for the ADHDP agents' networks.
-    sizes = {a.config.hidden for a in agents if not a.config.quadratic}
-    if len({a.config.max_torque for a in agents}) != 1 or len(sizes) > 1:
-        raise ValueError("agents trained together must share hidden size and max_torque")
+    if len({a.config.max_torque for a in agents}) != 1:  # one task, one simulator
+        raise ValueError("agents trained together must share max_torque")
     prepare_kernels([a.config for a in agents])
-    # One lockstep per learner (ADHDP's, the quadratic critic's), in turn.
+    # One lockstep per learner key (agents.learners), in turn.
     keys = [learner_key(a.config) for a in agents]
     groups = [[i for i, k in enumerate(keys) if k == key] for key in dict.fromkeys(keys)]
     summaries = [RunSummary(a.label, a.path) for a in agents]
@@ -384,10 +331,8 @@ def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummar
             recorders.append(_recorder(agent, task, options, together))
         trained: dict[int, tuple[int, np.ndarray]] = {}
         for rows in groups:
-            key = keys[rows[0]]
-            learner = LEARNERS[key[0] if key else None](
-                [agents[i].config for i in rows], [agents[i].seed for i in rows]
-            )
+            kind = learner_kind(agents[rows[0]].config)
+            learner = kind.make([agents[i].config for i in rows], [agents[i].seed for i in rows])
             population = Population(
                 [agents[i] for i in rows],
                 [summaries[i] for i in rows],
@@ -464,7 +409,7 @@ class Population:
         agents: Sequence[AgentSpec],
         summaries: Sequence[RunSummary],
         recorders: Sequence[Recorder],
-        learner: StackedADHDP,
+        learner: Learner,
         env: SpacecraftBatch,
         stats: EpisodeStats | None = None,
         episode: np.ndarray | None = None,

@@ -12,14 +12,15 @@ import math
 from collections.abc import Hashable, Sequence
 
 from agents.config import ADHDPConfig
+from agents.learners import learner_kind
 
 __all__ = ["group_size", "lockstep_groups", "lockstep_key"]
 
 
 def lockstep_key(config: ADHDPConfig) -> tuple:
     """Trials with equal keys can share a lockstep: the learner's own key
-    (:attr:`agents.ADHDPConfig.learner_key`), the network size and the torque limit (one simulator)."""
-    return (config.learner_key, config.hidden, config.max_torque)
+    (:meth:`agents.learners.LearnerKind.key`) and the torque limit (one simulator)."""
+    return (*learner_kind(config).key(config), config.max_torque)
 
 
 def group_size(trials: int, slots: int, most: int) -> int:

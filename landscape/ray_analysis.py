@@ -41,7 +41,7 @@ import torch
 
 from analysis.errors import AnalysisError
 from analysis.executor import hold_threads
-from landscape.ray_cluster import import_ray, install_hint, start_ray
+from landscape.ray_cluster import import_ray, install_hint, start_ray, stop_ray
 from telemetry import open_recording
 from telemetry.programs import ProgramError
 
@@ -120,7 +120,7 @@ def ray_executor(address: str | None = None, num_cpus: int | None = None) -> Ite
     try:
         yield RayExecutor(ray)
     finally:
-        ray.shutdown()
+        stop_ray(ray)
 
 
 def analyse_file_on_ray(

@@ -235,9 +235,8 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     )
     try:
         with sigterm_as_interrupt():
-            # Each learner kind's kernels compiled once, the kinds side by side in the workers (a
-            # machine's first run: ADHDP's ~38 s, the quadratic critic's ~22 s), before any training,
-            # so that every worker then loads them from numba's cache instead of compiling them again.
+            # Each learner's kernels compiled once, the learners side by side in the workers, before
+            # any training, so that every worker then loads them from numba's cache.
             kinds = {learner_key(a.config): a.config for a in agents}.values()
             for future in [pool.submit(prepare_kernels, [c]) for c in kinds]:
                 future.result()

@@ -1,6 +1,6 @@
 """A chunk-at-a-time MCAP writer for fixed-size records.
 
-The ``mcap`` package's ``Writer`` builds every message through several Python calls (~4 µs each);
+The ``mcap`` package's ``Writer`` builds every message through several Python calls;
 at one record per training step plus weight vectors that CPU time holds the GIL against the training
 thread. Our records have a fixed size per channel, so a whole chunk of message records - opcode,
 length, channel, sequence, times and payload - is one numpy structured array.

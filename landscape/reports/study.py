@@ -165,17 +165,11 @@ def _landscape_lines(result: StudyResult) -> list[str]:
     return lines
 
 
-#: What each critic form of ``agents.ADHDPConfig`` is, in the report's words.
-CRITIC_FORMS = {
-    "q": "an MLP critic trained online",
-    "quadratic": "a quadratic critic fitted by recursive least-squares TD",
-}
-
-
 def _why_it_works(variant: str, runs: list[StudyRun], paper: list[StudyRun]) -> str:
     """For a variant of ours that succeeds: what it is, and whether the paper's explanation (an
     anisotropic, wedge-shaped actor valley drives the torques to saturation) fits it."""
     from agents.config import VARIANTS
+    from agents.learners import learner_kind
 
     evals = _evaluations(runs)
     successes = sum(e["success"] for e in evals)
@@ -183,7 +177,7 @@ def _why_it_works(variant: str, runs: list[StudyRun], paper: list[StudyRun]) -> 
     config = VARIANTS.get(variant)
     if config is not None:
         actor = "a linear actor" if config.actor_form == "linear" else "the paper's MLP actor"
-        text += f" It has {CRITIC_FORMS[config.critic_form]} and {actor}."
+        text += f" It has {learner_kind(config).description} and {actor}."
     ours, theirs = _finite(_index(runs, "actor", "anisotropy")), _finite(_index(paper, "actor", "anisotropy"))
     saturation = [_finite([_last(r, "saturation_fraction") for r in rs]) for rs in (runs, paper)]
     flat = sum(v is None for v in _index(runs, "actor", "anisotropy"))
