@@ -5,8 +5,9 @@ quadratic cost, whose action-value function is exactly a quadratic form in (stat
 regulator it is the function class that holds the truth, and least squares fits it from the data
 of every step so far instead of one gradient step per transition. An MLP critic trained online has
 to resolve an O(dt) action effect with its own fitting error (the paper's variants); this one gets
-∂J/∂u from a handful of well-determined weights. The actor is the paper's MLP, trained as ADHDP's
-(same gradient through the critic, penalties, L2, clip and Adam: :func:`agents.kernels._actor_descent`).
+∂J/∂u from a handful of well-determined weights. The actor (the paper's MLP, or the linear actor of
+``actor_form = "linear"``) is trained as ADHDP's (same gradient through the critic, penalties, L2,
+clip and Adam: :func:`agents.kernels._actor_descent`).
 
 The critic: J(x, u) = w · φ(x, u), φ the 45 products z_i z_j (i ≤ j, row-major upper triangle) of
 z = [sign(q0) q_{1:3}, ω, u / u_max] and a constant 1. sign(q0) makes J the same for q and −q (one

@@ -21,7 +21,6 @@ _TD_NAMES = {
     "train/td_target": ("TD target y",),
     "train/critic_value": ("critic value J",),
 }
-_EPISODE_END = ("episodes/final_attitude_error", "episodes/saturation_fraction")
 _EPISODE_TD = ("episodes/mean_abs_td", "episodes/mean_td", "episodes/std_td")
 _EPISODE_TD_NAMES = {
     "episodes/mean_abs_td": ("mean |e|",),

@@ -7,44 +7,61 @@ layouts), ``planes`` (PCA and random planes), ``losses`` (batched losses over we
 ``trajectories`` (TD and weight trajectories), ``fastgrid`` (the critic grid with the plane's
 algebra), ``hessian`` (Hessian spectra, trace and plane), ``timeline`` (landscapes along training),
 ``interpolation`` and ``compare`` (1-D interpolation, several runs on one plane), ``run`` (one run
-end to end: ``analyse``, ``analyse_file``, the report; not imported here, as it loads Rerun),
-``rerun_log`` (Rerun views).
+end to end: ``analyse``), ``programs`` (the batched evaluator of recorded network programs),
+``executor`` (where grids and Hessians are computed), ``defaults``. Arrays and dataclasses out: the
+application (:mod:`landscape`) writes them as reports and Rerun files.
 """
 
-from analysis.errors import AnalysisError
-from analysis.grids import (
-    GRID_MEMORY_BUDGET,
-    GridOptions,
-    Landscape,
-    actor_landscape,
-    check_resolution,
-    critic_landscape,
-    evaluate_plane,
-    evaluate_rows,
-    grid_axes,
-    grid_chunk,
-)
-from analysis.hessian import HessianSpectrum, hessian_plane, hessian_spectrum
-from analysis.indices import landscape_indices, sharpness
-from analysis.losses import (
-    WeightLoss,
-    actor_loss,
-    actor_training_loss,
-    critic_match_loss,
-    critic_training_loss,
-)
-from analysis.networks import MLPSpec, Workspace, torch_device
-from analysis.planes import Plane, pca_plane, random_plane, streaming_pca_plane, trajectory_plane
-from analysis.recorded import Checkpoints, RecordedTask, checkpoints, training_loss
-from analysis.timeline import Timeline, timeline
-from analysis.trajectories import (
-    ActorTDTrajectory,
-    StateTD,
-    actor_td_trajectory,
-    last_episode_traces,
-    state_td,
-    td_by_episode,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+#: Each public name and the module that defines it: imported when first used, so that importing
+#: the package (or one light module of it) does not load torch.
+_PUBLIC = {
+    "ActorTDTrajectory": "analysis.trajectories",
+    "AnalysisError": "analysis.errors",
+    "Checkpoints": "analysis.recorded",
+    "GRID_MEMORY_BUDGET": "analysis.grids",
+    "GridOptions": "analysis.grids",
+    "HessianSpectrum": "analysis.hessian",
+    "Landscape": "analysis.grids",
+    "MLPSpec": "analysis.networks",
+    "Plane": "analysis.planes",
+    "RecordedTask": "analysis.recorded",
+    "StateTD": "analysis.trajectories",
+    "Timeline": "analysis.timeline",
+    "WeightLoss": "analysis.losses",
+    "Workspace": "analysis.networks",
+    "actor_landscape": "analysis.grids",
+    "actor_loss": "analysis.losses",
+    "actor_td_trajectory": "analysis.trajectories",
+    "actor_training_loss": "analysis.losses",
+    "check_resolution": "analysis.grids",
+    "checkpoints": "analysis.recorded",
+    "critic_landscape": "analysis.grids",
+    "critic_match_loss": "analysis.losses",
+    "critic_training_loss": "analysis.losses",
+    "evaluate_plane": "analysis.grids",
+    "evaluate_rows": "analysis.grids",
+    "grid_axes": "analysis.grids",
+    "grid_chunk": "analysis.grids",
+    "hessian_plane": "analysis.hessian",
+    "hessian_spectrum": "analysis.hessian",
+    "landscape_indices": "analysis.indices",
+    "last_episode_traces": "analysis.trajectories",
+    "pca_plane": "analysis.planes",
+    "random_plane": "analysis.planes",
+    "sharpness": "analysis.indices",
+    "state_td": "analysis.trajectories",
+    "streaming_pca_plane": "analysis.planes",
+    "td_by_episode": "analysis.trajectories",
+    "timeline": "analysis.timeline",
+    "torch_device": "analysis.networks",
+    "training_loss": "analysis.recorded",
+    "trajectory_plane": "analysis.planes",
+}
 
 __all__ = [
     "GRID_MEMORY_BUDGET",
@@ -89,3 +106,58 @@ __all__ = [
     "training_loss",
     "trajectory_plane",
 ]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        value = getattr(importlib.import_module(_PUBLIC[name]), name)
+    else:
+        try:
+            value = importlib.import_module(f"{__name__}.{name}")  # a submodule, e.g. analysis.trajectories
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_PUBLIC))
+
+
+if TYPE_CHECKING:
+    from analysis.errors import AnalysisError
+    from analysis.grids import (
+        GRID_MEMORY_BUDGET,
+        GridOptions,
+        Landscape,
+        actor_landscape,
+        check_resolution,
+        critic_landscape,
+        evaluate_plane,
+        evaluate_rows,
+        grid_axes,
+        grid_chunk,
+    )
+    from analysis.hessian import HessianSpectrum, hessian_plane, hessian_spectrum
+    from analysis.indices import landscape_indices, sharpness
+    from analysis.losses import (
+        WeightLoss,
+        actor_loss,
+        actor_training_loss,
+        critic_match_loss,
+        critic_training_loss,
+    )
+    from analysis.networks import MLPSpec, Workspace, torch_device
+    from analysis.planes import Plane, pca_plane, random_plane, streaming_pca_plane, trajectory_plane
+    from analysis.recorded import Checkpoints, RecordedTask, checkpoints, training_loss
+    from analysis.timeline import Timeline, timeline
+    from analysis.trajectories import (
+        ActorTDTrajectory,
+        StateTD,
+        actor_td_trajectory,
+        last_episode_traces,
+        state_td,
+        td_by_episode,
+    )

@@ -37,6 +37,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from analysis.defaults import COMPARE_DIRECTIONS
 from analysis.errors import AnalysisError
 from analysis.grids import (
     DEFAULT_MARGIN,
@@ -66,7 +67,6 @@ from telemetry import Recording
 
 #: How the shared plane's directions are chosen.
 CompareDirections = Literal["pca", "hessian"]
-COMPARE_DIRECTIONS: tuple[str, ...] = ("pca", "hessian")
 
 
 @dataclass(frozen=True)

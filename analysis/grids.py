@@ -17,6 +17,13 @@ import numpy as np
 import torch
 
 from analysis import fastgrid
+from analysis.defaults import (
+    DEFAULT_MARGIN,
+    DEFAULT_PROBES,
+    DEFAULT_RESOLUTION,
+    DEFAULT_SAMPLES,
+    check_resolution,
+)
 from analysis.errors import AnalysisError
 from analysis.executor import INLINE, Executor
 from analysis.losses import (
@@ -44,37 +51,12 @@ from telemetry import Recording
 # Activation bytes per chunk of grid points. With reused buffers (``Workspace``) larger chunks only cut
 # per-call overhead until the chunk stops fitting the caches; 32 MB measured best on 2-core machines.
 GRID_MEMORY_BUDGET = 32 * 2**20
-#: Grid points per axis by default.
-DEFAULT_RESOLUTION = 51
-#: The grid spans the projected trajectory times (1 + margin) by default.
-DEFAULT_MARGIN = 0.25
-#: Recorded (state, action, TD target) samples of the critic landscapes by default.
-DEFAULT_SAMPLES = 2048
-#: Recorded probe states of the actor landscapes by default.
-DEFAULT_PROBES = 512
 #: Half-span of an axis along which the trajectory does not extend (e.g. a frozen network): in units
 #: of a filter-normalised direction, a step of 1 moves every filter by its own norm (Li et al.).
 UNIT_SPAN = 1.0
-#: The smallest grid: the origin and one point either side.
-MIN_RESOLUTION = 3
-
 #: Which loss a landscape shows: the paper's (Section 2.2) or the one the network trains on.
 LossChoice = Literal["paper", "trained"]
 LOSS_CHOICES: tuple[str, ...] = ("paper", "trained")
-
-
-def check_resolution(resolution: int | tuple[int, int]) -> tuple[int, int]:
-    """The one rule for grid sizes: odd and >= 3 per axis, so the origin is a grid point. Returns
-    the (alpha, beta) sizes; raises :class:`AnalysisError` otherwise."""
-    sizes = (resolution, resolution) if isinstance(resolution, int) else tuple(resolution)
-    if len(sizes) != 2:
-        raise AnalysisError(f"a grid has two axes, got resolution {resolution!r}")
-    for r in sizes:
-        if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < MIN_RESOLUTION or r % 2 == 0:
-            raise AnalysisError(
-                f"grid size must be odd and >= {MIN_RESOLUTION} so the origin is a grid point, got {r}"
-            )
-    return int(sizes[0]), int(sizes[1])
 
 
 @dataclass(frozen=True)

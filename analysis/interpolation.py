@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from analysis.defaults import DEFAULT_POINTS
 from analysis.errors import AnalysisError
 from analysis.grids import (
     DEFAULT_PROBES,
@@ -42,8 +43,7 @@ from telemetry import Recording
 
 #: The networks whose losses are interpolated.
 NETWORKS = ("critic", "actor")
-#: Points of t by default, and the range they span (Goodfellow et al. go a little past both ends).
-DEFAULT_POINTS = 31
+#: The range the points of t span by default (Goodfellow et al. go a little past both ends).
 DEFAULT_START, DEFAULT_STOP = -0.25, 1.25
 #: Whose data judge an interpolation between two runs (see the module docstring).
 Judge = Literal["both", "a"]

@@ -12,10 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from analysis.defaults import DEVICES
 from analysis.errors import AnalysisError
-
-#: The devices grids can be evaluated on.
-DEVICES = ("cpu", "cuda")
 
 
 @dataclass(frozen=True)

@@ -108,9 +108,9 @@ def stop_ray(ray) -> None:
             _watchdog = None
 
 
-#: Set while a local cluster starts, to a token of its own: what every process of that cluster (GCS,
-#: raylet and, through it, agents and workers, and whatever they start) carries in its environment, and
-#: how its watchdog finds them. Never set in a cluster this process did not start.
+#: Set while a local cluster starts, to a token of its own, which its processes inherit (GCS, raylet
+#: and, through it, agents and workers, and whatever they start): with the folder they start in, how its
+#: watchdog finds them. Never set in a cluster this process did not start.
 CLUSTER_ENV = "LANDSCAPE_RAY_CLUSTER"
 
 #: The watchdog of this process's local cluster (Ray runs one cluster a process).
@@ -118,11 +118,13 @@ _watchdog: _Watchdog | None = None
 
 #: The watchdog's program (run by ``python -I``: the standard library only, nothing from a working
 #: directory). Its stdin is a pipe whose other end only the driver holds: reading it returns when the
-#: driver closes it (:func:`stop_ray`) or dies, however. Then it kills, with SIGKILL, every process whose
-#: environment carries the cluster's token (repeatedly, until none is left: one being started as the
-#: raylet went is found in the next round; zombies have no environment left to match), and removes the
-#: cluster's working folder. Linux (``/proc``) only. Signals that reach the driver's terminal or job (Ctrl-C,
-#: hang-up, SIGTERM) leave it waiting: it ends when the driver has.
+#: driver closes it (:func:`stop_ray`) or dies, however. Then it kills, with SIGKILL, every process of
+#: the cluster: those working in the cluster's folder (every process Ray starts inherits it; Ray's
+#: agents overwrite their environment with their process title), those whose environment carries the
+#: cluster's token, and their descendants; repeatedly, until none is left (one being started as the
+#: raylet went is found in the next round; zombies match nothing), then it removes the folder. Linux
+#: (``/proc``) only. Signals that reach the driver's terminal or job (Ctrl-C, hang-up, SIGTERM) leave it
+#: waiting: it ends when the driver has.
 _WATCHDOG = r"""
 import os, shutil, signal, sys, time
 name, token, folder, driver = sys.argv[1:5]
@@ -130,20 +132,36 @@ for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
     signal.signal(sig, signal.SIG_IGN)
 sys.stdin.buffer.read()
 mark = b"\0" + f"{name}={token}".encode() + b"\0"
+home = os.path.realpath(folder)
 spare = {os.getpid(), int(driver)}
-def marked():
-    found = []
+def read(path, mode="rb"):
+    try:
+        if mode == "link":
+            return os.readlink(path)
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError:
+        return None
+def cluster():
+    parents, found = {}, set()
     for entry in os.listdir("/proc"):
-        if entry.isdigit() and int(entry) not in spare:
-            try:
-                with open(f"/proc/{entry}/environ", "rb") as environ:
-                    if mark in b"\0" + environ.read():
-                        found.append(int(entry))
-            except OSError:
-                pass
+        if not entry.isdigit() or int(entry) in spare:
+            continue
+        pid, stat = int(entry), read(f"/proc/{entry}/stat")
+        if stat is None:
+            continue
+        parents[pid] = int(stat.rsplit(b")", 1)[1].split()[1])
+        environ = read(f"/proc/{entry}/environ") or b""
+        if read(f"/proc/{entry}/cwd", "link") == home or mark in b"\0" + environ:
+            found.add(pid)
+    grown = True
+    while grown:
+        more = {pid for pid, parent in parents.items() if parent in found} - found
+        found |= more
+        grown = bool(more)
     return found
 for _ in range(200):
-    pids = marked()
+    pids = cluster()
     if not pids:
         break
     for pid in pids:
@@ -158,7 +176,7 @@ shutil.rmtree(folder, ignore_errors=True)
 
 class _Watchdog:
     """The process that ends a local cluster with its driver (:data:`_WATCHDOG`), with the cluster's
-    token (:data:`CLUSTER_ENV`) and the empty folder the cluster's processes start in."""
+    token (:data:`CLUSTER_ENV`) and the empty folder the cluster's processes start (and work) in."""
 
     def __init__(self, token: str, folder: str, process: subprocess.Popen | None, pipe: int | None):
         self.token, self.folder, self._process, self._pipe = token, folder, process, pipe

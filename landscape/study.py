@@ -22,8 +22,7 @@ from landscape.args import UsageError
 from landscape.planner import lockstep_groups, lockstep_key
 from telemetry import RecordingExistsError, open_recording
 
-#: The quick look: long enough for the delayed actors to leave their 10,000-step freeze.
-QUICK = {"episodes": 30, "steps": 2500}
+#: What a study writes beside its runs.
 STUDY_FILES = ("study.rrd", "report.md")
 #: Where ``--spawn`` starts the live viewer (loopback only).
 SPAWN_HOST, SPAWN_PORT = "127.0.0.1", 9876

@@ -9,6 +9,7 @@ Layout of the output folder ``DIR``::
     DIR/<trial-id>/run.mcap     the run (+ run.rrd), as `landscape train` writes it
     DIR/<trial-id>/run.analysis.rrd, .npz, .md    as `landscape analyze` writes them
     DIR/<trial-id>/attempts     one line per attempt (so attempts are counted across worker deaths)
+    DIR/<trial-id>/lock         locked (``flock``) by the process training and analysing the trial
     DIR/<trial-id>/partial-N/   files an earlier, unfinished attempt left (its MCAP recovered beside)
 
 A group is up to ``[resources] lockstep`` trials that can share a lockstep (the same network size and
@@ -17,12 +18,18 @@ torque limit; the training settings are the sweep's), fewer where that keeps eve
 record names the trials it shared its lockstep with (``lockstep_with``). A worker killed mid-group
 retries the whole group, each trial's partial files set aside in its own ``partial-N/``.
 
+While a process writes a trial's folder it holds an exclusive ``flock`` on ``lock`` there (the kernel
+releases it when that process ends, killed or not): ``--resume`` and ``--force`` refuse a folder in
+which a trial is still being written (a worker of an existing cluster, ``--address``, goes on with its
+task for a while after its driver died; a local cluster's processes end with their driver).
+
 DIR must be on a file system every worker sees (always true on the local cluster).
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import shutil
@@ -34,7 +41,7 @@ from pathlib import Path
 
 from landscape.args import UsageError
 from landscape.planner import group_size, lockstep_groups, lockstep_key
-from landscape.ray_cluster import start_ray
+from landscape.ray_cluster import start_ray, stop_ray
 from landscape.sweep_file import Sweep, Trial
 from telemetry.files import replaced_whole
 
@@ -47,6 +54,8 @@ POLL_S = 0.5
 #: ``crash_first_attempt`` kills the worker at this step of a group's first attempt.
 CRASH_AT_STEP = 20
 INSTALL_HINT = 'landscape sweep needs Ray: pip install "rl-landscape[ray]"'
+#: The file in a trial's folder that the process writing the folder holds locked.
+LOCK = "lock"
 
 
 @dataclass
@@ -96,7 +105,7 @@ def trial_spec(sweep: Sweep, trial: Trial, out: Path) -> dict:
 def _set_aside(trial_dir: Path, attempt: int) -> Path | None:
     """Move what an unfinished attempt left into ``partial-<attempt>/`` and recover its MCAP there
     (a killed writer leaves no footer), so a retry never overwrites it."""
-    leftovers = [p for p in trial_dir.iterdir() if p.is_file() and p.name != "attempts"]
+    leftovers = [p for p in trial_dir.iterdir() if p.is_file() and p.name not in ("attempts", LOCK)]
     if not leftovers:
         return None
     from telemetry.recovery import recover_recording
@@ -121,13 +130,30 @@ def run_group(specs: list[dict]) -> list[dict]:
     """Train the trials ``specs`` (:func:`trial_spec`, one training and analysis setting) in one
     lockstep, each into its ``dir``, then analyse each; returns their manifest records, in order. A
     failure in the trials' own code is returned as ``status: failed`` with its reason (Ray does not
-    retry those): in training, for every trial of the group; in an analysis, for that trial only."""
+    retry those): in training, for every trial of the group; in an analysis, for that trial only. Each
+    trial's folder is locked (:func:`trial_lock`) from before its attempt is counted until its record
+    is returned; a folder locked by another process fails the whole group, untouched."""
+    ids = [spec["id"] for spec in specs]
+    with contextlib.ExitStack() as locks:
+        try:
+            for spec in specs:
+                locks.enter_context(trial_lock(Path(spec["dir"])))
+        except TrialBusy as exc:  # left as it is: its other writer goes on
+            return [
+                {"id": spec["id"], "attempts": _attempts(Path(spec["dir"])), "lockstep_with": ids}
+                | _failure(exc)
+                for spec in specs
+            ]
+        return _run_locked(specs, ids)
+
+
+def _run_locked(specs: list[dict], ids: list[str]) -> list[dict]:
+    """:func:`run_group`, its trials' folders locked."""
     from agents.config import ADHDPConfig
     from agents.train import AgentSpec
     from analysis.executor import hold_threads
 
     first = specs[0]
-    ids = [spec["id"] for spec in specs]
     records = [_start_attempt(spec) | {"lockstep_with": ids} for spec in specs]
     hold_threads(first["cpus"])  # the CPUs the task declared, not the machine's
     mcaps = [Path(spec["dir"]) / "run.mcap" for spec in specs]
@@ -172,6 +198,50 @@ def train_lockstep(agents: list, train: dict, **options) -> list:
         per_row=True,
         **options,
     )
+
+
+class TrialBusy(RuntimeError):
+    """A trial's folder is locked by another process (:func:`trial_lock`)."""
+
+
+@contextlib.contextmanager
+def trial_lock(trial_dir: Path):
+    """Hold the exclusive lock of ``trial_dir`` (created if need be) while writing it, with this
+    process's id in the lock file; :class:`TrialBusy` if another process holds it."""
+    trial_dir.mkdir(parents=True, exist_ok=True)
+    with open(trial_dir / LOCK, "a+") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise TrialBusy(f"{trial_dir}: {_holder(lock)} is writing it") from None
+        lock.truncate(0)
+        lock.write(f"{os.getpid()}\n")
+        lock.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def trial_writer(trial_dir: Path) -> str | None:
+    """Who holds ``trial_dir``'s lock (:func:`trial_lock`), e.g. ``process 1234``, or None if nobody
+    does. Creates nothing."""
+    try:
+        with open(trial_dir / LOCK) as lock:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return _holder(lock)
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    except FileNotFoundError:
+        pass
+    return None
+
+
+def _holder(lock) -> str:
+    lock.seek(0)
+    pid = lock.read().strip()
+    return f"process {pid}" if pid.isdigit() else "another process"
 
 
 def _start_attempt(spec: dict) -> dict:
@@ -293,6 +363,13 @@ def _prepare_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict:
     or foreign folder; ``force`` removes the previous sweep's trial folders first."""
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a directory")
+    for trial_dir in sorted(out.iterdir()) if out.exists() else ():
+        writer = trial_writer(trial_dir) if trial_dir.is_dir() else None
+        if writer is not None:  # e.g. a worker that outlived its driver: leave the folder to it
+            raise UsageError(
+                f"{trial_dir}: still being written by {writer}; wait for it to end (or stop it), then run "
+                "again"
+            )
     manifest = read_manifest(out) if out.exists() else None
     if manifest is not None and force:
         for trial_id in manifest["trials"]:
@@ -336,6 +413,7 @@ def run_sweep(
     t_start = time.perf_counter()
     manifest = _prepare_out(sweep, out, resume, force)
     ray = start_ray(address, num_cpus, hint=INSTALL_HINT)  # trials pass small records: the default store
+    root = out.absolute()  # the workers' own working directory is not this process's
     try:
         todo = []
         for trial in sweep.trials:
@@ -344,10 +422,10 @@ def run_sweep(
                 todo.append(trial)
                 manifest["trials"][trial.id] = _pending(trial, record)
         write_manifest(out, manifest)
-        _run_tasks(ray, sweep, out, manifest, todo, max_parallel, progress, crash_first_attempt)
+        _run_tasks(ray, sweep, root, manifest, todo, max_parallel, progress, crash_first_attempt)
     finally:
         if address is None:
-            ray.shutdown()
+            stop_ray(ray)
     from landscape.reports.sweep import report
     from landscape.views.sweep import SWEEP_RRD, write_sweep_rrd
 
@@ -429,6 +507,7 @@ def _attempts(trial_dir: Path) -> int:
 
 __all__ = [
     "SweepResult",
+    "TrialBusy",
     "lockstep_size",
     "read_manifest",
     "run_group",
@@ -436,6 +515,8 @@ __all__ = [
     "run_trial",
     "train_lockstep",
     "trial_groups",
+    "trial_lock",
     "trial_spec",
+    "trial_writer",
     "verify_trial",
 ]

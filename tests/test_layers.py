@@ -85,10 +85,8 @@ def test_the_wheel_installs_the_four_libraries_and_the_application_only():
     tomllib = importlib.import_module("tomllib" if sys.version_info >= (3, 11) else "tomli")
     tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert "py-modules" not in tool
-    from setuptools import find_packages
-
-    found = find_packages(str(ROOT), include=tool["packages"]["find"]["include"])
-    assert {p.split(".")[0] for p in found} == set(OURS)
+    assert sorted(tool["packages"]["find"]["include"]) == sorted(f"{p}*" for p in OURS)
+    assert all((ROOT / p / "__init__.py").is_file() for p in OURS)
     assert not [p.name for p in ROOT.glob("*.py")], "no loose modules at the top"
 
 

@@ -307,3 +307,93 @@ def test_sigterm_finishes_a_training_runs_files_as_ctrl_c_does(tmp_path):
         timeout=120,
     )
     assert verify.returncode == 0, verify.stderr
+
+
+def _alive(processes: list) -> list:
+    """Those of ``processes`` still running (a zombie has ended, whoever reaps it)."""
+    import psutil
+
+    alive = []
+    for process in processes:
+        try:
+            if process.is_running() and process.status() != psutil.STATUS_ZOMBIE:
+                alive.append(process)
+        except psutil.NoSuchProcess:
+            pass
+    return alive
+
+
+@pytest.mark.slow
+def test_a_sigkilled_driver_leaves_no_process_of_its_cluster_and_resume_waits_for_none(tmp_path, capsys):
+    import psutil
+
+    from landscape.sweep import trial_writer
+
+    path = tmp_path / "long.toml"  # one trial that trains far longer than the test lets it
+    path.write_text(
+        'variants = ["target"]\nseeds = [0]\n[train]\nepisodes = 1000\nsteps = 100\nrrd = false\n'
+        "[analysis]\nresolution = 5\nsamples = 64\nprobes = 64\n"
+    )
+    out = tmp_path / "out"
+    (trial_id,) = [t.id for t in load_sweep(path).trials]
+    cmd = [sys.executable, "-m", "landscape.cli", "sweep", str(path), "--out", str(out), "--num-cpus", "1"]
+    driver = subprocess.Popen([*cmd, "--no-progress"], cwd=tmp_path, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not ((out / trial_id / "run.mcap").exists() and trial_writer(out / trial_id)):  # training
+            assert driver.poll() is None and time.monotonic() < deadline, "the sweep ended or never started"
+            time.sleep(0.2)
+        # while its worker writes the trial, a --resume is refused and changes nothing
+        manifest = (out / MANIFEST).read_bytes()
+        assert _sweep(str(path), "--out", str(out), "--resume") == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"{out / trial_id}: still being written by process" in err[0], err
+        assert (out / MANIFEST).read_bytes() == manifest
+        cluster = psutil.Process(driver.pid).children(recursive=True)
+        names = {p.name() for p in cluster}
+        # the processes that outlived their driver: the raylet's agents and the worker
+        assert {"gcs_server", "raylet", "ray::DashboardAgent", "ray::RuntimeEnvAgent"} <= names, names
+        assert "ray::run_group" in names, names
+        driver.kill()
+        driver.wait(timeout=60)
+        deadline = time.monotonic() + 60
+        while _alive(cluster) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert [p.pid for p in _alive(cluster)] == [], [(p.pid, p.name()) for p in _alive(cluster)]
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+            driver.wait()
+    assert trial_writer(out / trial_id) is None  # released with its process: --resume may go on
+
+
+def test_resume_and_force_refuse_a_folder_whose_trial_another_process_still_writes(tmp_path, capsys):
+    from landscape.sweep import trial_spec, write_manifest
+
+    path = tmp_path / "grid.toml"
+    path.write_text(SWEEP)
+    sweep = load_sweep(path)
+    out = tmp_path / "out"
+    out.mkdir()
+    write_manifest(out, {"sweep_hash": sweep.hash, "sweep": sweep.canonical, "trials": {}})
+    trial = Path(trial_spec(sweep, sweep.trials[0], out)["dir"])
+    holder = (  # a live process holding the trial's lock, as a worker training it does
+        "import sys, time; from pathlib import Path; from landscape.sweep import trial_lock\n"
+        "with trial_lock(Path(sys.argv[1])):\n    print('locked', flush=True); time.sleep(600)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", holder, str(trial)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.rglob("*") if p.is_file()}
+        for flag in ("--resume", "--force"):
+            assert _sweep(str(path), "--out", str(out), flag) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert err == [
+                f"landscape sweep: error: {trial}: still being written by process {proc.pid}; wait for it to "
+                "end (or stop it), then run again"
+            ], err
+        after = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.rglob("*") if p.is_file()}
+        assert after == before
+    finally:
+        proc.kill()
+        proc.wait()

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from analysis.defaults import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, DEVICES, check_resolution
 from analysis.errors import AnalysisError
-from analysis.grids import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, check_resolution
-from analysis.networks import DEVICES
 from landscape.args import UsageError, positive_int
 
 

@@ -5,20 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from analysis.compare import COMPARE_DIRECTIONS, CompareOptions
-from analysis.interpolation import (
-    DEFAULT_POINTS,
-)
-from landscape.compare import compare_files, output_paths
-from landscape.reports.analysis import fmt
-from landscape.views.compare import TITLES
-
-# --- command line ----------------------------------------------------------------------------------------
+from analysis.defaults import COMPARE_DIRECTIONS, DEFAULT_POINTS
+from landscape.args import positive_int
+from landscape.commands.analyze import add_grid_options, add_output_options
 
 
 def add_compare(sub: argparse._SubParsersAction):
-    from landscape.args import positive_int
-    from landscape.commands.analyze import add_grid_options, add_output_options
 
     p = sub.add_parser(
         "compare",
@@ -50,6 +42,11 @@ def add_compare(sub: argparse._SubParsersAction):
 
 def run_compare(args: argparse.Namespace) -> int:
     import time
+
+    from analysis.compare import CompareOptions
+    from landscape.compare import compare_files, output_paths
+    from landscape.reports.analysis import fmt
+    from landscape.views.compare import TITLES
 
     options = CompareOptions(
         resolution=args.resolution,

@@ -9,10 +9,13 @@ from pathlib import Path
 
 from landscape.args import parse_seeds, positive_int
 from landscape.commands.analyze import resolution_arg
-from landscape.study import QUICK
 
 #: The paper's protocol (Section 3.2): 100 episodes of up to 5000 steps.
 PAPER_EPISODES, PAPER_STEPS = 100, 5000
+
+
+#: The quick look: long enough for the delayed actors to leave their 10,000-step freeze.
+QUICK = {"episodes": 30, "steps": 2500}
 
 
 def add_study(sub: argparse._SubParsersAction):

@@ -19,6 +19,18 @@ import rerun.blueprint as rrb
 from analysis.grids import Landscape
 from analysis.run import RunAnalysis
 from analysis.trajectories import ActorTDTrajectory, StateTD
+from landscape.views.plots import (
+    Axes2D,
+    Line,
+    LinePlot,
+    data_range,
+    log_axes,
+    log_legend,
+    log_line_plot,
+    plot_layout,
+    plot_view,
+    tab_boxes,
+)
 
 # --- entities and titles of one run (under its root) -------------------------------------------------
 
@@ -83,15 +95,12 @@ _VIRIDIS = np.array(
 _NAN_GREY = 128
 _TRAJECTORY_RED = [255, 80, 80]
 _TD_BLUE = [80, 160, 255]
-_FAINT = 90  # alpha of secondary lines
 #: Surface height as a fraction of its width (weights and losses differ in units).
 SURFACE_ASPECT = 0.5
 #: Line and point radii as fractions of the surface width (or of the unit cube / data spread).
 _LINE_RADIUS = 0.004
 _CHECKPOINT_RADIUS = 0.01
 _TD_CHECKPOINT_RADIUS = 0.008
-#: Height of the static TD-by-episode plot per episode (in episode units, so the plot is 2:1).
-_TD_PLOT_HEIGHT_PER_EPISODE = 0.5
 #: Heights go logarithmic when the finite values span more than this (ratio, or magnitude if signed).
 LOG_SPAN = 100.0
 
@@ -178,149 +187,18 @@ def log_actor_td(rec: rr.RecordingStream, path: str, traj: ActorTDTrajectory) ->
     )
 
 
-# --- 2-D plots: a frame with named, ticked axes -----------------------------------------------------
+# --- 2-D plots (the kit of :mod:`landscape.views.plots`) ---------------------------------------------
 
-#: A 2-D plot's data are drawn into a frame [0, width] x [0, PLOT_HEIGHT] of view units (y up; the 2-D
-#: view's y points down, hence the sign flips), so that the view's bounds are known without the data.
-#: Text is drawn at a fixed pixel size, centred on its anchor: offsets are fractions of the height.
-PLOT_HEIGHT = 1.0
-#: Frame width of an ordinary plot (2:1) and of a full-width one.
-PLOT_WIDTH, WIDE_PLOT_WIDTH = 2.0, 3.6
-_AXIS_GREY = [150, 150, 150]
-_TEXT_GREY = [220, 220, 220]
-_TICKS = 5
-_TICK_LABEL_BELOW, _TICK_LABEL_LEFT = 0.09, 0.17  # x tick labels below the axis, y tick labels left
-_X_NAME_BELOW, _Y_NAME_ABOVE = 0.23, 0.13  # the x axis name under the ticks, the y name over the axis
-_LEGEND_ABOVE = 0.13  # legend entries in one line above the frame, over its right half
-
-
-@dataclass(frozen=True)
-class Axes2D:
-    """The axes of a 2-D plot: the data ranges shown, their names, whether y is log10, the frame
-    width and, for categories (bars), explicit x ticks as (position, label)."""
-
-    x_range: tuple[float, float]
-    y_range: tuple[float, float]  # in log10 units when log_y
-    x_name: str
-    y_name: str
-    log_y: bool = False
-    width: float = PLOT_WIDTH
-    x_ticks: tuple[tuple[float, str], ...] | None = None
-    x_integer: bool = False  # x counts something (episodes): whole-number ticks
-
-    def to_view(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """(N, 2) float32 view positions of data points (y already log10 when ``log_y``)."""
-        (x0, x1), (y0, y1) = self.x_range, self.y_range
-        vx = (np.asarray(x, float) - x0) / ((x1 - x0) or 1.0) * self.width
-        vy = -(np.asarray(y, float) - y0) / ((y1 - y0) or 1.0) * PLOT_HEIGHT
-        return np.stack([vx, vy], axis=1).astype(np.float32)
-
-
-def nice_ticks(lo: float, hi: float, count: int = _TICKS, integer: bool = False) -> np.ndarray:
-    """About ``count`` round values within [lo, hi]: steps of 1, 2 or 5 x 10^k (at least 1 if
-    ``integer``)."""
-    if not (np.isfinite(lo) and np.isfinite(hi)) or hi <= lo:
-        return np.array([lo]) if np.isfinite(lo) else np.zeros(0)
-    raw = max((hi - lo) / max(count - 1, 1), 1.0 if integer else 0.0)
-    mag = 10.0 ** np.floor(np.log10(raw))
-    step = mag * next(m for m in (1, 2, 5, 10) if m * mag >= raw)
-    ticks = np.arange(np.ceil(lo / step) * step, hi + step * 1e-9, step)
-    return np.where(np.abs(ticks) < step * 1e-9, 0.0, ticks)
-
-
-def _tick_text(value: float, log_y: bool = False) -> str:
-    if log_y:
-        k = round(value)
-        return f"{10.0**k:g}" if -3 <= k <= 3 else f"1e{k}"
-    return f"{value:.3g}"
-
-
-def data_range(values: np.ndarray, pad: float = 0.04) -> tuple[float, float]:
-    """The finite range of ``values`` padded by ``pad`` of its span ((-1, 1) if none is finite)."""
-    finite = np.asarray(values, float)
-    finite = finite[np.isfinite(finite)]
-    if not finite.size:
-        return (-1.0, 1.0)
-    lo, hi = float(finite.min()), float(finite.max())
-    span = hi - lo if hi > lo else max(abs(lo), 1.0)
-    return (lo - pad * span, hi + pad * span)
-
-
-def log10_floor(values: np.ndarray) -> float:
-    """log10 of the largest power of ten at or below the smallest positive value (0 if none)."""
-    v = np.asarray(values, float)
-    positive = v[np.isfinite(v) & (v > 0)]
-    return float(np.floor(np.log10(positive.min()))) if positive.size else 0.0
-
-
-def log_text(rec: rr.RecordingStream, path: str, points, labels: list[str], colours) -> None:
-    """Text centred on each point (the points themselves are not drawn)."""
-    positions = np.asarray(points, np.float32).reshape(-1, 2)
-    text = rr.Points2D(positions, labels=labels, colors=colours, radii=0.0, show_labels=True)
-    rec.log(path, text, static=True)
-
-
-def axis_ticks(axes: Axes2D) -> tuple[list[tuple[float, str]], list[tuple[float, str]]]:
-    """(data value, label) of the x and the y ticks: round values, decades on a log axis, or the
-    explicit x ticks (categories)."""
-    x_ticks = axes.x_ticks
-    if x_ticks is None:
-        x_ticks = tuple((float(t), _tick_text(t)) for t in nice_ticks(*axes.x_range, integer=axes.x_integer))
-    y_values = nice_ticks(*axes.y_range)
-    if axes.log_y:  # decades only
-        y_values = np.arange(np.ceil(axes.y_range[0]), np.floor(axes.y_range[1]) + 1)
-    return list(x_ticks), [(float(t), _tick_text(t, axes.log_y)) for t in y_values]
-
-
-def log_axes(
-    rec: rr.RecordingStream, path: str, axes: Axes2D, legend: Sequence[tuple[str, Sequence[int]]] = ()
-) -> None:
-    """The frame's axes under ``path/axes``: the two axis lines with tick marks (``lines``), the
-    tick labels (``x_ticks``, ``y_ticks``), the axis names (``names``) and ``legend`` entries (name,
-    colour) as coloured text in a line above the frame (``legend``)."""
-    h, w, tick = PLOT_HEIGHT, axes.width, 0.025 * PLOT_HEIGHT
-    x_ticks, y_ticks = axis_ticks(axes)
-    xs = axes.to_view(np.array([p for p, _ in x_ticks]), np.full(len(x_ticks), axes.y_range[0]))[:, 0]
-    ys = axes.to_view(np.full(len(y_ticks), axes.x_range[0]), np.array([p for p, _ in y_ticks]))[:, 1]
-    strips = [np.array([[0, -h], [0, 0], [w, 0]], np.float32)]
-    strips += [np.array([[x, 0], [x, tick]], np.float32) for x in xs]
-    strips += [np.array([[-tick, y], [0, y]], np.float32) for y in ys]
-    thin = rr.components.Radius.ui_points(0.5)
-    rec.log(f"{path}/axes/lines", rr.LineStrips2D(strips, colors=[_AXIS_GREY], radii=thin), static=True)
-    x_at = [[x, _TICK_LABEL_BELOW * h] for x in xs]
-    log_text(rec, f"{path}/axes/x_ticks", x_at, [t for _, t in x_ticks], [_TEXT_GREY])
-    log_text(
-        rec,
-        f"{path}/axes/y_ticks",
-        [[-_TICK_LABEL_LEFT * h, y] for y in ys],
-        [t for _, t in y_ticks],
-        [_TEXT_GREY],
-    )
-    names = [(axes.x_name, [w / 2, _X_NAME_BELOW * h]), (axes.y_name, [0.0, -(1 + _Y_NAME_ABOVE) * h])]
-    names = [(n, at) for n, at in names if n]  # bars name their categories themselves
-    log_text(rec, f"{path}/axes/names", [at for _, at in names], [n for n, _ in names], [_TEXT_GREY])
-    if legend:
-        k = len(legend)
-        at = [[w * (0.5 + 0.5 * (i + 0.5) / k), -(1 + _LEGEND_ABOVE) * h] for i in range(k)]
-        log_text(rec, f"{path}/axes/legend", at, [n for n, _ in legend], [c for _, c in legend])
-
-
-def plot_bounds(width: float = PLOT_WIDTH) -> rrb.VisualBounds2D:
-    """What a 2-D plot's view shows: the frame and its axes' text, with a margin."""
-    h = PLOT_HEIGHT
-    return rrb.VisualBounds2D(x_range=(-0.45 * h, width + 0.08 * h), y_range=(-1.25 * h, 0.4 * h))
-
-
-def plot_strips(axes: Axes2D, x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
-    """A data line as view polylines, broken where a value is not finite (or not positive on a log
-    axis, where it is drawn at the bottom edge)."""
-    y = np.asarray(y, float)
-    if axes.log_y:
-        y = np.log10(np.where(y > 0, y, 10.0 ** axes.y_range[0]))
-    ok = np.isfinite(y) & np.isfinite(np.asarray(x, float))
-    points = axes.to_view(x, y)
-    runs = np.split(np.arange(len(y)), np.flatnonzero(np.diff(ok.astype(int))) + 1)
-    return [points[r] for r in runs if len(r) and ok[r[0]]]
+#: Where a run's 2-D plots are in the default window: the smallest box they get (a third of a row of
+#: the study's variant tabs, three rows to a tab), and the first → last interpolations (half a tab).
+RUN_PLOT_BOX = tab_boxes([1, 1, 1], [[1, 1, 1]] * 3)[2][0]
+INTERPOLATION_BOX = tab_boxes([1], [[1, 1]])[0][0]
+_TD_LEGEND = (("mean TD", _TD_BLUE), ("mean ± std", [120, 150, 190]))
+_STATE_TD_LEGEND = ("early in training", "late")
+#: Their layouts, the same for their views and their entities (a run's views are built without its data).
+TD_LAYOUT = plot_layout(RUN_PLOT_BOX, "TD error", [name for name, _ in _TD_LEGEND])
+STATE_TD_LAYOUT = plot_layout(RUN_PLOT_BOX, "TD error", _STATE_TD_LEGEND)
+INTERPOLATION_LAYOUT = plot_layout(INTERPOLATION_BOX, "loss")
 
 
 def log_state_td(rec: rr.RecordingStream, path: str, st: StateTD) -> None:
@@ -328,7 +206,7 @@ def log_state_td(rec: rr.RecordingStream, path: str, st: StateTD) -> None:
     td = np.asarray(st.td_error, float)
     share = st.explained_variance
     x_name = f"state PC1 ({share:.0%} of the state variance)" if np.isfinite(share) else "state PC1"
-    axes = Axes2D(data_range(st.pc1), data_range(td), x_name, "TD error")
+    axes = Axes2D(data_range(st.pc1), data_range(td), x_name, "TD error", STATE_TD_LAYOUT)
     ok = np.isfinite(td) & np.isfinite(st.pc1)
     time = colormap(np.linspace(0, 1, len(td)))[ok]
     rec.log(
@@ -336,51 +214,20 @@ def log_state_td(rec: rr.RecordingStream, path: str, st: StateTD) -> None:
         rr.Points2D(axes.to_view(st.pc1[ok], td[ok]), colors=time, radii=rr.components.Radius.ui_points(1.5)),
         static=True,
     )
-    legend = [("early in training", colormap(np.array([0.55]))[0]), ("late", colormap(np.array([1.0]))[0])]
-    log_axes(rec, path, axes, legend)
-
-
-def td_plot_strips(episodes: np.ndarray, series: list[np.ndarray], height: float) -> tuple[list, float]:
-    """2-D polylines (x = episode, y = value scaled to ``height``, y pointing up) and the scale used.
-
-    TD by episode lives on the ``episode`` timeline, but a viewer shows one timeline at a time
-    (the traces use ``sim_time``), so the figure is also drawn as static lines that always show.
-    """
-    finite = np.concatenate([s[np.isfinite(s)] for s in series]) if series else np.zeros(1)
-    span = float(np.ptp(finite)) if finite.size else 1.0
-    scale = height / span if span > 0 else 1.0
-    base = float(finite.min()) if finite.size else 0.0
-    strips = [
-        np.stack([episodes.astype(np.float32), -(np.nan_to_num(s, nan=base) - base) * scale], 1).astype(
-            np.float32
-        )
-        for s in series
-    ]
-    return strips, scale
-
-
-def td_plot_height(n_episodes: int) -> float:
-    """Height of a static TD-by-episode plot of ``n_episodes`` (wider than tall)."""
-    return max(n_episodes, 2) * _TD_PLOT_HEIGHT_PER_EPISODE
+    log_axes(rec, path, axes)
+    colours = colormap(np.array([0.55, 1.0]))
+    log_legend(rec, path, axes, list(zip(_STATE_TD_LEGEND, colours)))
 
 
 def log_td_by_episode(rec: rr.RecordingStream, path: str, td: dict) -> None:
-    """Mean TD error per episode ± one standard deviation: a static 2-D plot with named axes at
-    ``path/plot``, and the same series as scalars on the ``episode`` timeline. The plot is static
+    """Mean TD error per episode ± one standard deviation (a band): a static 2-D plot with named axes
+    at ``path/plot``, and the same series as scalars on the ``episode`` timeline. The plot is static
     because a viewer shows one timeline at a time and the run's other views use ``sim_time``."""
     episodes = np.asarray(td["episode"], dtype=np.int64)
     mean, std = np.asarray(td["mean_td"], float), np.asarray(td["std_td"], float)
-    lines = [mean, mean + std, mean - std]
-    y_range = data_range(np.concatenate(lines))
-    axes = Axes2D(data_range(episodes), y_range, "episode", "TD error", x_integer=True)
-    faint = [*_TD_BLUE, _FAINT]
-    strips, colours = [], []
-    for values, colour in zip(lines, [_TD_BLUE, faint, faint]):
-        pieces = plot_strips(axes, episodes, values)
-        strips += pieces
-        colours += [colour] * len(pieces)
-    rec.log(f"{path}/plot", rr.LineStrips2D(strips, colors=colours), static=True)
-    log_axes(rec, f"{path}/plot", axes, [("mean TD", _TD_BLUE), ("mean ± std", [120, 150, 190])])
+    line = Line("mean TD", _TD_BLUE, episodes, mean, mean - std, mean + std)
+    plot = LinePlot(f"{path}/plot", TD_BY_EPISODE[1], "TD error", [line], _TD_LEGEND, log_y=False)
+    log_line_plot(rec, plot, TD_LAYOUT)
     times = [rr.TimeColumn("episode", sequence=episodes)]
     for name, values in (
         ("mean", mean),
@@ -435,11 +282,6 @@ class RunRows(NamedTuple):
     td: rrb.Horizontal  # TD by episode, Actor weight with time and TD, State with TD
 
 
-def plot_view(origin: str, name: str, width: float = PLOT_WIDTH) -> rrb.Spatial2DView:
-    """A 2-D view of a plot drawn with :func:`log_axes`, framed on its axes."""
-    return rrb.Spatial2DView(origin=origin, name=name, visual_bounds=plot_bounds(width))
-
-
 def surface_keys(trained_loss: bool = False) -> tuple[str, ...]:
     """The surfaces a run has: the paper's, and with ``trained_loss`` the training-loss ones."""
     return PAPER_SURFACES + (TRAINED_SURFACES if trained_loss else ())
@@ -470,9 +312,9 @@ def run_rows(
         surfaces=row("Loss surfaces", *surfaces),
         td=row(
             "TD",
-            plot_view(f"{root}/{TD_BY_EPISODE[0]}/plot", TD_BY_EPISODE[1]),
+            plot_view(f"{root}/{TD_BY_EPISODE[0]}/plot", TD_BY_EPISODE[1], TD_LAYOUT),
             rrb.Spatial3DView(origin=f"{root}/{ACTOR_TD[0]}", name=ACTOR_TD[1]),
-            plot_view(f"{root}/{STATE_TD[0]}", STATE_TD[1]),
+            plot_view(f"{root}/{STATE_TD[0]}", STATE_TD[1], STATE_TD_LAYOUT),
         ),
     )
 
@@ -495,22 +337,23 @@ def run_views(
 
 def interpolation_views(root: str, name: str) -> rrb.Horizontal:
     """The tab of the first → last checkpoint interpolations, one plot per network."""
-    return rrb.Horizontal(
-        *(plot_view(f"{root}/{INTERPOLATION}/{network}", f"{title}, first → last checkpoint")
-          for network, title in TIMELINE_NETWORKS),
-        name=f"{name}: First → last",
-    )  # fmt: skip
+    views = (
+        plot_view(
+            f"{root}/{INTERPOLATION}/{network}", f"{title}, first → last checkpoint", INTERPOLATION_LAYOUT
+        )
+        for network, title in TIMELINE_NETWORKS
+    )
+    return rrb.Horizontal(*views, name=f"{name}: First → last")
 
 
 def log_interpolation(rec: rr.RecordingStream, path: str, line) -> None:
     """An :class:`analysis.interpolation.Interpolation` as a static 2-D plot of L(t), t = 0 (the
     first checkpoint) and t = 1 (the last) marked."""
-    axes = Axes2D(data_range(line.t), data_range(line.values), "t (0: first checkpoint, 1: last)", "loss")
-    rec.log(
-        f"{path}/line",
-        rr.LineStrips2D(plot_strips(axes, line.t, line.values), colors=[_TD_BLUE]),
-        static=True,
+    curve = Line("loss", _TD_BLUE, line.t, line.values)
+    plot = LinePlot(
+        path, "", "loss", [curve], x_name="t (0: first checkpoint, 1: last)", log_y=False, x_integer=False
     )
+    axes = log_line_plot(rec, plot, INTERPOLATION_LAYOUT)
     ends = axes.to_view(np.array([0.0, 1.0]), np.array([line.loss_a, line.loss_b]))
     rec.log(
         f"{path}/ends",
@@ -518,7 +361,6 @@ def log_interpolation(rec: rr.RecordingStream, path: str, line) -> None:
                     labels=[f"step {line.steps[0]}", f"step {line.steps[1]}"]),
         static=True,
     )  # fmt: skip
-    log_axes(rec, path, axes)
 
 
 def timeline_views(root: str, name: str, indices: Sequence[str]) -> list[rrb.Container]:

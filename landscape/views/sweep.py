@@ -19,7 +19,6 @@ The layout is built in one place, :func:`sweep_blueprint`; every array handed to
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 import zipfile
@@ -41,17 +40,15 @@ from landscape.reports.sweep import (
     exclusion,
 )
 from landscape.sweep_file import Configuration, Sweep
-from landscape.views.analysis import (
-    PLOT_HEIGHT,
-    WIDE_PLOT_WIDTH,
-    Axes2D,
-    data_range,
-    log10_floor,
-    log_axes,
-    log_text,
-    plot_strips,
+from landscape.views.plots import (
+    TD_Y_NAME,
+    BarPlot,
+    Comparison,
+    Line,
+    LinePlot,
+    comparison_view,
+    log_comparison,
 )
-from landscape.views.study import BAR_PLOT_WIDTH, SEED_DOT, TEXT
 from telemetry import RecordingError, open_recording
 from telemetry.files import replaced_whole
 from telemetry.format import APPLICATION_ID
@@ -62,29 +59,8 @@ SWEEP_RRD = "sweep.rrd"
 ANALYSIS_NPZ, RUN_MCAP = "run.analysis.npz", "run.mcap"
 #: Entity roots: the comparison, the configurations' tabs, the report.
 COMPARISON, CONFIGURATIONS, REPORT = "comparison", "configurations", "report"
-#: Opacity of a configuration's bootstrap band, and the colour of trials left out of the means.
-BAND_ALPHA = 80
+#: The colour of trials left out of the means.
 EXCLUDED_GREY = [140, 140, 140]
-#: Pixels of the band raster over the TD plot's frame (a filled band: Rerun's 2-D views have no
-#: filled polygons, and lines around a band are unreadable where several cross).
-BAND_PIXELS = (1440, 400)
-#: Whiskers (the bars' intervals): colour, half the cap's width as a share of the bar's.
-WHISKER = [250, 250, 250]
-CAP_SHARE = 0.25
-#: A bar plot's frame is this many plot heights wide per bar (at least :data:`BAR_PLOT_WIDTH`), so
-#: that the names under the bars fit; each value label sits this far (in plot heights) over its bar
-#: (the viewer hangs a label below its anchor), with this much headroom (a share of the values' span).
-BAR_WIDTH_PER_BAR = 1.3
-VALUE_ABOVE, VALUE_HEADROOM = 0.32, 0.55
-#: Room under a bar plot's frame for names of two lines; a character's width (in plot heights, at
-#: about 100 pixels per plot height), and how far over the frame the y name sits.
-_BAR_NAMES_BELOW = 0.6
-_CHAR_WIDTH, _Y_NAME_ABOVE = 0.075, 0.13
-#: Legend rows under the x axis name, each this far (in plot heights) below the one before.
-_LEGEND_FIRST, _LEGEND_STEP = 0.36, 0.11
-#: About how many legend characters fit in one plot height of width (the viewer's text is a fixed
-#: pixel size; a plot of one frame at ~1000 pixels fits ~40 characters per 250 pixels).
-_LEGEND_CHARS_PER_UNIT = 34
 #: The TD plots' view title (each tab adds what its curves are).
 TD_TITLE = "Mean |TD| by episode, log scale"
 
@@ -235,205 +211,6 @@ def log_series(rec: rr.RecordingStream, path: str, episodes: np.ndarray, values:
     )
 
 
-def td_axes(curves: list[np.ndarray], episodes: np.ndarray) -> Axes2D:
-    """A log10 axis over every value of ``curves`` (whole decades), episodes along x."""
-    values = np.concatenate([np.asarray(c, float) for c in curves]) if curves else np.zeros(0)
-    finite = values[np.isfinite(values) & (values > 0)]
-    bottom = log10_floor(finite)
-    top = float(np.ceil(np.log10(finite.max()))) if finite.size else bottom + 1
-    y_range = (bottom, max(top, bottom + 1))
-    name = "mean |TD| per episode (log scale)"
-    return Axes2D(
-        data_range(episodes), y_range, "episode", name, log_y=True, width=WIDE_PLOT_WIDTH, x_integer=True
-    )
-
-
-def _legend_rows(names: list[str], width: float) -> list[list[int]]:
-    """Legend entries (their indices) in rows that fit ``width``."""
-    longest = max((len(n) for n in names), default=1) + 4
-    per_row = max(1, int(width * _LEGEND_CHARS_PER_UNIT // longest))
-    return [list(range(i, min(i + per_row, len(names)))) for i in range(0, len(names), per_row)]
-
-
-def log_legend(
-    rec: rr.RecordingStream, path: str, width: float, entries: list[tuple[str, list[int]]]
-) -> None:
-    """``entries`` (name, colour) as coloured text in rows under the x axis name, spread over ``width``."""
-    rows = _legend_rows([n for n, _ in entries], width)
-    at = [
-        [width * (j + 0.5) / len(row), (_LEGEND_FIRST + r * _LEGEND_STEP) * PLOT_HEIGHT]
-        for r, row in enumerate(rows)
-        for j in range(len(row))
-    ]
-    order = [i for row in rows for i in row]
-    log_text(rec, f"{path}/legend", at, [entries[i][0] for i in order], [entries[i][1] for i in order])
-
-
-def plot_bounds(width: float, legend_rows: int = 0, below: float = 0.4) -> rrb.VisualBounds2D:
-    """What a plot's view shows: the frame, its axes' text, and ``below`` plot heights under it or
-    ``legend_rows`` rows of legend."""
-    h = PLOT_HEIGHT
-    below = (_LEGEND_FIRST + legend_rows * _LEGEND_STEP) * h if legend_rows else below * h
-    return rrb.VisualBounds2D(x_range=(-0.45 * h, width + 0.08 * h), y_range=(-1.25 * h, below))
-
-
-def band_image(axes: Axes2D, bands: list[tuple[Band, list[int]]], pixels=BAND_PIXELS) -> np.ndarray:
-    """An RGBA raster of the frame with each band filled in its colour at :data:`BAND_ALPHA`
-    (composited in order), transparent elsewhere; row 0 is the frame's top."""
-    w, h = pixels
-    (x0, x1), (y0, y1) = axes.x_range, axes.y_range
-    x = x0 + (np.arange(w) + 0.5) / w * (x1 - x0)  # the data x of each pixel column
-    height = (h - np.arange(h) - 0.5) / h  # each pixel row's height in the frame, 0 (bottom) to 1
-    rgb, alpha = np.zeros((h, w, 3)), np.zeros((h, w, 1))
-    for band, colour in bands:
-        ep = np.asarray(band.episodes, float)
-        inside = (x >= ep[0]) & (x <= ep[-1])
-        lo, hi = (
-            (np.log10(np.interp(x, ep, np.where(v > 0, v, np.nan))) - y0) / (y1 - y0)
-            for v in (band.low, band.high)
-        )
-        mask = inside & (height[:, None] >= lo) & (height[:, None] <= hi)
-        a = BAND_ALPHA / 255 * mask[..., None]
-        rgb = np.asarray(colour[:3], float) * a + rgb * (1 - a)
-        alpha = a + alpha * (1 - a)
-    straight = np.where(alpha > 0, rgb / np.maximum(alpha, 1e-12), 0)
-    return np.concatenate([straight, alpha * 255], axis=2).round().astype(np.uint8)
-
-
-def log_image_over(rec: rr.RecordingStream, path: str, pixels: np.ndarray, left, top, width, height) -> None:
-    """An image stretched over a rectangle of view units (top-left corner, size; y points down)."""
-    rows, cols = pixels.shape[:2]
-    rec.log(
-        path,
-        rr.Transform3D(translation=[left, top, 0.0], scale=[width / cols, height / rows, 1.0]),
-        static=True,
-    )
-    rec.log(path, rr.Image(pixels.copy(), color_model="RGBA" if pixels.shape[2] == 4 else "RGB"), static=True)
-
-
-def log_td_plot(
-    rec: rr.RecordingStream,
-    path: str,
-    lines: list[tuple[Curve | Band, list[int]]],
-    bands: list[tuple[Band, list[int]]],
-    legend: list[tuple[str, list[int]]],
-) -> None:
-    """Curves (a :class:`Curve`'s values or a :class:`Band`'s mean) on one log10 axis, bands filled
-    behind them, a legend under the axes."""
-    ys = [c.mean_abs_td if isinstance(c, Curve) else c.mean for c, _ in lines]
-    ys += [v for b, _ in bands for v in (b.low, b.high)]
-    episodes = np.concatenate([np.asarray(c.episodes, float) for c, _ in lines]) if lines else np.zeros(1)
-    axes = td_axes(ys, episodes)
-    strips, colours = [], []
-    for curve, colour in lines:
-        values = curve.mean_abs_td if isinstance(curve, Curve) else curve.mean
-        pieces = plot_strips(axes, curve.episodes, values)
-        strips += pieces
-        colours += [colour] * len(pieces)
-    if strips:
-        width = rr.components.Radius.ui_points(1.5)
-        rec.log(f"{path}/lines", rr.LineStrips2D(strips, colors=colours, radii=width), static=True)
-    if bands:
-        pixels = band_image(axes, bands)
-        log_image_over(rec, f"{path}/bands", pixels, 0.0, -PLOT_HEIGHT, axes.width, PLOT_HEIGHT)
-    log_axes(rec, path, axes)
-    log_legend(rec, f"{path}/axes", axes.width, legend)
-
-
-def bar_frame_width(bars: int) -> float:
-    return max(BAR_PLOT_WIDTH, BAR_WIDTH_PER_BAR * bars)
-
-
-def wrap(label: str) -> str:
-    """A bar's name in lines: one per part (``basic, critic_lr=0.001``; ``seed 1 (diverged)``)."""
-    return label.replace(", ", "\n").replace(" (", "\n(")
-
-
-def log_interval_bars(
-    rec: rr.RecordingStream,
-    path: str,
-    labels: list[str],
-    intervals: list[Interval | None],
-    colours: list[list[int]],
-    y_name: str,
-    dots: list[list[float]] | None = None,
-    of: list[int] | None = None,
-) -> None:
-    """One bar per label (its interval's mean), its interval as a whisker where it has width, its value
-    over it ("n/a" for none; with the number of values where fewer than ``of``), ``dots`` (per bar) on
-    it; labels under the bars, a named y axis. The numbers are also logged as data at ``path/data``."""
-    k = len(labels)
-    dots = dots or [[] for _ in labels]
-    every = [0.0] + [v for i in intervals if i is not None for v in (i.low, i.high, i.mean)]
-    every += [v for d in dots for v in d]
-    finite = np.array([v for v in every if np.isfinite(v)])
-    lo, hi = float(finite.min()), float(finite.max())
-    span = hi - lo if hi > lo else 1.0
-    y_range = (lo - 0.05 * span * (lo < 0), hi + VALUE_HEADROOM * span)  # room for the value labels
-    ticks = tuple((i + 0.5, wrap(label)) for i, label in enumerate(labels))
-    axes = Axes2D((0.0, float(k)), y_range, "", y_name, width=bar_frame_width(k), x_ticks=ticks)
-    bar_width = min(0.6 * axes.width / k, 0.5 * PLOT_HEIGHT)
-    (zero,) = axes.to_view(np.zeros(1), np.zeros(1))[:, 1]
-    whiskers, texts, text_at, dot_at = [], [], [], []
-    for i, interval in enumerate(intervals):
-        x = (i + 0.5) * axes.width / k
-        if interval is None or not np.isfinite(interval.mean):
-            texts.append("n/a")
-            text_at.append([x, zero - VALUE_ABOVE * PLOT_HEIGHT])
-            continue
-        (_, tip), (_, low), (_, high) = axes.to_view(
-            np.zeros(3), np.array([interval.mean, interval.low, interval.high])
-        )
-        top, bottom = min(tip, zero), max(tip, zero)
-        if bottom - top > 0:
-            bar = np.empty((2, 2, 3), np.uint8)
-            bar[:] = colours[i][:3]
-            log_image_over(rec, f"{path}/bars/{i}", bar, x - bar_width / 2, top, bar_width, bottom - top)
-        if high < low:  # view y points down: an interval with width
-            cap = CAP_SHARE * bar_width
-            whiskers += [
-                np.array([[x, low], [x, high]], np.float32),
-                np.array([[x - cap, low], [x + cap, low]], np.float32),
-                np.array([[x - cap, high], [x + cap, high]], np.float32),
-            ]
-        seeds = [y for _, y in axes.to_view(np.zeros(len(dots[i])), np.asarray(dots[i], float))]
-        dot_at += [[x, y] for y in seeds]
-        fewer = of is not None and interval.n < of[i]
-        texts.append(f"{interval.mean:.3g}" + (f" (n={interval.n})" if fewer else ""))
-        text_at.append([x, min([tip, high, zero, *seeds]) - VALUE_ABOVE * PLOT_HEIGHT])
-    if whiskers:
-        rec.log(
-            f"{path}/intervals",
-            rr.LineStrips2D(whiskers, colors=[WHISKER], radii=rr.components.Radius.ui_points(1.0)),
-            static=True,
-        )
-    if dot_at:
-        radius = rr.components.Radius.ui_points(2.5)
-        rec.log(
-            f"{path}/seeds",
-            rr.Points2D(np.array(dot_at, np.float32), colors=[SEED_DOT], radii=radius),
-            static=True,
-        )
-    log_text(rec, f"{path}/values", text_at, texts, [TEXT])
-    log_axes(rec, path, dataclasses.replace(axes, y_name=""))
-    # The y name starts at the axis, over the frame (centred on the axis it would be cut off where the
-    # view is narrow): its half width at about 100 pixels per plot height.
-    half = len(y_name) * _CHAR_WIDTH / 2
-    log_text(rec, f"{path}/axes/y_name", [[half, -(1 + _Y_NAME_ABOVE) * PLOT_HEIGHT]], [y_name], [TEXT])
-
-    def column(field: str) -> np.ndarray:
-        return np.array([np.nan if i is None else getattr(i, field) for i in intervals], np.float64)
-
-    data = rr.AnyValues(
-        label=list(labels),
-        mean=column("mean"),
-        ci_low=column("low"),
-        ci_high=column("high"),
-        n=np.array([0 if i is None else i.n for i in intervals], np.int64),
-    )
-    rec.log(f"{path}/data", data, static=True)
-
-
 def log_markdown(rec: rr.RecordingStream, path: str, markdown: str) -> None:
     rec.log(path, rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)
 
@@ -500,36 +277,76 @@ def comparison_notes(views: list[ConfigurationView]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def log_comparison(rec: rr.RecordingStream, views: list[ConfigurationView]) -> None:
-    """The comparison tab: every configuration's band and mean, the index bars with intervals, notes."""
+def _bars(path: str, title: str, heading: str, names: list[str], colours: list, intervals: list, **kw):
+    """An index's bars: each interval's mean, its interval a whisker ("n/a" for none)."""
+
+    def column(field: str) -> list[float]:
+        return [np.nan if i is None else getattr(i, field) for i in intervals]
+
+    n = [0 if i is None else i.n for i in intervals]
+    return BarPlot(
+        path, title, heading, names, colours, column("mean"), column("low"), column("high"), n, **kw
+    )
+
+
+def _title(heading: str) -> str:
+    return heading[0].upper() + heading[1:]
+
+
+def _by_network(plots: list[BarPlot]) -> list[list[BarPlot]]:
+    """The index plots (in :data:`COLUMNS`' order) in a row per network."""
+    networks = [net for net, *_ in COLUMNS]
+    return [[p for p, net in zip(plots, networks) if net == network] for network in dict.fromkeys(networks)]
+
+
+def comparison_tab(views: list[ConfigurationView]) -> Comparison:
+    """The comparison tab: every configuration's mean over its seeds and its band, the index bars with
+    their intervals (dots: the seeds), the notes."""
     banded = [v for v in views if v.band is not None]
-    for v in banded:
-        path = f"{COMPARISON}/td_by_episode/{v.trials.configuration.id}"
-        for name, values in (("mean", v.band.mean), ("ci_low", v.band.low), ("ci_high", v.band.high)):
-            log_series(rec, f"{path}/{name}", v.band.episodes, values)
-    log_td_plot(
-        rec,
+    lines = [Line(v.name, v.colour, v.band.episodes, v.band.mean, v.band.low, v.band.high) for v in banded]
+    td = LinePlot(
         f"{COMPARISON}/td_plot",
-        [(v.band, v.colour) for v in banded],
-        [(v.band, v.colour) for v in banded],
+        f"{TD_TITLE}: mean over seeds, 95 % bootstrap band",
+        TD_Y_NAME,
+        lines,
         [(v.name, v.colour) for v in views],
     )
+    names, colours = [v.name for v in views], [v.colour for v in views]
+    bars = []
     for net, key, heading in COLUMNS:
         column = column_key(net, key)
         dots = [
             [r["indices"][net][key] for r in v.trials.included if r["indices"][net][key] is not None]
             for v in views
         ]
-        log_interval_bars(
-            rec,
-            f"{COMPARISON}/indices/{column}",
-            [v.name for v in views],
-            [v.indices[column] for v in views],
-            [v.colour for v in views],
-            heading,
-            dots,
-            [len(v.trials.included) for v in views],
+        bars.append(
+            _bars(
+                f"{COMPARISON}/indices/{column}",
+                f"{_title(heading)}: mean over seeds, 95 % CI, dots: seeds",
+                heading,
+                names,
+                colours,
+                [v.indices[column] for v in views],
+                of=[len(v.trials.included) for v in views],
+                dots=dots,
+            )
         )
+    return Comparison(COMPARISON, td, _by_network(bars), notes=(f"{COMPARISON}/notes", "Configurations"))
+
+
+def log_numbers(rec: rr.RecordingStream, views: list[ConfigurationView]) -> None:
+    """The numbers behind the plots as scalars on the ``episode`` timeline (each configuration's band,
+    each trial's curve) and the notes of the comparison and of each configuration."""
+    for v in views:
+        if v.band is not None:
+            path = f"{COMPARISON}/td_by_episode/{v.trials.configuration.id}"
+            for name, values in (("mean", v.band.mean), ("ci_low", v.band.low), ("ci_high", v.band.high)):
+                log_series(rec, f"{path}/{name}", v.band.episodes, values)
+        for r in v.trials.records:
+            curve = v.curves[r["id"]]
+            if curve is not None:
+                log_series(rec, f"{v.root}/td_by_episode/seed{r['seed']}", curve.episodes, curve.mean_abs_td)
+        log_markdown(rec, f"{v.root}/notes", configuration_notes(v))
     log_markdown(rec, f"{COMPARISON}/notes", comparison_notes(views))
 
 
@@ -546,90 +363,45 @@ def seed_legend(view: ConfigurationView) -> list[tuple[str, list[int]]]:
     return legend
 
 
-def log_configuration(rec: rr.RecordingStream, view: ConfigurationView) -> None:
-    """A configuration's tab: each seed's curve (grey if left out of the means), each index per seed."""
+def configuration_tab(view: ConfigurationView) -> Comparison:
+    """A configuration's tab: each seed's curve (grey if left out of the means), each index per seed,
+    its trials."""
     legend = seed_legend(view)
-    lines = []
-    for r, (_, colour) in zip(view.trials.records, legend):
-        curve = view.curves[r["id"]]
-        if curve is not None:
-            lines.append((curve, colour))
-            log_series(rec, f"{view.root}/td_by_episode/seed{r['seed']}", curve.episodes, curve.mean_abs_td)
-    log_td_plot(rec, f"{view.root}/td_plot", lines, [], legend)
+    lines = [
+        Line(name, colour, curve.episodes, curve.mean_abs_td)
+        for r, (name, colour) in zip(view.trials.records, legend)
+        if (curve := view.curves[r["id"]]) is not None
+    ]
+    td = LinePlot(f"{view.root}/td_plot", f"{TD_TITLE}, each seed", TD_Y_NAME, lines, legend)
+    bars = []
     for net, key, heading in COLUMNS:
         values = [((r.get("indices") or {}).get(net) or {}).get(key) for r in view.trials.records]
-        log_interval_bars(
-            rec,
-            f"{view.root}/indices/{column_key(net, key)}",
-            [name for name, _ in legend],
-            [None if v is None else Interval(v, v, v, 1) for v in values],
-            [colour for _, colour in legend],
-            heading,
+        bars.append(
+            _bars(
+                f"{view.root}/indices/{column_key(net, key)}",
+                f"{_title(heading)}, each seed",
+                heading,
+                [name for name, _ in legend],
+                [colour for _, colour in legend],
+                [None if v is None else Interval(v, v, v, 1) for v in values],
+            )
         )
-    log_markdown(rec, f"{view.root}/notes", configuration_notes(view))
+    return Comparison(view.name, td, _by_network(bars), notes=(f"{view.root}/notes", "Trials"))
 
 
 # --------------------------------------------------------------------------------------------------
 # The layout and the file
 
 
-def _td_view(origin: str, title: str, legend: list[str]) -> rrb.Spatial2DView:
-    rows = len(_legend_rows(legend, WIDE_PLOT_WIDTH))
-    return rrb.Spatial2DView(origin=origin, name=title, visual_bounds=plot_bounds(WIDE_PLOT_WIDTH, rows))
+def sweep_tabs(views: list[ConfigurationView]) -> list[Comparison]:
+    """sweep.rrd's plot tabs: the comparison, then a tab per configuration."""
+    return [comparison_tab(views), *(configuration_tab(v) for v in views)]
 
 
-def _index_views(root: str, suffix: str, bars: int) -> rrb.Vertical:
-    """The index plots: a row per network, a column per index."""
-    bounds = plot_bounds(bar_frame_width(bars), below=_BAR_NAMES_BELOW)
-    return rrb.Vertical(
-        *(
-            rrb.Horizontal(
-                *(
-                    rrb.Spatial2DView(
-                        origin=f"{root}/indices/{column_key(net, key)}",
-                        name=f"{heading[0].upper()}{heading[1:]}{suffix}",
-                        visual_bounds=bounds,
-                    )
-                    for net, key, heading in COLUMNS
-                    if net == network
-                )
-            )
-            for network in dict.fromkeys(net for net, *_ in COLUMNS)
-        )
-    )
-
-
-def sweep_blueprint(views: list[ConfigurationView], report: bool = True) -> rrb.Blueprint:
-    """The one definition of sweep.rrd's layout: the comparison, a tab per configuration, the report."""
-    comparison = rrb.Vertical(
-        rrb.Horizontal(
-            _td_view(
-                f"{COMPARISON}/td_plot",
-                f"{TD_TITLE}: mean over seeds, 95 % bootstrap band",
-                [v.name for v in views],
-            ),
-            rrb.TextDocumentView(origin=f"{COMPARISON}/notes", name="Configurations"),
-            column_shares=[5, 2],
-        ),
-        _index_views(COMPARISON, ": mean over seeds, 95 % CI, dots: seeds", len(views)),
-        row_shares=[2, 3],
-        name="comparison",
-    )
-    tabs = [
-        rrb.Vertical(
-            rrb.Horizontal(
-                _td_view(f"{v.root}/td_plot", f"{TD_TITLE}, each seed", [name for name, _ in seed_legend(v)]),
-                rrb.TextDocumentView(origin=f"{v.root}/notes", name="Trials"),
-                column_shares=[5, 2],
-            ),
-            _index_views(v.root, ", each seed", len(v.trials.records)),
-            row_shares=[2, 3],
-            name=v.name,
-        )
-        for v in views
-    ]
+def sweep_blueprint(tabs: list[Comparison], report: bool = True) -> rrb.Blueprint:
+    """The one definition of sweep.rrd's layout: the tabs of :func:`sweep_tabs`, the report."""
     report_tab = [rrb.TextDocumentView(origin=REPORT, name="report")] if report else []
-    return rrb.Blueprint(rrb.Tabs(comparison, *tabs, *report_tab), collapse_panels=True)
+    return rrb.Blueprint(rrb.Tabs(*(comparison_view(t) for t in tabs), *report_tab), collapse_panels=True)
 
 
 def write_sweep_rrd(
@@ -638,13 +410,14 @@ def write_sweep_rrd(
     """Write ``path`` whole (a temporary file renamed over it) from the manifest's ``records`` and the
     trial folders under ``out``; ``markdown`` (sweep.md) becomes its report tab. Returns what it shows."""
     views = configuration_views(sweep, records, out)
+    tabs = sweep_tabs(views)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"sweep-{time.strftime('%Y%m%dT%H%M%S')}")
     with replaced_whole(path) as tmp:
-        rec.save(str(tmp), default_blueprint=sweep_blueprint(views, report=markdown is not None))
+        rec.save(str(tmp), default_blueprint=sweep_blueprint(tabs, report=markdown is not None))
         try:
-            log_comparison(rec, views)
-            for view in views:
-                log_configuration(rec, view)
+            for tab in tabs:
+                log_comparison(rec, tab)
+            log_numbers(rec, views)
             if markdown is not None:
                 log_markdown(rec, REPORT, markdown)
             rec.flush()
