@@ -10,7 +10,8 @@ import rerun as rr
 
 from analysis.executor import Executor
 from analysis.run import AnalysisOptions, RunAnalysis, analyse
-from landscape.reports.analysis import report_markdown
+from landscape.outputs import write_npz, write_text
+from landscape.reports.analysis import run_report
 from landscape.views import analysis as run_views
 from telemetry import open_recording
 from telemetry.files import refuse_existing, replaced_whole
@@ -26,9 +27,9 @@ def _number(x) -> float:
     return float("nan") if x is None else float(x)
 
 
-def save_arrays(a: RunAnalysis, path: Path) -> None:
-    """The results as ``.npz`` for scripts: per surface (prefix ``critic``, ``actor``, and with the
-    trained loss ``critic_trained``, ``actor_trained``) its grid, plane (``_plane_kind`` "pca" or
+def run_arrays(a: RunAnalysis) -> dict[str, np.ndarray]:
+    """The results as the arrays of ``.npz`` for scripts: per surface (prefix ``critic``, ``actor``, and
+    with the trained loss ``critic_trained``, ``actor_trained``) its grid, plane (``_plane_kind`` "pca" or
     "random"), checkpoints and ``_loss`` (what it shows); then ``actor_td_``, ``state_td_``,
     ``td_by_episode_``, ``last_episode_`` and (when recorded) ``evaluation_`` arrays."""
     arrays = {}
@@ -84,7 +85,7 @@ def save_arrays(a: RunAnalysis, path: Path) -> None:
     arrays.update({f"td_by_episode_{k}": np.asarray(v) for k, v in a.td_by_episode.items()})
     arrays.update({f"last_episode_{k}": np.asarray(v) for k, v in a.traces.items()})
     arrays.update({f"evaluation_{k}": np.asarray(v) for k, v in (a.evaluation or {}).items()})
-    np.savez_compressed(path, **arrays)
+    return arrays
 
 
 def analysis_outputs(mcap: Path, out: str | Path | None, force: bool) -> Path:
@@ -125,10 +126,10 @@ def analyse_file(
         )
         rec.save(str(tmp), default_blueprint=blueprint)
         run_views.log_run(rec, ANALYSIS_ROOT, result)
-        markdown = report_markdown(result)
+        markdown = run_report(result)
         run_views.log_report(rec, f"{ANALYSIS_ROOT}/{run_views.REPORT}", markdown)
         rec.flush()
         rec.disconnect()
-    save_arrays(result, out.with_suffix(".npz"))
-    out.with_suffix(".md").write_text(markdown)
+    write_npz(out.with_suffix(".npz"), run_arrays(result))
+    write_text(out.with_suffix(".md"), markdown)
     return result, out

@@ -36,15 +36,16 @@ import rerun as rr
 
 from analysis.compare import CompareOptions, Comparison, compare
 from analysis.errors import AnalysisError
-from landscape.reports.compare import report_markdown
+from landscape.outputs import write_npz, write_text
+from landscape.reports.compare import comparison_report
 from landscape.views.compare import compare_blueprint, log_network
 from telemetry import open_recording
 from telemetry.files import refuse_existing, replaced_whole
 from telemetry.format import APPLICATION_ID
 
 
-def save_arrays(c: Comparison, path: Path) -> None:
-    """The comparison as ``.npz``: the keys of the module docstring's table."""
+def comparison_arrays(c: Comparison) -> dict[str, np.ndarray]:
+    """The comparison as the arrays of ``.npz``: the keys of the module docstring's table."""
     arrays = {
         "runs": np.asarray([str(p) for p in c.paths]),
         "labels": np.asarray(c.labels),
@@ -78,7 +79,7 @@ def save_arrays(c: Comparison, path: Path) -> None:
                 f"{n}_within_barrier": np.array([line.barrier for line in net.within]),
             }
         )
-    np.savez_compressed(path, **arrays)
+    return arrays
 
 
 # --- files -----------------------------------------------------------------------------------------------
@@ -110,7 +111,7 @@ def compare_files(
     rrd, npz, md = outputs
     recording_id = str(uuid.uuid5(uuid.NAMESPACE_URL, "rl-landscape/compare/" + "/".join(result.run_ids)))
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-    markdown = report_markdown(result)
+    markdown = comparison_report(result)
     with replaced_whole(rrd) as tmp:  # an interrupted comparison leaves no half file
         rec.save(str(tmp), default_blueprint=compare_blueprint(result))
         for net in result.networks.values():
@@ -118,6 +119,6 @@ def compare_files(
         rec.log("report", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN), static=True)
         rec.flush()
         rec.disconnect()
-    save_arrays(result, npz)
-    md.write_text(markdown)
+    write_npz(npz, comparison_arrays(result))
+    write_text(md, markdown)
     return result, rrd

@@ -89,6 +89,7 @@ def test_grid_spans_are_whole_chunks_covering_the_grid_once(n, chunk, parts):
     assert grid_spans(n, chunk, 1) == [(0, n)]  # how a local analysis evaluates it
 
 
+@pytest.mark.slow
 def test_a_grid_cut_into_uneven_spans_equals_the_grid_in_one_piece(run, executor):
     import ray
 
@@ -104,6 +105,7 @@ def test_a_grid_cut_into_uneven_spans_equals_the_grid_in_one_piece(run, executor
             np.testing.assert_array_equal(here.checkpoint_values, there.checkpoint_values, strict=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "options",
     [{}, dict(timeline=3, hessian=True, trained_loss=True), dict(directions="hessian")],
@@ -120,6 +122,7 @@ def test_the_distributed_analysis_equals_the_local_one_to_the_bit(run, executor,
             assert np.isfinite(npz["hessian_critic_trace"])
 
 
+@pytest.mark.slow
 def test_a_users_recorded_programs_travel_to_the_workers(executor, tmp_path):
     from test_analysis import _program_recording
 
@@ -129,6 +132,7 @@ def test_a_users_recorded_programs_travel_to_the_workers(executor, tmp_path):
     assert_same_npz(local.with_suffix(".npz"), spread.with_suffix(".npz"))
 
 
+@pytest.mark.slow
 def test_the_cli_flag_writes_the_same_npz_and_joins_a_cluster_at_an_address(run, executor, tmp_path):
     import ray
 
@@ -151,6 +155,7 @@ def test_the_cli_flag_writes_the_same_npz_and_joins_a_cluster_at_an_address(run,
     assert ray.is_initialized() and executor.submit(int, "7").result() == 7
 
 
+@pytest.mark.slow
 def test_a_tasks_analysis_error_comes_back_as_itself(executor):
     with pytest.raises(AnalysisError, match="odd"):
         executor.submit(check_resolution, 4).result()

@@ -13,6 +13,8 @@ from telemetry import open_recording
 ROOT = Path(__file__).resolve().parents[1]
 TD3 = ROOT / "examples" / "td3_pendulum.py"
 RERUN = [sys.executable, "-m", "rerun"]
+#: Slow tier: the example trains in a subprocess, and each analysis is a CLI subprocess.
+pytestmark = pytest.mark.slow
 STEPS = 600
 
 

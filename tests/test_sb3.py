@@ -16,6 +16,8 @@ from agents.sb3 import LandscapeCallback  # noqa: E402
 from telemetry import open_recording  # noqa: E402
 
 RERUN = [sys.executable, "-m", "rerun"]
+#: Slow tier: Stable-Baselines3 learns for a while in each fixture.
+pytestmark = pytest.mark.slow
 STEPS, LEARNING_STARTS = 1500, 500
 
 

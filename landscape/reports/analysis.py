@@ -232,7 +232,7 @@ def _timeline_lines(tl: Timeline) -> list[str]:
     return [*lines, ""]
 
 
-def report_markdown(a: RunAnalysis) -> str:
+def run_report(a: RunAnalysis) -> str:
     """The run's report: the task, then per surface the loss it shows, its plane, explained
     variance, span, grid range, residuals and indices, then the trajectories."""
     lines = [

@@ -83,7 +83,7 @@ def _network_lines(c: Comparison, net: NetworkComparison) -> list[str]:
     return [*lines, ""]
 
 
-def report_markdown(c: Comparison) -> str:
+def comparison_report(c: Comparison) -> str:
     """The comparison's report: the runs, then per network its plane, surfaces and barriers."""
     lines = [
         f"# Comparison of {len(c.labels)} runs",
