@@ -5,9 +5,9 @@ never the reverse).
 
 A local cluster ends with its driver, also when the driver is SIGKILLed: Ray ties its GCS and raylet to
 the driver (``PR_SET_PDEATHSIG``), but not what the raylet starts (its dashboard and runtime-env
-agents, outliving it by a minute or more, and the workers, which train on for seconds), so a watchdog
-process (:class:`_Watchdog`) waits for the driver to go and kills every process of the cluster. An
-existing cluster (``address``) is never touched.
+agents, which outlive it, orphaned, and the workers, which go on with their tasks until they notice),
+so a watchdog process (:class:`_Watchdog`) waits for the driver to go and kills every process of the
+cluster. An existing cluster (``address``) is never touched: joining one starts no process.
 
 Workers import the driver's installation: Ray puts the driver's working directory first on each
 worker's ``sys.path`` (and starts the local cluster's workers in it), where another checkout's
@@ -73,14 +73,15 @@ def start_ray(
         finally:
             shutil.rmtree(folder, ignore_errors=True)  # the workers of that cluster never stood in it
         return ray
-    ray = import_ray(hint)
     global _watchdog
-    if _watchdog is not None and not ray.is_initialized():  # its cluster was shut down without stop_ray
-        _watchdog.stop()
+    imported = sys.modules.get("ray")
+    if _watchdog is not None and not (imported and imported.is_initialized()):
+        _watchdog.stop()  # its cluster was shut down without stop_ray
         _watchdog = None
     watchdog = _Watchdog.start()
     try:
         with _loopback_only(), _marked(watchdog.token), _working_directory(watchdog.folder):
+            ray = import_ray(hint)
             ray.init(
                 num_cpus=num_cpus or os.cpu_count() or 1,
                 include_dashboard=False,
@@ -134,26 +135,21 @@ sys.stdin.buffer.read()
 mark = b"\0" + f"{name}={token}".encode() + b"\0"
 home = os.path.realpath(folder)
 spare = {os.getpid(), int(driver)}
-def read(path, mode="rb"):
-    try:
-        if mode == "link":
-            return os.readlink(path)
-        with open(path, "rb") as f:
-            return f.read()
-    except OSError:
-        return None
 def cluster():
     parents, found = {}, set()
     for entry in os.listdir("/proc"):
         if not entry.isdigit() or int(entry) in spare:
             continue
-        pid, stat = int(entry), read(f"/proc/{entry}/stat")
-        if stat is None:
+        try:
+            with open(f"/proc/{entry}/stat", "rb") as f:
+                parents[int(entry)] = int(f.read().rsplit(b")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/environ", "rb") as f:
+                environ = f.read()
+            cwd = os.readlink(f"/proc/{entry}/cwd")
+        except (OSError, ValueError, IndexError):  # ended, or a zombie
             continue
-        parents[pid] = int(stat.rsplit(b")", 1)[1].split()[1])
-        environ = read(f"/proc/{entry}/environ") or b""
-        if read(f"/proc/{entry}/cwd", "link") == home or mark in b"\0" + environ:
-            found.add(pid)
+        if cwd == home or mark in b"\0" + environ:
+            found.add(int(entry))
     grown = True
     while grown:
         more = {pid for pid, parent in parents.items() if parent in found} - found

@@ -20,8 +20,8 @@ retries the whole group, each trial's partial files set aside in its own ``parti
 
 While a process writes a trial's folder it holds an exclusive ``flock`` on ``lock`` there (the kernel
 releases it when that process ends, killed or not): ``--resume`` and ``--force`` refuse a folder in
-which a trial is still being written (a worker of an existing cluster, ``--address``, goes on with its
-task for a while after its driver died; a local cluster's processes end with their driver).
+which a trial is still being written (a worker of an existing cluster, ``--address``, can go on with
+its task after its driver died; a local cluster's processes end with their driver).
 
 DIR must be on a file system every worker sees (always true on the local cluster).
 """

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
@@ -407,12 +404,6 @@ def test_divergence_in_lockstep_drops_only_that_agent(tmp_path, monkeypatch):
         assert len(rec.scalars("episodes")["step"]) == 2
 
 
-def _cli(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True, timeout=300
-    )
-
-
 @pytest.mark.parametrize(
     ("args", "text"),
     [
@@ -424,16 +415,16 @@ def _cli(*args):
         (["--weights-every", "0"], "positive integer"),
     ],
 )
-def test_bad_train_arguments_exit_2_with_one_line(args, text, tmp_path):
-    out = _cli("train", "--out", str(tmp_path / "x"), "--no-progress", *args)
+def test_bad_train_arguments_exit_2_with_one_line(args, text, tmp_path, cli):
+    out = cli("train", "--out", str(tmp_path / "x"), "--no-progress", *args)
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert text in out.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "x").exists() or not any((tmp_path / "x").iterdir())
 
 
-def test_train_refuses_to_overwrite_without_force(tmp_path):
-    out = _cli(
+def test_train_refuses_to_overwrite_without_force(tmp_path, cli):
+    out = cli(
         "train",
         "--variant",
         "basic",
@@ -449,7 +440,7 @@ def test_train_refuses_to_overwrite_without_force(tmp_path):
     assert "basic-seed0" in out.stdout and "final err" in out.stdout
     mcap = tmp_path / "basic-seed0.mcap"
     before = mcap.read_bytes()
-    again = _cli(
+    again = cli(
         "train",
         "--variant",
         "basic",
@@ -464,7 +455,7 @@ def test_train_refuses_to_overwrite_without_force(tmp_path):
     assert again.returncode == 2 and "refusing to overwrite" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
     assert mcap.read_bytes() == before
-    forced = _cli(
+    forced = cli(
         "train",
         "--variant",
         "basic",

@@ -219,7 +219,7 @@ def test_non_finite_values_are_masked_not_mistaken(tmp_path):
     assert 0 < landscape_indices(land)["nonfinite_fraction"] < 1
 
 
-def test_grids_must_be_odd_and_recordings_must_have_checkpoints(tmp_path, run):
+def test_grids_must_be_odd_and_recordings_must_have_checkpoints(tmp_path, run, cli):
     with pytest.raises(AnalysisError, match="odd"):
         grid_axes(np.zeros((3, 2)), 50, 0.25)
     with pytest.raises(AnalysisError, match="odd"):
@@ -244,7 +244,7 @@ def test_grids_must_be_odd_and_recordings_must_have_checkpoints(tmp_path, run):
         (["analyze", str(run), "--resolution", "50", "-o", str(tmp_path / "x.rrd")], "odd"),
         (["analyze", str(tmp_path / "missing.mcap")], "no such file"),
     ):
-        out = subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
+        out = cli(*args)
         assert out.returncode == 2, out.stderr
         assert "Traceback" not in out.stderr and text in out.stderr.strip().splitlines()[-1]
 
@@ -263,7 +263,7 @@ def test_trajectories(run):
     assert st.explained_variance == pytest.approx(ref.explained_variance_ratio_[0])
 
 
-def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path):
+def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path, cli):
     out = tmp_path / "analysis.rrd"
     assert (
         landscape.cli.main(["analyze", str(run), "-o", str(out), "--resolution", "21", "--samples", "256"])
@@ -287,11 +287,7 @@ def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path)
     assert arrays["critic_values"].shape == (21, 21)
     report = out.with_suffix(".md").read_text()
     assert "explained variance" in report and "sharpness" in report
-    again = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "analyze", str(run), "-o", str(out)],
-        capture_output=True,
-        text=True,
-    )
+    again = cli("analyze", str(run), "-o", str(out))
     assert again.returncode == 2 and "refusing to overwrite" in again.stderr
 
 
@@ -309,13 +305,9 @@ def test_analyze_writes_an_rrd_that_verifies_and_holds_the_meshes(run, tmp_path)
         ("--samples", "many", "positive integer"),
     ],
 )
-def test_bad_analyze_flags_are_usage_errors_that_write_nothing(run, tmp_path, flag, value, text):
+def test_bad_analyze_flags_are_usage_errors_that_write_nothing(run, tmp_path, flag, value, text, cli):
     out = tmp_path / "bad.rrd"
-    done = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "analyze", str(run), "-o", str(out), flag, value],
-        capture_output=True,
-        text=True,
-    )
+    done = cli("analyze", str(run), "-o", str(out), flag, value)
     assert done.returncode == 2, done.stderr
     assert "Traceback" not in done.stderr
     errors = [line for line in done.stderr.splitlines() if "error" in line]
@@ -430,7 +422,7 @@ def test_trained_losses_equal_a_plain_torch_evaluation(run):
         assert actor_trained.values[i, j] == pytest.approx(plain + penalty, rel=1e-4, abs=1e-6), (i, j)
 
 
-def test_trained_loss_needs_a_recording_that_states_it(tmp_path):
+def test_trained_loss_needs_a_recording_that_states_it(tmp_path, cli):
     path = tmp_path / "old.mcap"
     _linear_recording(path, np.ones(10), np.random.default_rng(0).normal(size=(4, 11)).astype(np.float32))
     with open_recording(path) as rec:
@@ -441,11 +433,7 @@ def test_trained_loss_needs_a_recording_that_states_it(tmp_path):
         with pytest.raises(AnalysisError, match="training loss"):
             analyse(rec, AnalysisOptions(resolution=5, trained_loss=True))
     out = tmp_path / "old.analysis.rrd"
-    done = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "analyze", str(path), "--trained-loss", "-o", str(out)],
-        capture_output=True,
-        text=True,
-    )
+    done = cli("analyze", str(path), "--trained-loss", "-o", str(out))
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert str(path) in done.stderr.strip().splitlines()[-1] and "training loss" in done.stderr
     assert not out.exists() and not out.with_suffix(".npz").exists()
@@ -629,15 +617,11 @@ def test_user_networks_grids_equal_their_own_module_evaluated_point_by_point(tmp
     assert ("negated" in actor.loss) == (objective == "reward")
 
 
-def test_a_user_recording_analyses_end_to_end_without_spacecraft_facts(tmp_path):
+def test_a_user_recording_analyses_end_to_end_without_spacecraft_facts(tmp_path, cli):
     path = tmp_path / "user.mcap"
     _program_recording(path, "reward")
     out = tmp_path / "user.analysis.rrd"
-    done = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "analyze", str(path), "-o", str(out), "--resolution", "9"],
-        capture_output=True,
-        text=True,
-    )
+    done = cli("analyze", str(path), "-o", str(out), "--resolution", "9")
     assert done.returncode == 0, done.stderr
     report = out.with_suffix(".md").read_text()
     assert "attitude" not in report and "torque" not in report and "negated" in report
@@ -652,7 +636,7 @@ def test_a_user_recording_analyses_end_to_end_without_spacecraft_facts(tmp_path)
         (lambda p: p.update(version=99), "version"),
     ],
 )
-def test_a_tampered_program_attachment_is_refused_and_nothing_runs(tmp_path, tamper, text):
+def test_a_tampered_program_attachment_is_refused_and_nothing_runs(tmp_path, tamper, text, cli):
     import json
 
     from analysis.programs import export_program
@@ -672,11 +656,7 @@ def test_a_tampered_program_attachment_is_refused_and_nothing_runs(tmp_path, tam
         rec.record_vector("critic", s, 0, 0.0, np.zeros(program["dim"], np.float32))
     rec.close()
     out = tmp_path / "bad.analysis.rrd"
-    done = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "analyze", str(path), "-o", str(out)],
-        capture_output=True,
-        text=True,
-    )
+    done = cli("analyze", str(path), "-o", str(out))
     assert done.returncode == 2 and "Traceback" not in done.stderr
     last = done.stderr.strip().splitlines()[-1]
     assert str(path) in last and text in last

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -104,11 +103,9 @@ def test_each_surface_is_its_own_runs_loss(compared, runs):
             np.testing.assert_allclose(data["critic_values"][r, i, j], _match_loss(w, *train), rtol=1e-4)
 
 
-def test_mismatched_networks_are_refused_in_one_line_and_nothing_is_written(runs, tmp_path):
+def test_mismatched_networks_are_refused_in_one_line_and_nothing_is_written(runs, tmp_path, cli):
     out = tmp_path / "cmp.rrd"
-    cmd = [shutil.which("landscape") or "landscape", "compare", str(runs["a"]), str(runs["narrow"]),
-           "-o", str(out), "--no-progress"]  # fmt: skip
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    done = cli("compare", runs["a"], runs["narrow"], "-o", out, "--no-progress")
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr

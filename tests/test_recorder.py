@@ -341,16 +341,13 @@ def test_the_rrd_passes_rerun_verify(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_inspect_and_recover_work_on_a_user_recording_and_the_recovered_copy_analyses(tmp_path):
+def test_inspect_and_recover_work_on_a_user_recording_and_the_recovered_copy_analyses(tmp_path, cli):
     import shutil
 
     path = tmp_path / "r.mcap"
     with _recorder(path, _nets(), weights_every=3) as rec:
         for s, a, r, s2, term, trunc in _transitions(40, seed=2):
             rec.record(s, a, r, s2, term, trunc)
-
-    def cli(*args):
-        return subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
 
     shown = cli("inspect", str(path))
     assert shown.returncode == 0, shown.stderr

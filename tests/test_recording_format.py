@@ -9,8 +9,6 @@ and grid points of ``landscape analyze``'s ``.npz`` are recomputed from scratch.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,24 +20,25 @@ from mcap.reader import make_reader
 RTOL = 2e-5
 
 
-def _landscape(*args: str) -> None:
-    out = subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
+def _landscape(cli, *args: str) -> None:
+    out = cli(*args)
     assert out.returncode == 0, out.stderr
 
 
 @pytest.fixture(scope="module", params=["basic", "stabilized-tps"])
-def analysed(request, tmp_path_factory) -> tuple[Path, dict]:
+def analysed(request, tmp_path_factory, cli) -> tuple[Path, dict]:
     """A fresh run of the variant and ``landscape analyze --trained-loss`` of it: (MCAP, npz arrays).
     basic: both networks move (PCA planes), ½e²; stabilized-tps: Huber, cost scaling, TPS, actor L2,
     and an actor still frozen after 900 steps (a random plane)."""
     out = tmp_path_factory.mktemp("contract")
     _landscape(
+        cli,
         "train", "--variant", request.param, "--episodes", "3", "--steps", "300",
         "--weights-every", "50", "--out", str(out), "--no-rrd", "--no-progress",
     )  # fmt: skip
     run = out / f"{request.param}-seed0.mcap"
     _landscape(
-        "analyze", str(run), "--resolution", "7", "--samples", "300", "--probes", "64", "--trained-loss"
+        cli, "analyze", str(run), "--resolution", "7", "--samples", "300", "--probes", "64", "--trained-loss"
     )
     with np.load(run.with_suffix(".analysis.npz")) as npz:
         return run, dict(npz)

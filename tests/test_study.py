@@ -147,8 +147,9 @@ def test_comparison_names_its_bars_by_variant_and_every_2d_plot_names_its_axes(s
     bar_plots = ("final_attitude_error_deg", "torque_saturation", "evaluation_error_deg", "critic_sharpness",
                  "critic_anisotropy", "critic_basin")  # fmt: skip
     for bars in bar_plots:
-        # The x tick labels: one per bar, the variant's name under it.
-        assert _static(rrd, f"/comparison/{bars}/axes/x_ticks", "Points2D:labels") == VARIANTS
+        # The x tick labels: one per bar, the variant's name under it (wrapped after a "-" to fit).
+        ticks = _static(rrd, f"/comparison/{bars}/axes/x_ticks", "Points2D:labels")
+        assert [t.replace("\n", "") for t in ticks] == VARIANTS
         values = _static(rrd, f"/comparison/{bars}/values", "Points2D:labels")
         assert len(values) == 5 and all(v[0].isdigit() for v in values)
         assert len(_static(rrd, f"/comparison/{bars}/seeds", "Points2D:positions")) == 5 * 2  # 2 seeds
@@ -244,41 +245,18 @@ def test_report_has_a_row_per_variant_with_finite_numbers(study):
     assert "2 seeds" in report
 
 
-def test_study_refuses_unknown_variants_and_a_previous_study(study, tmp_path):
-    out = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "study", "--variants", "nope", "--out", str(tmp_path / "x")],
-        capture_output=True,
-        text=True,
-    )
+def test_study_refuses_unknown_variants_and_a_previous_study(study, tmp_path, cli):
+    out = cli("study", "--variants", "nope", "--out", str(tmp_path / "x"))
     assert out.returncode == 2 and "unknown variant" in out.stderr and "Traceback" not in out.stderr
     before = {p.name: p.stat().st_mtime_ns for p in study.iterdir()}
-    again = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "landscape.cli",
-            "study",
-            "--episodes",
-            "1",
-            "--steps",
-            "20",
-            "--out",
-            str(study),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    again = cli("study", "--episodes", "1", "--steps", "20", "--out", str(study))
     assert again.returncode == 2 and "previous study" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
     assert {p.name: p.stat().st_mtime_ns for p in study.iterdir()} == before  # untouched
 
 
-def test_a_bad_resolution_is_a_usage_error_and_writes_nothing(tmp_path):
-    out = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "study", "--resolution", "4", "--out", str(tmp_path / "s")],
-        capture_output=True,
-        text=True,
-    )
+def test_a_bad_resolution_is_a_usage_error_and_writes_nothing(tmp_path, cli):
+    out = cli("study", "--resolution", "4", "--out", str(tmp_path / "s"))
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert "--resolution" in out.stderr.strip().splitlines()[-1] and "odd" in out.stderr
     assert not (tmp_path / "s").exists() and not list(tmp_path.glob("s.partial-*"))

@@ -324,7 +324,7 @@ def _alive(processes: list) -> list:
 
 
 @pytest.mark.slow
-def test_a_sigkilled_driver_leaves_no_process_of_its_cluster_and_resume_waits_for_none(tmp_path, capsys):
+def test_a_sigkilled_driver_leaves_no_process_of_its_cluster_and_no_trial_locked(tmp_path, capsys):
     import psutil
 
     from landscape.sweep import trial_writer

@@ -487,11 +487,11 @@ def test_bad_recordings_raise_a_recording_error_naming_the_file(kind, run, tmp_p
 
 
 @pytest.mark.parametrize("kind", sorted(BAD_INPUTS))
-def test_bad_recordings_give_one_line_and_exit_2_from_the_cli(kind, run, tmp_path):
+def test_bad_recordings_give_one_line_and_exit_2_from_the_cli(kind, run, tmp_path, cli):
     _, text, make = BAD_INPUTS[kind]
     path = make(tmp_path / f"bad-{kind}.mcap", run[0])
     for args in (["inspect", str(path)], ["recover", str(path), "-o", str(tmp_path / "out.mcap")]):
-        out = subprocess.run([sys.executable, "-m", "landscape.cli", *args], capture_output=True, text=True)
+        out = cli(*args)
         if kind == "flipped" and args[0] == "recover":
             assert out.returncode == 0  # recovery drops the damaged chunk and keeps the rest
             assert "dropped 1 damaged" in out.stdout
@@ -502,7 +502,7 @@ def test_bad_recordings_give_one_line_and_exit_2_from_the_cli(kind, run, tmp_pat
         assert str(path) in lines[0] and text.lower() in lines[0].lower()
 
 
-def test_truncated_recording_salvages_in_python_and_exits_2_in_inspect(tmp_path):
+def test_truncated_recording_salvages_in_python_and_exits_2_in_inspect(tmp_path, cli):
     whole = tmp_path / "whole.mcap"
     _write_run(whole, steps=3000, rrd=False, block_rows=256)
     data = whole.read_bytes()
@@ -511,9 +511,7 @@ def test_truncated_recording_salvages_in_python_and_exits_2_in_inspect(tmp_path)
     with pytest.warns(RecordingWarning) as caught, open_recording(path) as rec:
         n = len(rec.scalars("train")["step"])
     assert len(caught) == 1 and 256 <= n < 3000
-    out = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "inspect", str(path)], capture_output=True, text=True
-    )
+    out = cli("inspect", str(path))
     assert out.returncode == 2 and "no footer" in out.stderr and "Traceback" not in out.stderr
 
 
@@ -627,7 +625,7 @@ def test_recover_streams_a_large_recording_in_the_documented_format(tmp_path):
         assert rec.metadata == salvaged.metadata and not rec.salvaged
 
 
-def test_nothing_is_overwritten_without_being_asked(run, tmp_path):
+def test_nothing_is_overwritten_without_being_asked(run, tmp_path, cli):
     path = tmp_path / "exists.mcap"
     path.write_bytes(b"precious")
     rec = Recorder(path)
@@ -647,11 +645,7 @@ def test_nothing_is_overwritten_without_being_asked(run, tmp_path):
     assert path.read_bytes() == b"precious"
     with pytest.raises(RecordingExistsError, match="input"):
         recover_recording(run[0], run[0], overwrite=True)
-    out = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "recover", str(run[0]), "-o", str(path)],
-        capture_output=True,
-        text=True,
-    )
+    out = cli("recover", str(run[0]), "-o", str(path))
     assert out.returncode == 2 and path.read_bytes() == b"precious"
     assert landscape.cli.main(["recover", str(run[0]), "-o", str(path), "--force"]) == 0
     with open_recording(path) as rec:

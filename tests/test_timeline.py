@@ -148,14 +148,10 @@ def test_surfaces_are_logged_at_their_steps_on_one_colour_and_height_scale(analy
     assert "the critic of that moment frozen" in report
 
 
-def test_a_timeline_of_one_landscape_is_refused_and_writes_nothing(analysed, tmp_path):
+def test_a_timeline_of_one_landscape_is_refused_and_writes_nothing(analysed, tmp_path, cli):
     mcap, _ = analysed
     out = tmp_path / "one.rrd"
-    done = subprocess.run(
-        [sys.executable, "-m", "landscape.cli", "analyze", str(mcap), "-o", str(out), "--timeline", "1"],
-        capture_output=True,
-        text=True,
-    )
+    done = cli("analyze", str(mcap), "-o", str(out), "--timeline", "1")
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "--timeline needs at least 2" in done.stderr.strip().splitlines()[-1]
     assert not out.exists() and not out.with_suffix(".npz").exists()
