@@ -56,6 +56,7 @@ def test_fast_update_equals_the_autograd_reference(variant):
     _assert_fast_equals_reference(_quick(VARIANTS[variant]))
 
 
+@pytest.mark.slow
 def test_fast_update_equals_the_autograd_reference_at_another_hidden_size():
     # Other sizes run a second compilation of the kernel (the paper's 64 is a compile-time constant).
     _assert_fast_equals_reference(_quick(VARIANTS["stabilized-tps"]).replace(hidden=24))

@@ -247,6 +247,7 @@ def _critic_match(z: dict, rows: np.ndarray):
     return lambda w: ((_call(critic, w, x, u) - y) ** 2).mean()
 
 
+@pytest.mark.slow
 def test_critic_spectrum_equals_the_dense_hessian_of_the_match_loss(mlp_run):
     path, z = mlp_run
     with open_recording(path) as rec:

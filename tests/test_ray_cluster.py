@@ -10,6 +10,8 @@ import pytest
 from landscape.ray_cluster import LOCAL_ONLY_ENV, start_ray
 
 ray = pytest.importorskip("ray")
+#: Slow tier: every test starts a local Ray cluster.
+pytestmark = pytest.mark.slow
 LOOPBACK = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}
 
 

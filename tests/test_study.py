@@ -282,6 +282,7 @@ def test_a_viewer_that_does_not_come_up_is_a_viewer_error_not_an_existing_record
     assert code == 2
 
 
+@pytest.mark.slow
 def test_sigterm_ends_a_parallel_study_leaving_the_previous_one_and_no_worker(tmp_path):
     """SIGTERM (as Ctrl-C) while 2 worker processes train: exit 130, the previous study in OUT is
     untouched, no partial folder is left, and every worker process has exited."""

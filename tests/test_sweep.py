@@ -57,6 +57,7 @@ def swept(tmp_path_factory):
     return path, out
 
 
+@pytest.mark.slow
 def test_sweep_end_to_end_writes_every_trial_the_manifest_and_the_report(swept):
     _, out = swept
     trials = _manifest(out)["trials"]
@@ -84,6 +85,7 @@ def test_sweep_end_to_end_writes_every_trial_the_manifest_and_the_report(swept):
     assert subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", out / "sweep.rrd"]).returncode == 0
 
 
+@pytest.mark.slow
 def test_a_trial_equals_training_and_analysing_it_alone(swept, tmp_path):
     _, out = swept
     record = _manifest(out)["trials"][sorted(_manifest(out)["trials"])[-1]]
@@ -117,6 +119,7 @@ analyse_file({str(mcap)!r}, options=AnalysisOptions(resolution=5, samples=64, pr
             np.testing.assert_array_equal(alone[key], swept_npz[key], err_msg=key)
 
 
+@pytest.mark.slow
 def test_resume_reruns_only_the_trials_whose_files_are_gone_grouped_anew(swept):
     path, out = swept
     before = _manifest(out)["trials"]
@@ -139,6 +142,7 @@ def test_resume_reruns_only_the_trials_whose_files_are_gone_grouped_anew(swept):
             assert after[trial_id]["attempts"] == 1
 
 
+@pytest.mark.slow
 def test_a_changed_sweep_file_or_a_rerun_without_resume_is_refused(swept, capsys, tmp_path):
     path, out = swept
     manifest = (out / MANIFEST).read_bytes()
@@ -209,6 +213,7 @@ def test_without_ray_the_sweep_says_how_to_install_it(tmp_path):
     ]
 
 
+@pytest.mark.slow
 def test_a_worker_killed_mid_group_retries_the_group_and_keeps_each_partial_recording(tmp_path):
     path = tmp_path / "one.toml"
     path.write_text(SWEEP.replace("[1e-3, 3e-3]", "3e-3"))  # 1 configuration x 2 seeds: one group

@@ -184,7 +184,7 @@ def test_index_bars_are_the_mean_and_interval_of_each_configuration_labelled_by_
         entity = f"/comparison/indices/{net}_{key}"
         ticks = _static(out / SWEEP_RRD, f"{entity}/axes/x_ticks", "Points2D:labels")
         assert [t.replace("\n", ", ") for t in ticks] == names  # a name's parts in lines
-        assert _static(out / SWEEP_RRD, f"{entity}/axes/y_name", "Points2D:labels") == [heading]
+        assert _static(out / SWEEP_RRD, f"{entity}/axes/names", "Points2D:labels") == [heading]
         data = {
             col: _static(out / SWEEP_RRD, f"{entity}/data", col) for col in ("mean", "ci_low", "ci_high", "n")
         }

@@ -1,4 +1,8 @@
-"""``landscape compare``'s Rerun views: one tab per network, each run's surface with every trajectory."""
+"""``landscape compare``'s Rerun views: one tab per network, each run's surface with every trajectory.
+
+Its interpolation curves are Rerun's stock time series (on their own ``t_percent`` timeline, which
+the whole recording opens on), not plots of :mod:`landscape.views.plots`: they need no log axis,
+band or bars, and a stock view adds hovering and a legend of its own."""
 
 from __future__ import annotations
 
@@ -23,7 +27,6 @@ from landscape.views.analysis import (
 
 #: Each network's surface, in words (tab titles and report headings).
 TITLES = dict(TIMELINE_NETWORKS)
-#: Each network's surface, in words (tab titles and report headings).
 #: Runs' colours (trajectories, curves): saturated hues that stand out on viridis and a dark viewer.
 _RUN_COLOURS = np.array(
     [[255, 64, 64], [255, 255, 255], [255, 150, 0], [255, 0, 220], [0, 220, 255], [150, 255, 120]],

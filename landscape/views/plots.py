@@ -26,6 +26,7 @@ array handed to Rerun is a fresh copy (Rerun does not copy numpy buffers).
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -70,17 +71,22 @@ def text_size(text: str) -> tuple[float, float]:
 
 LABEL_HEIGHT = text_size("x")[1]
 
-#: Where a label may break, best first: ", " and " (" (the break replaces the space), spaces, and after
-#: "-", "_" or "=" (kept at the line's end).
-_STRONG, _SPACE, _WEAK = re.compile(r"(, | (?=\())"), re.compile(r"( )"), re.compile(r"(?<=[-_=])()")
+#: Where a label may break, best first: at ", " and " (" (the break takes the space, and the comma),
+#: at spaces, after a "-", and within a word after "_" or "=" (these kept at the line's end).
+_BREAKS = (
+    re.compile(r"(, | (?=\())"),
+    re.compile(r"( )"),
+    re.compile(r"((?<=-)(?=.))"),
+    re.compile(r"((?<=[_=])(?=.))"),
+)
 
 
-def wrap(text: str, width: float) -> str | None:
-    """``text`` in lines of at most ``width`` pixels, broken where it breaks best (None if a part
-    between two break points is still wider)."""
+def wrap(text: str, width: float, within_words: bool = True) -> str | None:
+    """``text`` in lines of at most ``width`` pixels, broken where it breaks best (not within words
+    unless ``within_words``; None if a part between two break points is still wider)."""
     if text_size(text)[0] <= width:
         return text
-    for breaks in (_STRONG, _SPACE, _WEAK):
+    for breaks in _BREAKS[: 4 if within_words else 3]:
         pieces = breaks.split(text)
         if len(pieces) == 1:
             continue
@@ -91,7 +97,7 @@ def wrap(text: str, width: float) -> str | None:
                 lines[-1] = joined
             else:
                 lines.append(part)
-        wrapped = [wrap(line, width) for line in lines]
+        wrapped = [wrap(line, width, within_words) for line in lines]  # each shorter than ``text``
         return None if None in wrapped else "\n".join(wrapped)
     return None
 
@@ -223,7 +229,7 @@ def plot_view(origin: str, name: str, layout: Layout) -> rrb.Spatial2DView:
 
 AXIS_GREY = [150, 150, 150]
 TEXT_GREY = [220, 220, 220]
-#: The number of ticks an axis aims at (fewer where their labels would not fit).
+#: The most ticks on a y axis (fewer where their labels would not fit).
 _TICKS = 5
 
 
@@ -262,28 +268,37 @@ class Axes2D:
         return self.to_view(np.zeros(len(y)), y)[:, 1]
 
 
-def nice_ticks(lo: float, hi: float, count: int = _TICKS, integer: bool = False) -> np.ndarray:
-    """About ``count`` round values within [lo, hi]: steps of 1, 2 or 5 x 10^k (at least 1 if
-    ``integer``)."""
+def nice_ticks(lo: float, hi: float, most: int, fits=lambda ticks: True, integer: bool = False) -> np.ndarray:
+    """Round values within [lo, hi] (steps of 1, 2 or 5 x 10^k; whole numbers if ``integer``): the
+    finest such that they are at most ``most`` and ``fits`` them (e.g. their labels have room), else
+    the first of the coarsest (one tick, where no two have room)."""
     if not (np.isfinite(lo) and np.isfinite(hi)) or hi <= lo:
         return np.array([lo]) if np.isfinite(lo) else np.zeros(0)
-    raw = max((hi - lo) / max(count - 1, 1), 1.0 if integer else 0.0)
-    mag = 10.0 ** np.floor(np.log10(raw))
-    step = mag * next(m for m in (1, 2, 5, 10) if m * mag >= raw)
-    ticks = np.arange(np.ceil(lo / step) * step, hi + step * 1e-9, step)
-    return np.where(np.abs(ticks) < step * 1e-9, 0.0, ticks)
+    ticks = np.array([lo])
+    first = int(np.floor(np.log10((hi - lo) / 100)))
+    for step in (m * 10.0**e for e in range(first, first + 4) for m in (1, 2, 5)):
+        if integer and step < 1:
+            continue
+        candidate = np.arange(np.ceil(lo / step) * step, hi + step * 1e-9, step)
+        candidate = np.where(np.abs(candidate) < step * 1e-9, 0.0, candidate)
+        if len(candidate) < 2:
+            break
+        ticks = candidate
+        if len(ticks) <= most and fits(ticks):
+            return ticks
+    return ticks[:1]
 
 
 def tick_text(value: float, log_y: bool = False) -> str:
-    """A tick's label: 3 significant digits, short exponents (``1e-4``, ``2.5e5``); a decade on a log
-    axis."""
+    """A tick's label (a round value): as it is from 0.001 to 99999, else with a short exponent
+    (``1e-4``, ``2.5e5``); a decade on a log axis."""
     if log_y:
         k = round(value)
         return f"{10.0**k:g}" if -3 <= k <= 3 else f"1e{k}"
     if value != 0 and not 1e-3 <= abs(value) < 1e5:
         mantissa, exponent = f"{value:.2e}".split("e")
         return f"{float(mantissa):g}e{int(exponent)}"
-    return f"{value:.3g}"
+    return f"{value:.6g}"
 
 
 def data_range(values: np.ndarray, pad: float = 0.04) -> tuple[float, float]:
@@ -315,15 +330,6 @@ def log_range(values, lows=(), highs=()) -> tuple[float, float]:
     return (bottom, max(top, bottom + 1))
 
 
-def _fitting(candidates, spacing) -> np.ndarray:
-    """The first tick set of ``candidates`` whose labels fit (``spacing`` says), else the last."""
-    ticks = np.zeros(0)
-    for ticks in candidates:
-        if spacing(ticks):
-            break
-    return ticks
-
-
 def axis_ticks(axes: Axes2D) -> tuple[list[tuple[float, str]], list[tuple[float, str]]]:
     """(data value, label) of the x and the y ticks: round values (decades on a log axis), as many as
     have room for their labels; or the explicit x ticks (categories)."""
@@ -332,16 +338,13 @@ def axis_ticks(axes: Axes2D) -> tuple[list[tuple[float, str]], list[tuple[float,
     x_ticks = axes.x_ticks
     if x_ticks is None:
         (x0, x1) = axes.x_range
-        most = int(np.clip(frame_w // 90, 2, 10))
 
         def x_fits(ticks) -> bool:
-            if len(ticks) < 2:
-                return True
             widest = max(text_size(tick_text(t))[0] for t in ticks)
             return (ticks[1] - ticks[0]) / ((x1 - x0) or 1.0) * frame_w >= widest + GAP
 
-        candidates = (nice_ticks(x0, x1, c, integer=axes.x_integer) for c in range(most, 1, -1))
-        x_ticks = tuple((float(t), tick_text(t)) for t in _fitting(candidates, x_fits))
+        most = int(np.clip(frame_w // 60, 2, 10))
+        x_ticks = tuple((float(t), tick_text(t)) for t in nice_ticks(x0, x1, most, x_fits, axes.x_integer))
     (y0, y1) = axes.y_range
 
     def y_fits(ticks) -> bool:
@@ -349,9 +352,9 @@ def axis_ticks(axes: Axes2D) -> tuple[list[tuple[float, str]], list[tuple[float,
 
     if axes.log_y:
         decades = np.arange(np.ceil(y0), np.floor(y1) + 1)
-        y_values = _fitting((decades[::k] for k in (1, 2, 3, 4, 5, 10)), y_fits)
+        y_values = next((decades[::k] for k in (1, 2, 3, 4, 5) if y_fits(decades[::k])), decades[::10])
     else:
-        y_values = _fitting((nice_ticks(y0, y1, c) for c in range(_TICKS, 1, -1)), y_fits)
+        y_values = nice_ticks(y0, y1, _TICKS + 1, y_fits)
     return list(x_ticks), [(float(t), tick_text(t, axes.log_y)) for t in y_values]
 
 
@@ -415,7 +418,7 @@ def log_legend(
 # --- lines and bands ---------------------------------------------------------------------------------
 
 #: Opacity of a band (blended in the viewer's sRGB: it looks about twice as strong as it reads).
-BAND_ALPHA = 60
+BAND_ALPHA = 45
 
 
 def plot_strips(axes: Axes2D, x: np.ndarray, y: np.ndarray) -> list[np.ndarray]:
@@ -581,13 +584,14 @@ class BarPlot:
     dots: Sequence[Sequence[float]] | None = None
     fmt: str = "{:.3g}"
 
-    def value_texts(self) -> list[str]:
+    def value_texts(self, counts: bool = True) -> list[str]:
+        """The value labels (with the counts where fewer, if ``counts``)."""
         texts = []
         for i, mean in enumerate(self.means):
             if not np.isfinite(mean):
                 texts.append("n/a")
                 continue
-            fewer = self.n is not None and self.of is not None and self.n[i] < self.of[i]
+            fewer = counts and self.n is not None and self.of is not None and self.n[i] < self.of[i]
             texts.append(self.fmt.format(mean) + (f" (n={self.n[i]})" if fewer else ""))
         return texts
 
@@ -595,67 +599,76 @@ class BarPlot:
 @dataclass(frozen=True)
 class BarLayout:
     """How a bar plot's text fits its box: the labels as drawn under the bars (wrapped, and every other
-    one dropped a row where they would touch; numbers where even that would not do, with a ``key``
-    in legend rows), the value labels (``value_drops``: pixels over the first row; None: not drawn,
-    for there is no room), and the frame's :class:`Layout`."""
+    one dropped a row where they would touch; numbers where even that would not do, named in a ``key``
+    of legend rows unless the key is elsewhere), the value labels as drawn (none where there is no
+    room; ``staggered``: every other one lifted over its neighbours'), and the frame's :class:`Layout`."""
 
     layout: Layout
     labels: tuple[str, ...]
     drops: tuple[float, ...]
-    value_drops: tuple[float, ...] | None
+    values: tuple[str, ...]
+    staggered: bool
+    numbered: bool = False
     key: tuple[str, ...] = ()
 
     @property
     def value_room(self) -> float:
         """Pixels over the highest bar for its value label."""
-        if self.value_drops is None:
-            return 0.0
-        return max(self.value_drops, default=0.0) + LABEL_HEIGHT + ROW_GAP
+        return (LABEL_HEIGHT + ROW_GAP) * (1 + self.staggered) if self.values else 0.0
 
     def view(self, plot: BarPlot) -> rrb.Spatial2DView:
         return plot_view(plot.path, plot.title, self.layout)
 
 
-def _staggered(texts: Sequence[str], slot: float) -> tuple[tuple[str, ...], tuple[float, ...]] | None:
-    """``texts`` wrapped to a slot each, or to two slots with every other one a row lower; None if
-    they fit neither way."""
-    one = [wrap(t, slot - GAP) for t in texts]
-    if None not in one:
-        return tuple(one), (0.0,) * len(one)
-    two = [wrap(t, 2 * slot - GAP) for t in texts]
-    if None in two:
-        return None
-    drop = max(text_size(t)[1] for t in two[0::2]) + ROW_GAP
-    return tuple(two), tuple(drop * (i % 2) for i in range(len(two)))
+def _staggered(texts: Sequence[str], slot: float, most: float = np.inf):
+    """``texts`` as labels of slots ``slot`` pixels wide, at most ``most`` pixels tall: wrapped to a
+    slot each, else to two with every other one a row lower, breaking within words only if need be:
+    (texts, drops), or None if none of these fit."""
+    for within_words in (False, True):
+        for slots in (1, 2):
+            wrapped = [wrap(t, slots * slot - GAP, within_words) for t in texts]
+            if None in wrapped:
+                continue
+            drop = max(text_size(t)[1] for t in wrapped[0::2]) + ROW_GAP if slots == 2 else 0.0
+            drops = tuple(drop * (i % 2) for i in range(len(wrapped)))
+            if max(d + text_size(t)[1] for t, d in zip(wrapped, drops)) <= most:
+                return tuple(wrapped), drops
+    return None
 
 
-def bar_layout(plot: BarPlot, box: Box) -> BarLayout:
-    """Where a bar plot's text goes in ``box`` (a slot of the frame's width per bar)."""
+def bar_layout(plot: BarPlot, box: Box, key_elsewhere: bool = False) -> BarLayout:
+    """Where a bar plot's text goes in ``box``: a slot of the frame's width per bar, the labels under
+    the bars at most a third of the box's height (else numbers, and a key unless ``key_elsewhere``),
+    each value over its bar (without its count, or not at all, where it would not fit)."""
     k = max(len(plot.labels), 1)
     slot = (box.width - LEFT - RIGHT) / k
-    key: tuple[str, ...] = ()
-    fitted = _staggered(plot.labels, slot)
-    if fitted is None:  # numbers under the bars, the names in a key
-        key = tuple(f"{i + 1} {label}" for i, label in enumerate(plot.labels))
+    fitted = _staggered(plot.labels, slot, max(box.height / 3, 2 * LABEL_HEIGHT))
+    numbered = fitted is None
+    if numbered:
         fitted = tuple(str(i + 1) for i in range(k)), (0.0,) * k
+    key = (
+        tuple(f"{i + 1} {label}" for i, label in enumerate(plot.labels))
+        if numbered and not key_elsewhere
+        else ()
+    )
     labels, drops = fitted
     tall = max((d + text_size(t)[1] for t, d in zip(labels, drops)), default=LABEL_HEIGHT)
     layout = plot_layout(box, plot.y_name, key, x_name=False, x_ticks_height=tall)
-    values = plot.value_texts()
-    widest = max((text_size(t)[0] for t in values), default=0.0)
-    value_drops: tuple[float, ...] | None = (0.0,) * k
-    if widest > slot - GAP:
-        value_drops = tuple((LABEL_HEIGHT + ROW_GAP) * (i % 2) for i in range(k))
-        if widest > 2 * slot - GAP:
-            value_drops = None
-    return BarLayout(layout, labels, drops, value_drops, key)
+    values, staggered = (), False
+    for texts in (plot.value_texts(), plot.value_texts(counts=False)):
+        widest = max((text_size(t)[0] for t in texts), default=0.0)
+        if widest <= 2 * slot - GAP:
+            values = tuple(texts)
+            staggered = widest > slot - GAP
+            break
+    return BarLayout(layout, labels, drops, values, staggered, numbered, key)
 
 
-def log_bar_plot(rec: rr.RecordingStream, plot: BarPlot, box: Box) -> Axes2D:
+def log_bar_plot(rec: rr.RecordingStream, plot: BarPlot, box: Box, key_elsewhere: bool = False) -> Axes2D:
     """A :class:`BarPlot` in ``box``: bars (``path/bars/<i>``), whiskers (``intervals``), dots (``seeds``),
     value labels (``values``), the axes and labels (``axes``; a key at ``axes/legend``), and the numbers
     as data (``data``: label, mean, and where given ci_low, ci_high, n)."""
-    fit = bar_layout(plot, box)
+    fit = bar_layout(plot, box, key_elsewhere)
     layout, k = fit.layout, len(plot.labels)
     means = np.asarray(plot.means, float)
     lows = np.asarray(plot.lows if plot.lows is not None else means, float)
@@ -674,8 +687,7 @@ def log_bar_plot(rec: rr.RecordingStream, plot: BarPlot, box: Box) -> Axes2D:
     u, slot = layout.units, axes.width / max(k, 1)
     bar_width = min(_BAR_SHARE * slot, u(_BAR_PX))
     (zero,) = axes.y_view(np.zeros(1))
-    whiskers, texts, text_at, dot_at = [], [], [], []
-    value_texts = plot.value_texts()
+    whiskers, text_at, dot_at = [], [], []
     for i in range(k):
         x = (i + 0.5) * slot
         tip, low, high = axes.y_view(np.array([means[i], lows[i], highs[i]]))
@@ -693,10 +705,9 @@ def log_bar_plot(rec: rr.RecordingStream, plot: BarPlot, box: Box) -> Axes2D:
                 np.array([[x - cap, low], [x + cap, low]], np.float32),
                 np.array([[x - cap, high], [x + cap, high]], np.float32),
             ]
-        if fit.value_drops is not None:
+        if fit.values:
             highest = min(v for v in (tip, high, zero, *seeds) if np.isfinite(v))
-            texts.append(value_texts[i])
-            text_at.append([x, highest - u(LABEL_HEIGHT + ROW_GAP + fit.value_drops[i])])
+            text_at.append([x, highest - u(LABEL_HEIGHT + ROW_GAP)])
     if whiskers:
         radius = rr.components.Radius.ui_points(1.0)
         rec.log(
@@ -709,8 +720,13 @@ def log_bar_plot(rec: rr.RecordingStream, plot: BarPlot, box: Box) -> Axes2D:
             rr.Points2D(np.array(dot_at, np.float32), colors=[DOT], radii=radius),
             static=True,
         )
-    if texts:
-        log_text(rec, f"{plot.path}/values", text_at, texts, [TEXT_GREY])
+    if fit.values:
+        if fit.staggered:  # every other label over its neighbours' (each only meets its neighbours)
+            lift = u(LABEL_HEIGHT + ROW_GAP)
+            for i in range(1, k, 2):
+                neighbours = [text_at[j][1] - lift for j in (i - 1, i + 1) if j < k]
+                text_at[i][1] = min(text_at[i][1], *neighbours)
+        log_text(rec, f"{plot.path}/values", text_at, fit.values, [TEXT_GREY])
     log_axes(rec, plot.path, axes)
     log_legend(rec, plot.path, axes, list(zip(fit.key, plot.colours)))
     data = {"label": list(plot.labels), "mean": means.copy()}
@@ -735,7 +751,9 @@ TD_Y_NAME = "mean |TD| (log scale)"
 @dataclass(frozen=True, eq=False)
 class Comparison:
     """A tab comparing variants, configurations or seeds: a line plot over the whole width (with a
-    text view, ``notes`` as (origin, title), beside it), rows of bar plots under it."""
+    text view, ``notes`` as (origin, title), beside it), rows of bar plots under it. Bars whose names
+    do not fit under them are numbered, the numbers keyed in the line plot's legend where it names
+    the same things, else in the bar plot."""
 
     name: str
     td: LinePlot
@@ -750,32 +768,42 @@ class Comparison:
         )
         return rows[0][0], rows[1:]
 
+    def _keyed_here(self, plot: BarPlot) -> bool:
+        return list(plot.labels) == [name for name, _ in self.td.legend]
+
+    def plots(self) -> tuple[tuple[LinePlot, Layout], list[tuple[BarPlot, Box, bool]]]:
+        """The line plot (its legend numbered where it keys bars) and its layout; each bar plot, its
+        box and whether its key is the line plot's legend."""
+        td_box, bar_boxes = self.boxes()
+        bars = [
+            (plot, box, self._keyed_here(plot))
+            for row, boxes in zip(self.bar_rows, bar_boxes)
+            for plot, box in zip(row, boxes)
+        ]
+        td = self.td
+        if any(here and bar_layout(plot, box, here).numbered for plot, box, here in bars):
+            legend = [(f"{i + 1} {name}", colour) for i, (name, colour) in enumerate(td.legend)]
+            td = dataclasses.replace(td, legend=legend)
+        return (td, td.layout(td_box)), bars
+
 
 def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
     """Every plot of a :class:`Comparison` (what :func:`comparison_view` shows)."""
-    td_box, bar_boxes = comparison.boxes()
-    log_line_plot(rec, comparison.td, comparison.td.layout(td_box))
-    for row, boxes in zip(comparison.bar_rows, bar_boxes):
-        for plot, box in zip(row, boxes):
-            log_bar_plot(rec, plot, box)
+    (td, layout), bars = comparison.plots()
+    log_line_plot(rec, td, layout)
+    for plot, box, key_elsewhere in bars:
+        log_bar_plot(rec, plot, box, key_elsewhere)
 
 
 def comparison_view(comparison: Comparison) -> rrb.Vertical:
     """The tab of a :class:`Comparison`."""
-    td_box, bar_boxes = comparison.boxes()
-    td = plot_view(comparison.td.path, comparison.td.title, comparison.td.layout(td_box))
-    top: rrb.Container | rrb.View = td
+    (td, layout), bars = comparison.plots()
+    top: rrb.Container | rrb.View = plot_view(td.path, td.title, layout)
     if comparison.notes:
         origin, title = comparison.notes
-        notes = rrb.TextDocumentView(origin=origin, name=title)
-        top = rrb.Horizontal(td, notes, column_shares=list(NOTES_SHARES))
-    rows = [
-        rrb.Horizontal(*(bar_layout(plot, box).view(plot) for plot, box in zip(row, boxes)))
-        for row, boxes in zip(comparison.bar_rows, bar_boxes)
-    ]
-    return rrb.Vertical(
-        top,
-        *rows,
-        row_shares=[TD_SHARE] + [BAR_ROW_SHARE] * len(rows),
-        name=comparison.name,
-    )
+        top = rrb.Horizontal(
+            top, rrb.TextDocumentView(origin=origin, name=title), column_shares=list(NOTES_SHARES)
+        )
+    views = iter(bar_layout(plot, box, here).view(plot) for plot, box, here in bars)
+    rows = [rrb.Horizontal(*(next(views) for _ in row)) for row in comparison.bar_rows]
+    return rrb.Vertical(top, *rows, row_shares=[TD_SHARE] + [BAR_ROW_SHARE] * len(rows), name=comparison.name)

@@ -13,8 +13,9 @@ MCAP (salvaged if torn). The numbers are also in the file as data: the bands as 
 ``episode`` timeline (``comparison/td_by_episode/<configuration id>/{mean,ci_low,ci_high}``, each
 seed's curve under ``configurations/<id>/td_by_episode/seed<N>``) and the bars as
 ``.../indices/<network>_<index>/data`` (mean, ci_low, ci_high, n per configuration or seed).
-The layout is built in one place, :func:`sweep_blueprint`; every array handed to Rerun is a fresh copy
-(Rerun does not copy numpy buffers).
+Each tab is a :class:`landscape.views.plots.Comparison` (:func:`sweep_tabs`), the layout built in one
+place, :func:`sweep_blueprint`; every array handed to Rerun is a fresh copy (Rerun does not copy numpy
+buffers).
 """
 
 from __future__ import annotations
