@@ -12,7 +12,6 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 from agents.config import VARIANTS
@@ -20,6 +19,9 @@ from agents.train import format_summary, output_paths, train_agents
 from analysis.run import AnalysisOptions, RunAnalysis, analyse
 from landscape.args import UsageError
 from landscape.planner import lockstep_groups, lockstep_key
+from landscape.reports.study import report
+from landscape.study_result import StudyResult, StudyRun
+from landscape.views.study import write_study_rrd
 from telemetry import RecordingExistsError, open_recording
 
 #: What a study writes beside its runs.
@@ -34,26 +36,6 @@ CHECKPOINTS_PER_RUN, MAX_WEIGHTS_EVERY = 1000, 500
 
 class ViewerError(UsageError):
     """``--spawn`` asked for a live viewer and none could start (e.g. no display)."""
-
-
-@dataclass
-class StudyRun:
-    """One trained and analysed (variant, seed) of the study."""
-
-    variant: str
-    seed: int
-    analysis: RunAnalysis
-
-
-@dataclass
-class StudyResult:
-    out: Path
-    runs: dict[str, list[StudyRun]]  # variant -> one per seed, in seed order
-    episodes: int
-    steps: int
-    seeds: list[int]
-    train_seconds: float
-    analysis_seconds: float
 
 
 def _listening(host: str, port: int, timeout: float) -> bool:
@@ -139,9 +121,6 @@ def _spawn_viewer() -> str:
 def _build(
     variants, seeds, episodes, steps, work: Path, out: Path, options, progress, live_url, workers
 ) -> StudyResult:
-    from landscape.reports.study import report
-    from landscape.views.study import write_study_rrd
-
     agents = output_paths(work, [VARIANTS[v] for v in variants], seeds)
     groups = study_groups(variants, seeds, workers)
     print(

@@ -127,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     names = top_level_names()
     files = module_files(names)
     known = set(files)
-    module_edges: dict[str, set[str]] = defaultdict(set)
+    module_edges: dict[str, set[str]] = defaultdict(set)  # module-level imports
+    any_edges: dict[str, set[str]] = defaultdict(set)  # every import statement, in functions too
     package_edges: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
     lines: dict[str, int] = defaultdict(int)
     for module, path in files.items():
@@ -137,8 +138,10 @@ def main(argv: list[str] | None = None) -> int:
             target = resolve(target, known)
             if not target or target == module:
                 continue
-            if top and not (target.startswith(module + ".") and path.name == "__init__.py"):
-                module_edges[module].add(target)
+            if not (target.startswith(module + ".") and path.name == "__init__.py"):
+                any_edges[module].add(target)
+                if top:
+                    module_edges[module].add(target)
             other = target.split(".")[0]
             if other != package:
                 package_edges[(package, other)][0 if top else 1] += 1
@@ -156,10 +159,14 @@ def main(argv: list[str] | None = None) -> int:
         targets = [f"{b} ({t}+{f})" for (a, b), (t, f) in sorted(package_edges.items()) if a == package]
         print(f"| `{package}` | {lines[package]} | {', '.join(targets) or '—'} |")
     found = cycles(module_edges)
-    print(f"\nmodule-level import cycles: {len(found)}")
+    print(f"\nimport cycles between modules, module-level imports: {len(found)}")
     for component in found:
         print("  " + " <-> ".join(component))
-    return 1 if found else 0
+    anywhere = cycles(any_edges)
+    print(f"import cycles between modules, counting imports inside functions: {len(anywhere)}")
+    for component in anywhere:
+        print("  " + " <-> ".join(component))
+    return 1 if found or anywhere else 0
 
 
 if __name__ == "__main__":

@@ -111,3 +111,14 @@ def test_importing_a_library_loads_none_of_what_it_must_not(package):
     code = f"import sys, {package}; print(' '.join(sorted({{m.split('.')[0] for m in sys.modules}})))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert not set(out.stdout.split()) & NOT_ON_IMPORT[package]
+
+
+def test_no_two_modules_import_each_other_even_inside_functions():
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "import_graph.py")], capture_output=True, text=True, cwd=ROOT
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "counting imports inside functions: 0" in out.stdout

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from landscape.study import StudyResult, StudyRun
+from landscape.study_result import StudyResult, StudyRun
 
 #: The variants of the paper's Table 2 (the others, e.g. ``remedy``, are ours).
 PAPER_VARIANTS = ("basic", "target", "stabilized-tps", "stabilized")

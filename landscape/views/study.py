@@ -10,7 +10,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from landscape.study import StudyResult
+from landscape.study_result import StudyResult
 from landscape.views.analysis import log_run, run_rows
 from landscape.views.plots import (
     BARS_PER_ROW,

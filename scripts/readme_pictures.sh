@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The README's pictures, from a real run: docs/images/{study-variant,study-comparison,timeline}.png.
+#
+#   bash scripts/readme_pictures.sh [RUNS_DIR]      (default runs/pictures; about 2 minutes on 2 cores)
+#
+# Renders with rrshot (the real Rerun viewer, headless on the CPU): set RRSHOT to its path (default
+# ../shared/tools/rrshot); it needs `apt-get install -y mesa-vulkan-drivers libvulkan1`.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+runs=${1:-runs/pictures}
+rrshot=${RRSHOT:-../shared/tools/rrshot}
+mkdir -p docs/images
+landscape study --quick --out "$runs/study" --force --no-progress
+landscape analyze "$runs/study/target-seed0.mcap" --timeline 10 -o "$runs/target-timeline.rrd" --force \
+    --no-progress
+RRSHOT_TAB=target "$rrshot" "$runs/study/study.rrd" docs/images/study-variant.png 1600 1000
+RRSHOT_TAB=comparison "$rrshot" "$runs/study/study.rrd" docs/images/study-comparison.png 1600 1000
+RRSHOT_TAB="target-seed0: Along training" RRSHOT_TIMELINE=step RRSHOT_TIME=start \
+    "$rrshot" "$runs/target-timeline.rrd" docs/images/timeline.png 1600 1000
