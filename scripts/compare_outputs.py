@@ -10,7 +10,9 @@ Rerun SDK stamps its own times and ids).
 
 ``--ignore-config-keys``: fields of the recorded ``config.agent`` left out (fields one version has
 and the other dropped); ``--ignore-lines``: lines of the text files matching this regular expression
-left out (e.g. a report's timings). Exit status 0 when everything else is equal, 1 otherwise.
+left out (e.g. a report's timings); ``--rename OLD=NEW`` (repeatable): a name written differently by
+design (e.g. a sweep configuration's hash), replaced in OLD_DIR's metadata, attachments and text
+before comparing. Exit status 0 when everything else is equal, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -70,7 +72,15 @@ def without_wall_time(data: bytes) -> bytes:
     return bytes(out)
 
 
-def mcap_contents(path: Path, ignore: set[str]) -> dict:
+def _renamed(value, renames: dict[str, str]):
+    for old, new in renames.items():
+        value = (
+            value.replace(old, new) if isinstance(value, str) else value.replace(old.encode(), new.encode())
+        )
+    return value
+
+
+def mcap_contents(path: Path, ignore: set[str], renames: dict[str, str]) -> dict:
     with path.open("rb") as f:
         reader = make_reader(f, validate_crcs=True)
         messages: dict[str, list] = {}
@@ -78,19 +88,19 @@ def mcap_contents(path: Path, ignore: set[str]) -> dict:
             messages.setdefault(channel.topic, []).append(without_wall_time(message.data))
         metadata = {}
         for record in reader.iter_metadata():
-            values = {k: v for k, v in record.metadata.items() if k not in PER_RUN}
+            values = {k: _renamed(v, renames) for k, v in record.metadata.items() if k not in PER_RUN}
             if "config" in values:
                 values["config"] = _strip(values["config"], ignore)
             metadata[record.name] = values
         attachments = {
-            a.name: _strip(a.data, ignore) if a.name == "config.json" else a.data
+            a.name: _strip(_renamed(a.data, renames), ignore) if a.name == "config.json" else a.data
             for a in reader.iter_attachments()
         }
     return {"messages": messages, "metadata": metadata, "attachments": attachments}
 
 
-def compare_mcap(old: Path, new: Path, ignore: set[str]) -> list[str]:
-    a, b = mcap_contents(old, ignore), mcap_contents(new, ignore)
+def compare_mcap(old: Path, new: Path, ignore: set[str], renames: dict[str, str]) -> list[str]:
+    a, b = mcap_contents(old, ignore, renames), mcap_contents(new, ignore, {})
     out = []
     if set(a["messages"]) != set(b["messages"]):
         out.append(f"topics differ: {sorted(set(a['messages']) ^ set(b['messages']))}")
@@ -110,15 +120,18 @@ def compare_mcap(old: Path, new: Path, ignore: set[str]) -> list[str]:
     return out
 
 
-def compare_npz(old: Path, new: Path) -> list[str]:
+def compare_npz(old: Path, new: Path, renames: dict[str, str]) -> list[str]:
     with np.load(old, allow_pickle=False) as a, np.load(new, allow_pickle=False) as b:
         if set(a.files) != set(b.files):
             return [f"keys differ: {sorted(set(a.files) ^ set(b.files))}"]
-        return [
-            f"{key} differs"
-            for key in a.files
-            if a[key].dtype != b[key].dtype or a[key].tobytes() != b[key].tobytes()
-        ]
+        out = []
+        for key in a.files:
+            x, y = a[key], b[key]
+            if x.dtype.kind == "U" and renames:  # names, e.g. a run's label
+                x = np.vectorize(lambda v: _renamed(v, renames), otypes=[y.dtype])(x) if x.size else x
+            if x.dtype != y.dtype or x.tobytes() != y.tobytes():
+                out.append(f"{key} differs")
+        return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,10 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ignore-config-keys", default="", help="comma-separated config.agent fields")
     parser.add_argument("--ignore-files", default="", help="comma-separated file names not compared")
     parser.add_argument("--ignore-lines", default=None, help="regular expression: text lines not compared")
+    parser.add_argument("--rename", action="append", default=[], metavar="OLD=NEW", help="a name to map")
     args = parser.parse_args(argv)
     ignore = {k for k in args.ignore_config_keys.split(",") if k}
     skip = {k for k in args.ignore_files.split(",") if k}
     lines = re.compile(args.ignore_lines) if args.ignore_lines else None
+    renames = dict(r.split("=", 1) for r in args.rename)
     files = sorted(
         p.relative_to(args.old)
         for p in args.old.rglob("*")
@@ -140,20 +155,23 @@ def main(argv: list[str] | None = None) -> int:
     newer = {
         p.relative_to(args.new) for p in args.new.rglob("*") if p.suffix in {".mcap", ".npz", ".md", ".json"}
     }
-    problems = [f"only in {args.new}: {p}" for p in sorted(newer - set(files)) if p.name not in skip]
+    counterpart = {rel: Path(_renamed(str(rel), renames)) for rel in files}
+    problems = [
+        f"only in {args.new}: {p}" for p in sorted(newer - set(counterpart.values())) if p.name not in skip
+    ]
     for rel in files:
-        old, new = args.old / rel, args.new / rel
+        old, new = args.old / rel, args.new / counterpart[rel]
         if not new.exists():
             problems.append(f"only in {args.old}: {rel}")
             continue
         if rel.suffix == ".mcap":
-            found = compare_mcap(old, new, ignore)
+            found = compare_mcap(old, new, ignore, renames)
         elif rel.suffix == ".npz":
-            found = compare_npz(old, new)
+            found = compare_npz(old, new, renames)
         else:
             keep = [
-                [line for line in f.read_text().splitlines() if not (lines and lines.search(line))]
-                for f in (old, new)
+                [line for line in text.splitlines() if not (lines and lines.search(line))]
+                for text in (_renamed(old.read_text(), renames), new.read_text())
             ]
             found = [] if keep[0] == keep[1] else ["text differs"]
         problems += [f"{rel}: {p}" for p in found]
