@@ -15,5 +15,5 @@ landscape analyze "$runs/study/target-seed0.mcap" --timeline 10 -o "$runs/target
     --no-progress
 RRSHOT_TAB=target "$rrshot" "$runs/study/study.rrd" docs/images/study-variant.png 1600 1000
 RRSHOT_TAB=comparison "$rrshot" "$runs/study/study.rrd" docs/images/study-comparison.png 1600 1000
-RRSHOT_TAB="target-seed0: Along training" RRSHOT_TIMELINE=step RRSHOT_TIME=start \
+RRSHOT_TAB="target-seed0: Along training" RRSHOT_TIMELINE=step \
     "$rrshot" "$runs/target-timeline.rrd" docs/images/timeline.png 1600 1000
