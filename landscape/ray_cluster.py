@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import tempfile
@@ -31,6 +32,8 @@ __all__ = ["CLUSTER_ENV", "OBJECT_STORE_BYTES", "import_ray", "install_hint", "s
 #: Object store of a local cluster: small, so that it always fits in /dev/shm (Ray falls back to slow
 #: disk, with a warning, when /dev/shm is smaller than asked).
 OBJECT_STORE_BYTES = 128 * 2**20
+#: How long a ``--address HOST:PORT`` may take to accept a connection before it counts as no cluster.
+REACH_TIMEOUT_S = 3.0
 
 
 def install_hint(command: str) -> str:
@@ -65,11 +68,14 @@ def start_ray(
         # a cluster at a loopback address is a local-only one (as ours are): join it in that mode too,
         # or Ray advertises this driver at the machine's routable address, where no raylet listens
         joining = _loopback_only() if _is_loopback(address) else contextlib.nullcontext()
+        _check_reachable(address)
         folder = tempfile.mkdtemp(prefix="landscape-ray-")
         try:
             with joining, _working_directory(folder):
                 ray = import_ray(hint)
                 ray.init(address=address, **common)
+        except ConnectionError as exc:  # e.g. "auto" and no cluster running
+            raise UsageError(f"--address {address}: {_first_line(exc)}") from None
         finally:
             shutil.rmtree(folder, ignore_errors=True)  # the workers of that cluster never stood in it
         return ray
@@ -89,11 +95,32 @@ def start_ray(
                 object_store_memory=object_store_memory,
                 **common,
             )
-    except BaseException:
+    except BaseException as exc:
         watchdog.stop()  # kills whatever the failed start left
+        if isinstance(exc, Exception) and not isinstance(exc, UsageError):
+            raise UsageError(f"could not start a local Ray cluster: {_first_line(exc)}") from None
         raise
     _watchdog = watchdog
     return ray
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def _check_reachable(address: str) -> None:
+    """A ``HOST:PORT`` where nothing listens is refused at once, in one line (Ray itself retries for
+    minutes before it gives up); ``auto`` and other forms are left to Ray."""
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=REACH_TIMEOUT_S).close()
+    except OSError as exc:
+        raise UsageError(
+            f"--address {address}: no Ray cluster answers there ({exc.strerror or exc})"
+        ) from None
 
 
 def stop_ray(ray) -> None:
