@@ -515,6 +515,18 @@ def test_truncated_recording_salvages_in_python_and_exits_2_in_inspect(tmp_path,
     assert out.returncode == 2 and "no footer" in out.stderr and "Traceback" not in out.stderr
 
 
+def test_a_warning_about_a_damaged_recording_is_one_readable_line(tmp_path, cli):
+    whole = tmp_path / "whole.mcap"
+    _write_run(whole, steps=3000, rrd=False, block_rows=256)
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])
+    out = cli("analyze", path, "-o", tmp_path / "cut.analysis.rrd", "--no-progress")
+    lines = out.stderr.strip().splitlines()
+    assert lines[0] == f"landscape analyze: warning: {path}: " + lines[0].split(f"{path}: ", 1)[1]
+    assert "no footer" in lines[0]
+    assert all(line.startswith("landscape analyze: ") for line in lines), lines  # no source lines
+
+
 MISSING = {  # lookup -> (what it names, a name it must list as existing)
     "scalars": (lambda rec: rec.scalars("nope"), "step stream", "train"),
     "vectors": (lambda rec: rec.vectors("nope"), "vector stream", "actor"),
