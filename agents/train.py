@@ -297,22 +297,31 @@ def sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
-def prepare_kernels(configs: Sequence[ADHDPConfig]) -> None:
-    """Compile the kernels of these agents' learners now (numba caches them: only a machine's first
-    run waits), and say so if it takes a while."""
+@contextlib.contextmanager
+def compile_notice():
+    """Say, once, that the kernels are being compiled if the block takes over a second (a machine's
+    first run); nothing otherwise."""
     notice = threading.Timer(
         1.0,
         lambda: print(
-            "compiling the learner's kernels for this machine (first run only, about a minute) ...",
+            "compiling the learners' kernels for this machine (first run only, about a minute) ...",
             file=sys.stderr,
         ),
     )
     notice.start()
     try:
-        for config in {learner_key(c): c for c in configs}.values():
-            learner_kind(config).compile(config)
+        yield
     finally:
         notice.cancel()
+
+
+def prepare_kernels(configs: Sequence[ADHDPConfig], notice: bool = True) -> None:
+    """Compile the kernels of these agents' learners now (numba caches them: only a machine's first
+    run waits), and say so if it takes a while (``notice``; a caller compiling in several processes
+    says it once itself, with :func:`compile_notice`)."""
+    with compile_notice() if notice else contextlib.nullcontext():
+        for config in {learner_key(c): c for c in configs}.values():
+            learner_kind(config).compile(config)
 
 
 def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:

@@ -12,8 +12,8 @@ lines marked ``# rl-landscape``: an ``ActorCriticRecorder`` around the loop and 
     rerun runs/td3.rrd runs/td3.analysis.rrd
 
 Every field of ``Args`` is a command-line option (``--total-timesteps 20000``, ``--no-torch-deterministic``).
-The defaults train on 2 CPU cores in under two minutes and learn (episodic returns from about -1500
-to above -400).
+The defaults (8,000 steps) train on 2 CPU cores in about 75 s and learn (mean episodic returns from
+about -1500 to about -150).
 """
 
 from __future__ import annotations

@@ -196,7 +196,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
 
     from tqdm import tqdm
 
-    from agents.train import learner_key, prepare_kernels, sigterm_as_interrupt
+    from agents.train import compile_notice, learner_key, prepare_kernels, sigterm_as_interrupt
 
     t0 = time.perf_counter()  # training's time includes the compile, as in one process
     context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
@@ -216,8 +216,9 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
             # Each learner's kernels compiled once, the learners side by side in the workers, before
             # any training, so that every worker then loads them from numba's cache.
             kinds = {learner_key(a.config): a.config for a in agents}.values()
-            for future in [pool.submit(prepare_kernels, [c]) for c in kinds]:
-                future.result()
+            with compile_notice():
+                for future in [pool.submit(prepare_kernels, [c], False) for c in kinds]:
+                    future.result()
             pending = {
                 pool.submit(_train_group, [agents[i] for i in group], train): ("train", group)
                 for group in groups

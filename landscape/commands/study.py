@@ -40,7 +40,9 @@ def add_study(sub: argparse._SubParsersAction):
         help=f"steps per episode (default {PAPER_STEPS}; --quick: {QUICK['steps']})",
     )
     p.add_argument("--out", type=Path, default=Path("runs/study"), help="output folder (default runs/study)")
-    p.add_argument("--quick", action="store_true", help="a few-minute version for a first look")
+    p.add_argument(
+        "--quick", action="store_true", help="30 episodes × 2500 steps: a first look in under a minute"
+    )
     p.add_argument("--spawn", action="store_true", help="also stream to a live Rerun viewer while training")
     p.add_argument(
         "--resolution",
