@@ -79,6 +79,41 @@ def _both(mcap: Path, tmp_path: Path, executor, **options) -> tuple[Path, Path]:
     return local, spread
 
 
+def _closed_port() -> int:
+    """A loopback port where nothing listens (bound, then released)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _a_ray_cluster_runs() -> bool:
+    import psutil
+
+    return any("gcs_server" in (p.info["name"] or "") for p in psutil.process_iter(["name"]))
+
+
+# Before the tests that connect this process to a cluster (a connected process keeps its connection).
+@pytest.mark.parametrize("address", ["closed port", "auto"])
+def test_an_address_without_a_cluster_is_one_line_and_writes_nothing(run, tmp_path, cli, address):
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():
+        pytest.skip("this process is connected to a Ray cluster: it would keep that connection")
+    if address == "auto" and _a_ray_cluster_runs():
+        pytest.skip("a Ray cluster runs on this machine: `auto` would join it")
+    address = f"127.0.0.1:{_closed_port()}" if address == "closed port" else address
+    for args in (
+        ["analyze", run, "-o", tmp_path / "x.rrd", "--ray", "--address", address],
+        ["sweep", ROOT / "examples" / "sweep.toml", "--out", tmp_path / "sweep", "--address", address],
+    ):
+        out = cli(*args)
+        assert out.returncode == 2, out.stderr
+        err = out.stderr.strip().splitlines()
+        assert len(err) == 1 and f"--address {address}" in err[0] and "Traceback" not in out.stderr, err
+    assert not (tmp_path / "x.rrd").exists() and not list((tmp_path / "sweep").glob("*"))
+
+
 @pytest.mark.parametrize(
     ("n", "chunk", "parts"), [(49, 4, 5), (49, 100, 8), (48, 4, 3), (7, 1, 16), (1, 3, 2)]
 )
@@ -181,37 +216,6 @@ def test_bad_ray_flags_are_one_line_usage_errors(run, tmp_path, capsys, flags, t
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("landscape analyze: error:") and text in err[0], err
     assert not list(tmp_path.iterdir())
-
-
-def _closed_port() -> int:
-    """A loopback port where nothing listens (bound, then released)."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _a_ray_cluster_runs() -> bool:
-    import psutil
-
-    return any("gcs_server" in (p.info["name"] or "") for p in psutil.process_iter(["name"]))
-
-
-@pytest.mark.parametrize("address", ["closed port", "auto"])
-def test_an_address_without_a_cluster_is_one_line_and_writes_nothing(run, tmp_path, cli, address):
-    if address == "auto" and _a_ray_cluster_runs():
-        pytest.skip("a Ray cluster runs on this machine: `auto` would join it")
-    address = f"127.0.0.1:{_closed_port()}" if address == "closed port" else address
-    for args in (
-        ["analyze", run, "-o", tmp_path / "x.rrd", "--ray", "--address", address],
-        ["sweep", ROOT / "examples" / "sweep.toml", "--out", tmp_path / "sweep", "--address", address],
-    ):
-        out = cli(*args)
-        assert out.returncode == 2, out.stderr
-        err = out.stderr.strip().splitlines()
-        assert len(err) == 1 and f"--address {address}" in err[0] and "Traceback" not in out.stderr, err
-    assert not (tmp_path / "x.rrd").exists() and not list((tmp_path / "sweep").glob("*"))
 
 
 @pytest.mark.parametrize("bad", ["existing output", "damaged recording"])
