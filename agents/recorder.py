@@ -338,6 +338,8 @@ class ActorCriticRecorder:
         self.steps = 0
         self.episodes_ended = 0
         self._num_envs: int | None = None
+        #: Vector-env autoreset steps left out (gymnasium's NEXT_STEP mode; see :meth:`record`).
+        self.autoreset_steps = 0
 
     # --- set-up -------------------------------------------------------------------------------
 
@@ -527,6 +529,22 @@ class ActorCriticRecorder:
                 "entropy_coef", entropy_coef, n, np.float64)  # fmt: skip
         if self._num_envs is None:
             self._start_envs(n)
+        # gymnasium's default vector-env autoreset (NEXT_STEP): the step after an episode ends only
+        # resets that env (the final observation to the reset one, reward 0, no flags). It is not a
+        # transition the agent learns from: leave it out.
+        keep = ~(self._ended & (r == 0) & ~term & ~trunc & np.all(s == self._last_next_obs, axis=1))
+        self._last_next_obs, self._ended = s2.copy(), term | trunc
+        rows = np.flatnonzero(keep)
+        if len(rows) < n:
+            self.autoreset_steps += n - len(rows)
+            s, a, s2, r, term, trunc = s[rows], a[rows], s2[rows], r[rows], term[rows], trunc[rows]
+            y, v, alpha = (None if x is None else x[rows] for x in (y, v, alpha))
+        if len(rows):
+            self._record(rows, s, a, r, s2, term, trunc, y, v, alpha)
+
+    def _record(self, rows, s, a, r, s2, term, trunc, y, v, alpha) -> None:
+        """Record the transitions of the envs ``rows`` (indices into this run's envs)."""
+        n = len(rows)
         if y is None or v is None:
             y_c, v_c = self._compute(s, a, r, s2, term, y is None, v is None)
             y = y if y is not None else y_c
@@ -534,8 +552,8 @@ class ActorCriticRecorder:
         td = y - v
         rec = self.recorder
         steps = np.arange(self.steps, self.steps + n, dtype=np.int64)
-        episodes = self._episode.copy()
-        sim_times = self._ep_steps * self.dt
+        episodes = self._episode[rows]
+        sim_times = self._ep_steps[rows] * self.dt
         now = rec.now_ns()
         values = dict(
             state=s,
@@ -547,7 +565,7 @@ class ActorCriticRecorder:
             td_target=y,
             critic_value=v,
             td_error=td,
-            env=self._envs,
+            env=self._envs[rows],
         )
         if alpha is not None:
             values["entropy_coef"] = alpha
@@ -561,11 +579,11 @@ class ActorCriticRecorder:
             )
         else:
             rec.record_steps(TRAIN_STREAM, steps, episodes, sim_times, np.full(n, now, np.int64), values)
-        self._ep_steps += 1
-        self._total += r
-        self._td_sum += td
-        self._td_sq += td * td
-        self._td_abs += np.abs(td)
+        self._ep_steps[rows] += 1
+        self._total[rows] += r
+        self._td_sum[rows] += td
+        self._td_sq[rows] += td * td
+        self._td_abs[rows] += np.abs(td)
         ended = term | trunc
         qualifies = ended | (steps % self.weights_every == 0)
         if qualifies.any():
@@ -574,11 +592,13 @@ class ActorCriticRecorder:
             for name, module in self.networks.items():
                 rec.record_vector(name, step, episode, sim_time, weight_vector(module))
         for row in np.flatnonzero(ended):
-            self._end_episode(int(row), int(steps[row]), bool(term[row]))
+            self._end_episode(int(rows[row]), int(steps[row]), bool(term[row]))
         self.steps += n
 
     def _start_envs(self, n: int) -> None:
         self._num_envs = n
+        self._ended = np.zeros(n, bool)  # did each env's episode end at its last record?
+        self._last_next_obs = np.full((n, int(np.prod(self.obs_shape, dtype=np.int64))), np.nan)
         self._envs = np.arange(n, dtype=np.int64)
         self._episode = np.zeros(n, np.int64)
         self._ep_steps = np.zeros(n, np.int64)

@@ -405,3 +405,52 @@ def test_a_policy_distribution_needs_the_actors_parameters_and_alpha_each_step(t
         dist = recording.layouts["actor"]["distribution"]
         assert dist["action_scale"] == [2.0] and dist["action_bias"] == [0.0]
         assert dist["program"] in recording.attachment_names
+
+
+@pytest.mark.parametrize("mode", ["NEXT_STEP", "SAME_STEP", "DISABLED"])
+def test_a_vector_envs_transitions_are_recorded_as_the_loop_learns_them_in_every_autoreset_mode(
+    tmp_path, mode
+):
+    """A real gymnasium vector env in each autoreset mode: the recorded transitions are exactly the
+    ones the loop would train on (NEXT_STEP's reset steps, final observation → reset observation,
+    are none of them)."""
+    gym = pytest.importorskip("gymnasium")
+    envs = gym.vector.SyncVectorEnv(
+        [lambda: gym.make("Pendulum-v1", max_episode_steps=7)] * 2,
+        autoreset_mode=getattr(gym.vector.AutoresetMode, mode),
+    )
+    rng = np.random.default_rng(0)
+    learned = []  # (s, a, r, s') of each env, in the loop's order
+    resets = 0  # NEXT_STEP's steps that only reset an env
+    obs, _ = envs.reset(seed=3)
+    ended = np.zeros(2, bool)
+    path = tmp_path / "r.mcap"
+    with _recorder(path, _nets(), weights_every=5) as rec:
+        for _ in range(30):
+            actions = rng.uniform(-2, 2, size=(2, 1)).astype(np.float32)
+            next_obs, rewards, terms, truncs, infos = envs.step(actions)
+            real_next = next_obs.copy()
+            if mode == "SAME_STEP" and "_final_obs" in infos:
+                for i in np.flatnonzero(infos["_final_obs"]):
+                    real_next[i] = infos["final_obs"][i]
+            rec.record(obs, actions, rewards, real_next, terms, truncs)
+            for i in range(2):
+                if mode == "NEXT_STEP" and ended[i]:  # that step only reset env i
+                    resets += 1
+                else:
+                    learned.append((obs[i], actions[i], rewards[i], real_next[i]))
+            ended = terms | truncs
+            obs = next_obs
+            if mode == "DISABLED" and ended.any():
+                obs, _ = envs.reset(options={"reset_mask": ended})
+    envs.close()
+    assert rec.autoreset_steps == resets and (resets > 0) == (mode == "NEXT_STEP")
+    with open_recording(path) as r:
+        train = r.scalars("train")
+    assert len(train["step"]) == len(learned)
+    for column, k in (("state", 0), ("action", 1), ("reward", 2), ("next_state", 3)):
+        want = np.array([np.asarray(t[k], np.float64).reshape(-1) for t in learned])
+        np.testing.assert_array_equal(
+            train[column].reshape(len(learned), -1), want.astype(train[column].dtype)
+        )
+    assert np.abs(np.diff(train["state"], axis=0)).max() < 10  # no jump from a final to a reset state
