@@ -4,8 +4,9 @@ people's actor-critic agents - :class:`ActorCriticRecorder` for your own trainin
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING
+
+from telemetry.lazy import lazy_names
 
 #: Each public name and the module that defines it: imported when first used, so that importing
 #: the package (or one light module of it) does not load torch.
@@ -24,23 +25,7 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    if name in _PUBLIC:
-        value = getattr(importlib.import_module(_PUBLIC[name]), name)
-    else:
-        try:
-            value = importlib.import_module(f"{__name__}.{name}")  # a submodule, e.g. analysis.trajectories
-        except ModuleNotFoundError as exc:
-            if exc.name != f"{__name__}.{name}":
-                raise
-            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_PUBLIC))
-
+__getattr__, __dir__ = lazy_names(__name__, _PUBLIC)
 
 if TYPE_CHECKING:
     from agents.config import VARIANTS, ADHDPConfig
