@@ -26,6 +26,7 @@ import tempfile
 import uuid
 
 from landscape.args import UsageError
+from telemetry.errors import first_line
 
 __all__ = ["CLUSTER_ENV", "OBJECT_STORE_BYTES", "import_ray", "install_hint", "start_ray", "stop_ray"]
 
@@ -75,7 +76,7 @@ def start_ray(
                 ray = import_ray(hint)
                 ray.init(address=address, **common)
         except ConnectionError as exc:  # e.g. "auto" and no cluster running
-            raise UsageError(f"--address {address}: {_first_line(exc)}") from None
+            raise UsageError(f"--address {address}: {first_line(exc)}") from None
         finally:
             shutil.rmtree(folder, ignore_errors=True)  # the workers of that cluster never stood in it
         return ray
@@ -98,15 +99,10 @@ def start_ray(
     except BaseException as exc:
         watchdog.stop()  # kills whatever the failed start left
         if isinstance(exc, Exception) and not isinstance(exc, UsageError):
-            raise UsageError(f"could not start a local Ray cluster: {_first_line(exc)}") from None
+            raise UsageError(f"could not start a local Ray cluster: {first_line(exc)}") from None
         raise
     _watchdog = watchdog
     return ray
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
 
 
 def _check_reachable(address: str) -> None:

@@ -43,6 +43,7 @@ from landscape.args import UsageError
 from landscape.planner import group_size, lockstep_groups, lockstep_key
 from landscape.ray_cluster import start_ray, stop_ray
 from landscape.sweep_file import Sweep, Trial
+from telemetry.errors import first_line
 from telemetry.files import replaced_whole
 
 MANIFEST = "manifest.json"
@@ -494,7 +495,7 @@ def _outcome(ray, ref, out: Path, group: list[Trial]) -> list[dict]:
     try:
         return ray.get(ref)
     except ray.exceptions.RayError as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        reason = first_line(exc)
         failure = {"status": "failed", "reason": f"{type(exc).__name__}: {reason}"}
         lockstep = [t.id for t in group]
         return [failure | {"attempts": _attempts(out / t.id), "lockstep_with": lockstep} for t in group]

@@ -6,6 +6,12 @@ from collections.abc import Iterable
 from pathlib import Path
 
 
+def first_line(exc: BaseException) -> str:
+    """An exception's message as one line (its first), or its type's name when it has none."""
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
 class RecordingError(Exception):
     """Base class: a recording that cannot be read (or written) as asked."""
 

@@ -51,6 +51,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from telemetry.errors import first_line
+
 FORMAT = "rl_landscape.program"
 VERSION = 1
 
@@ -140,11 +142,6 @@ class ProgramError(ValueError):
     """A module that cannot be recorded as a program, or a recorded program that is refused."""
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
-
-
 # ---------------------------------------------------------------------------------------------
 # export
 
@@ -174,7 +171,7 @@ def export_program(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, 
             expected = module(*inputs)
         except Exception as exc:
             raise ProgramError(
-                f"{name}: calling it on the example inputs failed: {_first_line(exc)}"
+                f"{name}: calling it on the example inputs failed: {first_line(exc)}"
             ) from None
         if isinstance(expected, torch.Tensor):
             returns, expected_list = "tensor", [expected]
@@ -193,7 +190,7 @@ def export_program(module: torch.nn.Module, example_inputs: tuple[torch.Tensor, 
                 warnings.simplefilter("ignore")
                 ep = torch.export.export(module, inputs, strict=False).run_decompositions({})
         except Exception as exc:
-            raise ProgramError(f"{name}: cannot be exported by torch.export: {_first_line(exc)}") from None
+            raise ProgramError(f"{name}: cannot be exported by torch.export: {first_line(exc)}") from None
     data = _program_dict(ep, params, inputs, returns, name)
     program = Program.from_json(data, source=name)
     row = torch.nn.utils.parameters_to_vector([p for _, p in params]).detach().float() if params else None
@@ -483,7 +480,7 @@ class Program:
             raise ProgramError(f"{source}: refused program: {exc}") from None
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ProgramError(
-                f"{source}: refused program: malformed ({type(exc).__name__}: {_first_line(exc)})"
+                f"{source}: refused program: malformed ({type(exc).__name__}: {first_line(exc)})"
             ) from None
         try:
             program._dry_run()
@@ -491,7 +488,7 @@ class Program:
             raise ProgramError(f"{source}: refused program: {exc}") from None
         except Exception as exc:
             raise ProgramError(
-                f"{source}: refused program: its graph does not evaluate ({_first_line(exc)})"
+                f"{source}: refused program: its graph does not evaluate ({first_line(exc)})"
             ) from None
         return program
 
