@@ -11,6 +11,10 @@ x_t, ``action`` the applied (clipped) torque u_t, ``noise`` the exploration nois
 ``critic_value`` J(x_t, u_t) and ``td_error`` y_t − J(x_t, u_t), both with the critic weights
 *before* this step's update; ``terminal`` the termination flag of x_{t+1}. Vectors recorded at step
 t are the weights *after* the update of step t.
+
+Units: the recorded fields are SI (``attitude_error`` and ``final_attitude_error`` in radians, rates in
+rad/s); what a run returns (:class:`RunSummary`) and prints carries attitude errors in degrees,
+suffixed ``_deg``.
 """
 
 from __future__ import annotations
@@ -101,14 +105,15 @@ class RunSummary:
     path: Path
     episodes: int = 0
     steps: int = 0
-    final_attitude_error: float = float("nan")
+    final_attitude_error_deg: float = float("nan")  # of the last ended episode
     saturation_fraction: float = float("nan")
     mean_abs_td: float = float("nan")
     terminated: bool = False
     diverged: str | None = None
     seconds: float = 0.0
-    #: The greedy evaluation episode: final attitude error (rad), ‖ω‖ (rad/s), saturation fraction,
-    #: terminated (None: not evaluated: diverged, interrupted or stopped at a step limit).
+    #: The greedy evaluation episode: ``steps``, ``final_attitude_error_deg`` (degrees),
+    #: ``final_angular_rate`` (‖ω‖, rad/s), ``saturation_fraction``, ``terminated`` (None: not
+    #: evaluated: diverged, interrupted or stopped at a step limit).
     evaluation: dict | None = None
 
 
@@ -484,7 +489,7 @@ class Population:
         row_values = dict(stats, terminated=bool(terminated), final_attitude_error=float(error))
         rec.record_step("episodes", step, episode, sim_time, **row_values)
         summary.episodes = episode + 1
-        summary.final_attitude_error = row_values["final_attitude_error"]
+        summary.final_attitude_error_deg = float(np.rad2deg(row_values["final_attitude_error"]))
         summary.saturation_fraction = row_values["saturation_fraction"]
         summary.mean_abs_td = row_values["mean_abs_td"]
         summary.terminated = row_values["terminated"]
@@ -635,7 +640,7 @@ def evaluate_greedy(
         summary.evaluation = dict(
             steps=m,
             terminated=bool(terminal[m - 1, row]),
-            final_attitude_error=float(errors[m - 1, row]),
+            final_attitude_error_deg=float(np.rad2deg(errors[m - 1, row])),
             final_angular_rate=float(rates[m - 1, row]),
             saturation_fraction=float((np.abs(actions[:m, row]) >= limit).mean()),
         )
@@ -652,7 +657,7 @@ def format_summary(summaries: Sequence[RunSummary]) -> str:
         state = "diverged" if s.diverged else ("terminated" if s.terminated else "ran out")
         rate = s.steps / s.seconds if s.seconds > 0 else float("nan")
         lines.append(
-            f"{s.label:<24} {s.episodes:>8} {np.rad2deg(s.final_attitude_error):>15.2f} "
+            f"{s.label:<24} {s.episodes:>8} {s.final_attitude_error_deg:>15.2f} "
             f"{s.saturation_fraction:>10.1%} {s.mean_abs_td:>10.4f} {state:>10} {rate:>9,.0f}"
         )
     evaluated = [s for s in summaries if s.evaluation is not None]
@@ -666,7 +671,7 @@ def format_summary(summaries: Sequence[RunSummary]) -> str:
         for s in evaluated:
             e = s.evaluation
             lines.append(
-                f"{s.label:<24} {e['steps']:>8} {np.rad2deg(e['final_attitude_error']):>15.2f} "
+                f"{s.label:<24} {e['steps']:>8} {e['final_attitude_error_deg']:>15.2f} "
                 f"{e['final_angular_rate']:>11.4f} {e['saturation_fraction']:>10.1%}"
                 + ("  terminated" if e["terminated"] else "")
             )

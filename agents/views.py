@@ -104,7 +104,7 @@ def adhdp_views(max_torque: float, networks: Sequence[str], evaluation_steps: in
         "evaluation/state/quaternion": ("q0", "q1", "q2", "q3"),
         "evaluation/state/angular_velocity": ("ω1", "ω2", "ω3"),
         "evaluation/action": ("M1", "M2", "M3"),
-        "evaluation/attitude_error": ("attitude error",),
+        "evaluation/attitude_error": ("attitude error [rad]",),
     }
     names = {
         **(evaluation_names if evaluation else {}),
@@ -113,7 +113,7 @@ def adhdp_views(max_torque: float, networks: Sequence[str], evaluation_steps: in
         "train/action": ("M1", "M2", "M3"),
         "train/cost": ("cost c",),
         "train/scaled_cost": ("scaled cost c/α",),
-        "train/attitude_error": ("attitude error",),
+        "train/attitude_error": ("attitude error [rad]",),
         "episodes/total_cost": ("total cost",),
         "episodes/final_attitude_error": ("final attitude error [rad]",),
         "episodes/saturation_fraction": ("saturated share of steps",),

@@ -8,7 +8,10 @@ the trainer's streams, fields, layout keys and config entries.
   scaled-cost units the critic trains in), ``attitude_error`` (rad), ``terminal``, and the
   ``step``/``episode``/``sim_time`` timelines.
 * Step stream ``episodes`` (one record per episode end): ``mean_td``, ``std_td``, ``mean_abs_td``,
-  ``terminated``, ``saturation_fraction``, ``final_attitude_error``.
+  ``terminated``, ``saturation_fraction``, ``final_attitude_error`` (rad).
+
+Recorded attitude errors are radians; the analyzers' outputs carry them in degrees, suffixed ``_deg``
+(converted in :mod:`analysis.trajectories`).
 * Vector streams ``actor``, ``critic`` (and ``target_critic``): the flat weights after the update of
   the recorded step. Their layout JSON holds ``mlp`` (see :class:`analysis.networks.MLPSpec`),
   ``dim`` and ``training_loss`` (what the network is trained to minimise, see :func:`training_loss`).

@@ -1,6 +1,11 @@
 """Trajectories through training: time – TD – actor PC1, state PC1 – TD, TD by episode, last episode.
 
 The paper's third and fourth indices (Table 1) and the supporting per-episode views.
+
+Units: recorded fields are SI (attitude errors in radians, angular rates in rad/s); what this module
+derives from them carries attitude errors in degrees, suffixed ``_deg`` (e.g.
+``final_attitude_error_deg``), converted here, once, where the recorded radians are read. Angular
+rates stay rad/s.
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ from telemetry import Recording
 STATE_TD_MAX_POINTS = 20_000
 #: A state PCA needs at least this many finite states.
 _MIN_STATES = 3
-#: Fields of the trainer's per-episode summaries that :func:`td_by_episode` returns.
+#: Fields of the trainer's per-episode summaries that :func:`td_by_episode` returns (under their
+#: own names, but for :data:`_EPISODE_DEGREES`).
 _EPISODE_FIELDS = (
     "mean_td",
     "std_td",
@@ -36,6 +42,8 @@ _EPISODE_FIELDS = (
     "saturation_fraction",
     "final_attitude_error",
 )
+#: The recorded per-episode angles (rad) that :func:`td_by_episode` returns in degrees, and as what.
+_EPISODE_DEGREES = {"final_attitude_error": "final_attitude_error_deg"}
 #: What a user agent's episode summaries add (agents.recorder).
 _USER_EPISODE_FIELDS = ("total_reward", "env")
 
@@ -110,10 +118,10 @@ def state_td(recording: Recording, max_points: int = STATE_TD_MAX_POINTS) -> Sta
 
 def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
     """Per ended episode, in order: mean, spread (std) and mean |.| of the TD error and whether it
-    terminated; for the spacecraft also its torque saturation and final attitude error (NaN where not
-    recorded), for a user's agent its total reward (from the episode summaries, else from the steps).
-    ``episode`` numbers the episodes in the order they ended (several environments of a vector env
-    each count their own: ``env`` then says whose)."""
+    terminated; for the spacecraft also its torque saturation and final attitude error in degrees
+    (``final_attitude_error_deg``; NaN where not recorded), for a user's agent its total reward (from
+    the episode summaries, else from the steps). ``episode`` numbers the episodes in the order they
+    ended (several environments of a vector env each count their own: ``env`` then says whose)."""
     if EPISODE_STREAM in recording.step_streams:
         ep = recording.scalars(EPISODE_STREAM)
         if len(ep["step"]):
@@ -121,16 +129,21 @@ def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
             out = {"episode": ep["episode"] if "env" not in ep else np.arange(n)}
             for name in _EPISODE_FIELDS + _USER_EPISODE_FIELDS:
                 if name in ep:
-                    out[name] = ep[name]
+                    value = ep[name]
                 elif name in _EPISODE_FIELDS:
-                    out[name] = np.full(n, np.nan)
+                    value = np.full(n, np.nan)
+                else:
+                    continue
+                if name in _EPISODE_DEGREES:
+                    name, value = _EPISODE_DEGREES[name], np.rad2deg(value)
+                out[name] = value
             return out
     train = train_steps(recording)  # no summaries (e.g. a salvaged run): compute from the steps
     episodes = np.unique(train["episode"])
     rows = [train["episode"] == e for e in episodes]
     td = [train["td_error"][r] for r in rows]
-    final_error = (
-        np.array([train["attitude_error"][r][-1] for r in rows])
+    final_error_deg = (
+        np.rad2deg(np.array([train["attitude_error"][r][-1] for r in rows]))
         if "attitude_error" in train
         else np.full(len(episodes), np.nan)
     )
@@ -143,7 +156,7 @@ def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
         "mean_abs_td": np.array([np.abs(t).mean() for t in td]),
         "terminated": np.array([bool(train["terminal"][r].any()) for r in rows]),
         "saturation_fraction": np.full(len(episodes), np.nan),  # not recorded per step
-        "final_attitude_error": final_error,
+        "final_attitude_error_deg": final_error_deg,
     }
 
 
@@ -187,8 +200,9 @@ class SuccessCriteria:
 
 def evaluation_outcome(recording: Recording, criteria: SuccessCriteria = SuccessCriteria()) -> dict | None:
     """The recorded greedy evaluation episode's outcome (None when the run recorded none): its steps,
-    final attitude error (rad) and ‖ω‖ (rad/s), whether it terminated, its saturation fraction, total
-    cost, and ``success`` against ``criteria``."""
+    final attitude error in degrees (``final_attitude_error_deg``, from the recorded radians) and final
+    ‖ω‖ (``final_angular_rate``, rad/s), whether it terminated, its saturation fraction, total cost,
+    and ``success`` against ``criteria``."""
     if EVALUATION_STREAM not in recording.step_streams:
         return None
     ev = recording.scalars(EVALUATION_STREAM)
@@ -203,14 +217,14 @@ def evaluation_outcome(recording: Recording, criteria: SuccessCriteria = Success
     saturated = np.abs(ev["action"]) >= task.max_torque * task.saturation_threshold
     out = dict(
         steps=len(ev["step"]),
-        final_attitude_error=float(ev["attitude_error"][-1]),
+        final_attitude_error_deg=float(np.rad2deg(ev["attitude_error"][-1])),
         final_angular_rate=float(ev["angular_rate"][-1]),
         terminated=bool(ev["terminal"][-1]),
         saturation_fraction=float(saturated.mean()),
         total_cost=float(ev["cost"].sum()),
     )
     out["success"] = bool(
-        np.rad2deg(out["final_attitude_error"]) < criteria.attitude_error_deg
+        out["final_attitude_error_deg"] < criteria.attitude_error_deg
         and out["final_angular_rate"] < criteria.angular_rate
         and not out["terminated"]
         and out["saturation_fraction"] < criteria.saturation_fraction

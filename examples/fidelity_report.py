@@ -40,7 +40,7 @@ def _run(out: Path, record: dict) -> dict | None:
     if record.get("status") != "finished":
         return None
     with np.load(out / record["id"] / "run.analysis.npz") as z:
-        error_deg = float(np.rad2deg(z["td_by_episode_final_attitude_error"][-1]))
+        error_deg = float(z["td_by_episode_final_attitude_error_deg"][-1])
         terminated = bool(z["td_by_episode_terminated"][-1])
         return dict(
             fails=terminated or error_deg > FAIL_ERROR_DEG,

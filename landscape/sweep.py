@@ -291,7 +291,7 @@ def _analysed(spec: dict, mcap: Path, summary, train_s: float) -> dict:
         "summary": {
             "episodes": summary.episodes,
             "steps": summary.steps,
-            "final_attitude_error": _number(summary.final_attitude_error),
+            "final_attitude_error_deg": _number(summary.final_attitude_error_deg),
             "saturation_fraction": _number(summary.saturation_fraction),
             "mean_abs_td": _number(summary.mean_abs_td),
         },

@@ -502,7 +502,10 @@ def test_the_greedy_evaluation_episode_is_noise_free_and_does_not_learn(tmp_path
             assert ev["angular_rate"][t] == pytest.approx(np.linalg.norm(x[4:]), rel=1e-12)
             assert ev["terminal"][t] == terminated
         assert ev["terminal"][-1] or n == 200
-        assert summary.evaluation["final_attitude_error"] == ev["attitude_error"][-1]
+        # the summary's final error is in degrees: that of the simulator's last state
+        assert summary.evaluation["final_attitude_error_deg"] == pytest.approx(
+            np.degrees(info["attitude_error"]), rel=1e-12
+        )
 
 
 def test_without_evaluation_no_evaluation_stream_is_recorded(tmp_path):

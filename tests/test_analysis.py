@@ -35,6 +35,7 @@ from analysis import (
     streaming_pca_plane,
 )
 from analysis.run import AnalysisOptions, analyse
+from dynamics import AttitudeTask, SpacecraftBatch
 from landscape.views.analysis import run_rows, run_views
 from telemetry import FieldSpec, Recorder, open_recording
 
@@ -792,9 +793,9 @@ def test_evaluation_success_is_computed_from_the_recorded_stream(tmp_path):
         assert outcomes[name]["success"] is expected, name
         assert outcomes[name]["steps"] == 100
     assert outcomes["saturated"]["saturation_fraction"] == pytest.approx(15 / 300)
-    assert outcomes["error"]["final_attitude_error"] == pytest.approx(np.deg2rad(1.5))
+    assert outcomes["error"]["final_attitude_error_deg"] == pytest.approx(1.5)
     # the study's report counts those successes per variant
-    td = {"final_attitude_error": np.array([0.1]), "terminated": np.array([False])}
+    td = {"final_attitude_error_deg": np.array([5.7]), "terminated": np.array([False])}
     runs = [
         SimpleNamespace(analysis=SimpleNamespace(evaluation=o, td_by_episode=td)) for o in outcomes.values()
     ]
@@ -842,6 +843,49 @@ def test_a_run_without_an_evaluation_stream_has_no_outcome(tmp_path):
     rec.close()
     with open_recording(tmp_path / "plain.mcap") as r:
         assert evaluation_outcome(r) is None
+
+
+def _degrees_after(task: AttitudeTask, state: np.ndarray, action: np.ndarray) -> float:
+    """The attitude error, in degrees, of the state a recorded transition (x_t, u_t) leads to: one
+    simulator step from x_t under the applied u_t, then 2·atan2(‖q_v‖, |q0|) of its quaternion alone."""
+    batch = SpacecraftBatch(1, task)
+    batch.reset(attitude=state[:4], angular_velocity=state[4:])
+    q = batch.step(action[None])[0][0, :4]
+    return float(np.degrees(2 * np.arctan2(np.linalg.norm(q[1:]), abs(q[0]))))
+
+
+def test_attitude_errors_are_degrees_in_the_api_the_npz_and_the_report(run, tmp_path, cli):
+    """Recorded: radians; derived: degrees, named ``_deg``. The final attitude errors of the greedy
+    evaluation and of the last training episode, computed here from the recorded states and torques
+    alone, are the API's ``_deg`` values and the ``.npz`` keys ``landscape analyze`` writes."""
+    from analysis.trajectories import evaluation_outcome, td_by_episode
+    from landscape.reports.analysis import fmt
+
+    with open_recording(run) as rec:
+        task = AttitudeTask(**rec.config["task"])
+        ev, train = rec.scalars("evaluation"), rec.scalars("train")
+        outcome, td = evaluation_outcome(rec), td_by_episode(rec)
+    last = train["episode"] == train["episode"].max()
+    evaluation_deg = _degrees_after(task, ev["state"][-1], ev["action"][-1])
+    training_deg = _degrees_after(task, train["state"][last][-1], train["action"][last][-1])
+    assert evaluation_deg > 0.01 and training_deg > 0.01  # degrees and radians differ here
+    assert "final_attitude_error" not in outcome and "final_attitude_error" not in td
+    assert outcome["final_attitude_error_deg"] == pytest.approx(evaluation_deg, rel=1e-9)
+    assert td["final_attitude_error_deg"][-1] == pytest.approx(training_deg, rel=1e-9)
+    assert ev["attitude_error"][-1] == pytest.approx(np.radians(evaluation_deg), rel=1e-9)  # recorded: rad
+
+    out = tmp_path / "deg.rrd"
+    done = cli("analyze", str(run), "-o", str(out), "--resolution", "5", "--samples", "64", "--probes", "16")
+    assert done.returncode == 0, done.stderr
+    with np.load(out.with_suffix(".npz")) as z:
+        assert {"evaluation_final_attitude_error", "td_by_episode_final_attitude_error"}.isdisjoint(z.files)
+        assert z["evaluation_final_attitude_error_deg"].shape == ()
+        assert float(z["evaluation_final_attitude_error_deg"]) == outcome["final_attitude_error_deg"]
+        by_episode = z["td_by_episode_final_attitude_error_deg"]
+    np.testing.assert_array_equal(by_episode, td["final_attitude_error_deg"])
+    report = out.with_suffix(".md").read_text()
+    assert f"final attitude error {fmt(outcome['final_attitude_error_deg'])}°" in report
+    assert f"final attitude error {fmt(td['final_attitude_error_deg'][-1])}°" in report
 
 
 def test_the_episode_end_checkpoint_set_is_the_papers(tmp_path):

@@ -72,6 +72,10 @@ def test_sweep_end_to_end_writes_every_trial_the_manifest_and_the_report(swept):
         with open_recording(out / record["id"] / "run.mcap", salvage=False) as rec:
             assert rec.verify() > 0
         assert np.isfinite(record["indices"]["critic"]["sharpness"])
+        # the summary's final attitude error is in degrees: the value of the trial's analysis
+        with np.load(out / record["id"] / "run.analysis.npz") as z:
+            by_episode = z["td_by_episode_final_attitude_error_deg"]
+        assert record["summary"]["final_attitude_error_deg"] == pytest.approx(by_episode[-1], rel=1e-12)
         # two trials to a task, trained in one lockstep: the record and the recording name them
         group = record["lockstep_with"]
         assert len(group) == 2 and record["id"] in group

@@ -283,7 +283,7 @@ def _evaluation_line(e: dict) -> str:
     ended = "terminated" if e["terminated"] else "not terminated"
     return (
         f"- greedy evaluation episode (no noise, no learning; {e['steps']} steps): final attitude error "
-        f"{fmt(np.rad2deg(e['final_attitude_error']))}°, ‖ω‖ {fmt(e['final_angular_rate'])} rad/s, torque "
+        f"{fmt(e['final_attitude_error_deg'])}°, ‖ω‖ {fmt(e['final_angular_rate'])} rad/s, torque "
         f"saturation {_percent(e['saturation_fraction'], 'n/a')}, {ended}: "
         + ("**success**" if e["success"] else "not a success")
         + f" (< {c.attitude_error_deg:g}°, < {c.angular_rate:g} rad/s, "
@@ -300,9 +300,9 @@ def _last_episode_line(a: RunAnalysis, last_time: float) -> str:
     head = f"- last episode (episode {a.traces['episode']}, {length}):"
     if "total_reward" in td:
         return f"{head} total {a.objective} {fmt(td['total_reward'][-1])}, {ended}"
-    if not np.isfinite(td["final_attitude_error"][-1]):  # neither recorded: say what is known
+    if not np.isfinite(td["final_attitude_error_deg"][-1]):  # neither recorded: say what is known
         return f"{head} {ended}"
     return (
-        f"{head} final attitude error {fmt(np.rad2deg(td['final_attitude_error'][-1]))}°, torque saturation "
+        f"{head} final attitude error {fmt(td['final_attitude_error_deg'][-1])}°, torque saturation "
         f"{_percent(td['saturation_fraction'][-1], 'not recorded')}{_saturation_rule(a.task)}, {ended}"
     )

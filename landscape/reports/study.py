@@ -50,7 +50,7 @@ def _agreement(hits: int, total: int) -> str:
 
 def _failed(run: StudyRun) -> bool:
     td = run.analysis.td_by_episode
-    return bool(td["terminated"][-1]) or np.rad2deg(td["final_attitude_error"][-1]) > FAIL_ERROR_DEG
+    return bool(td["terminated"][-1]) or td["final_attitude_error_deg"][-1] > FAIL_ERROR_DEG
 
 
 def _last(run: StudyRun, key: str) -> float:
@@ -231,10 +231,10 @@ def _evaluation_lines(result: StudyResult) -> list[str]:
         lines.append(
             f"| {variant} | {sum(e['success'] for e in evals)}/{len(runs)} | "
             f"{sum(e['terminated'] for e in evals)}/{len(evals)} | "
-            f"{_stat([np.rad2deg(e['final_attitude_error']) for e in evals], '.3g')} | "
+            f"{_stat([e['final_attitude_error_deg'] for e in evals], '.3g')} | "
             f"{_stat([e['final_angular_rate'] for e in evals], '.3g')} | "
             f"{_stat([e['saturation_fraction'] for e in evals], '.1%')} | "
-            f"{_stat([np.rad2deg(_last(r, 'final_attitude_error')) for r in runs], '.1f')} |"
+            f"{_stat([_last(r, 'final_attitude_error_deg') for r in runs], '.1f')} |"
         )
     return lines
 
@@ -265,7 +265,7 @@ def report(result: StudyResult) -> str:
         outcome = f"{failed}/{len(runs)} fail" + (f" ({terminated} terminated)" if terminated else "")
         lines.append(
             f"| {variant} | {outcome} | {_stat([_last(r, 'saturation_fraction') for r in runs], '.1%')} | "
-            f"{_stat([np.rad2deg(_last(r, 'final_attitude_error')) for r in runs], '.1f')} | "
+            f"{_stat([_last(r, 'final_attitude_error_deg') for r in runs], '.1f')} | "
             f"{_stat([_last(r, 'mean_abs_td') for r in runs], '.3g')} | "
             f"{_stat(_actor_pc1(runs), '.1%')} | "
             f"{_stat(_index(runs, 'critic', 'sharpness'), '.3g')} | {_anisotropy(runs, 'critic')} | "

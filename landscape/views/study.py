@@ -146,7 +146,7 @@ def comparison(result: StudyResult) -> Comparison:
     saturation of each variant as labelled bars; the landscape indices of :data:`INDEX_BARS` under them."""
 
     def final(r) -> float:
-        return np.rad2deg(r.analysis.td_by_episode["final_attitude_error"][-1])
+        return r.analysis.td_by_episode["final_attitude_error_deg"][-1]
 
     def saturation(r) -> float:
         return 100 * r.analysis.td_by_episode["saturation_fraction"][-1]
@@ -167,7 +167,7 @@ def comparison(result: StudyResult) -> Comparison:
 
 
 def _evaluation_error_deg(a) -> float:
-    return float(np.rad2deg(a.evaluation["final_attitude_error"])) if a.evaluation else float("nan")
+    return float(a.evaluation["final_attitude_error_deg"]) if a.evaluation else float("nan")
 
 
 def _number(x) -> float:
