@@ -81,6 +81,9 @@ class Recorder:
         views: how the .rrd presents the run (:class:`telemetry.layout.RunViews`: grouped plots,
             constant lines, series names); checked against the declared streams at :meth:`start`.
             Default: one row of plots per step stream.
+        rrd_vectors: also write each raw weight vector to the ``.rrd`` (``vectors/<name>``, lossless).
+            By default the ``.rrd`` holds what its views draw, each vector's L2 norm; the MCAP
+            holds every vector either way.
 
     Attributes:
         producer_wait_s: seconds the training thread spent waiting on full writer queues.
@@ -104,6 +107,7 @@ class Recorder:
         flush_interval: float = 1.0,
         live_url: str | None = None,
         views: RunViews | None = None,
+        rrd_vectors: bool = False,
     ) -> None:
         if int(weights_every) != weights_every or weights_every < 1:
             raise ValueError(f"weights_every must be a positive integer, got {weights_every!r}")
@@ -121,6 +125,7 @@ class Recorder:
         self.flush_interval = flush_interval
         self.live_url = live_url
         self.views = views
+        self.rrd_vectors = bool(rrd_vectors)
         self.step_codecs: dict[str, StepCodec] = {}
         self.vector_dims: dict[str, int] = {}
         self.vector_layouts: dict[str, dict] = {}
@@ -209,7 +214,10 @@ class Recorder:
         self._sinks.append(McapSink(self.path, run, **options))
         if self.rrd_path is not None:
             try:
-                self._sinks.append(RerunSink(self.rrd_path, run, live_url=self.live_url, **options))
+                sink = RerunSink(
+                    self.rrd_path, run, live_url=self.live_url, vectors=self.rrd_vectors, **options
+                )
+                self._sinks.append(sink)
             except BaseException:
                 self._sinks[0].finish()
                 raise

@@ -1,11 +1,11 @@
 """The Rerun sink: the run as a ``.rrd`` (and optionally a live viewer), and how it is presented.
 
 Entity paths (see "Rerun .rrd" in docs/recording-format.md): ``<stream>/<field>`` scalars (or
-``<stream>/<field>/<part>`` where the run's views split an array field), ``vectors/<name>`` the raw
-vector, ``vectors/<name>/norm`` its L2 norm, ``lines/<entity>`` the constant lines of the plot
-that draws ``<entity>`` first, ``events`` and ``run/metadata``. :func:`blueprint` lays out the
-run's :class:`~telemetry.layout.RunViews`; :func:`metadata_markdown` is the config tab. ``rerun``
-is imported only when a sink is made.
+``<stream>/<field>/<part>`` where the run's views split an array field), ``vectors/<name>/norm``
+a vector's L2 norm (``vectors/<name>`` the raw vector, with ``vectors=True``), ``lines/<entity>``
+the constant lines of the plot that draws ``<entity>`` first, ``events`` and ``run/metadata``.
+:func:`blueprint` lays out the run's :class:`~telemetry.layout.RunViews`; :func:`metadata_markdown`
+is the config tab. ``rerun`` is imported only when a sink is made.
 """
 
 from __future__ import annotations
@@ -135,17 +135,26 @@ def blueprint(run: RunSpec):
 
 
 class RerunSink(Sink):
-    """Writes the ``.rrd`` (and streams to ``live_url``, a Rerun gRPC URL, if given)."""
+    """Writes the ``.rrd`` (and streams to ``live_url``, a Rerun gRPC URL, if given): every step
+    stream, each vector's L2 norm, the events and the config; the raw vectors too with ``vectors``."""
 
     name = "rrd"
 
     def __init__(
-        self, path: Path, run: RunSpec, *, overwrite: bool, queue_size: int, live_url: str | None = None
+        self,
+        path: Path,
+        run: RunSpec,
+        *,
+        overwrite: bool,
+        queue_size: int,
+        live_url: str | None = None,
+        vectors: bool = False,
     ) -> None:
         super().__init__(path, queue_size)
         import rerun as rr
 
         self.rr = rr
+        self.vectors = vectors
         open_new(path, overwrite).close()  # claim the path with the same no-overwrite rule
         self.rec = rr.RecordingStream(run.application_id, recording_id=run.run_id)
         layout = blueprint(run)
@@ -221,21 +230,22 @@ class RerunSink(Sink):
             if block.count:
                 self._write_steps(stream, block)
         self._write_lines(batch)
-        if batch.vectors:
-            import pyarrow as pa
         for block in batch.vectors:
             n = block.count
             # A fresh, aligned copy: Rerun aliases buffers, and arrow aborts the process on a float32
             # buffer at the records' unaligned offsets (ascontiguousarray would not copy a single row).
             matrix = np.array(block.values[:n], dtype=np.float32, copy=True)
-            offsets = np.arange(0, matrix.size + 1, matrix.shape[1], dtype=np.int32)
-            values = pa.ListArray.from_arrays(pa.array(offsets), pa.array(matrix.ravel()))
             times = self._time_columns(
                 block.steps[:n], block.episodes[:n], block.sim_times[:n], block.log_ns[:n]
             )
-            rec.send_columns(
-                vector_entity(block.name), indexes=times, columns=rr.AnyValues.columns(values=values)
-            )
+            if self.vectors:
+                import pyarrow as pa
+
+                offsets = np.arange(0, matrix.size + 1, matrix.shape[1], dtype=np.int32)
+                values = pa.ListArray.from_arrays(pa.array(offsets), pa.array(matrix.ravel()))
+                rec.send_columns(
+                    vector_entity(block.name), indexes=times, columns=rr.AnyValues.columns(values=values)
+                )
             norms = np.linalg.norm(matrix.astype(np.float64), axis=1)
             norms = rr.Scalars.columns(scalars=norms)
             rec.send_columns(norm_entity(block.name), indexes=times, columns=norms)

@@ -262,10 +262,32 @@ def test_rerun_verifies_the_rrd_and_converts_the_mcap(run, tmp_path):
     assert stats.returncode == 0
 
 
-def test_rrd_holds_the_streams_losslessly(run):
+def test_rrd_holds_the_vector_norms_not_the_raw_vectors_by_default(run):
     import rerun as rr
 
-    path, v = run
+    path, _ = run
+    store = rr.chunk.RrdReader(str(path.with_suffix(".rrd"))).store()
+    names = {str(c.entity_path) for c in store.stream()}
+    assert "/vectors/actor/norm" in names and "/vectors/actor" not in names
+    import pyarrow as pa
+
+    chunks = store.stream().filter(content="/vectors/actor/norm", is_static=False)
+    batches = [c.to_record_batch() for c in chunks]
+    table = pa.Table.from_batches(batches)
+    scalars = next(n for n in table.column_names if "scalars" in n.lower())
+    norms = dict(zip(table.column("step").to_pylist(), table.column(scalars).to_pylist()))
+    with open_recording(path) as rec:
+        steps, matrix = rec.vectors("actor")
+    finite = np.isfinite(matrix).all(axis=1)
+    expected = np.linalg.norm(matrix[finite].astype(np.float64), axis=1)
+    np.testing.assert_allclose([norms[s][0] for s in steps[finite]], expected, rtol=1e-12)
+
+
+def test_rrd_holds_the_raw_vectors_losslessly_when_asked(tmp_path):
+    import rerun as rr
+
+    path = tmp_path / "run.mcap"
+    v = _write_run(path, rrd_vectors=True)
     reader = rr.chunk.RrdReader(str(path.with_suffix(".rrd")))
     store = reader.store()
     batches = [c.to_record_batch() for c in store.stream().filter(content="/vectors/actor", is_static=False)]
@@ -287,7 +309,9 @@ _SINGLE_VECTOR_HANDOFFS = """
 import sys
 import numpy as np
 from telemetry import FieldSpec, Recorder
-rec = Recorder(sys.argv[1], rrd_path=sys.argv[1] + ".rrd", weights_every=1, flush_interval=0.0)
+rec = Recorder(
+    sys.argv[1], rrd_path=sys.argv[1] + ".rrd", weights_every=1, flush_interval=0.0, rrd_vectors=True
+)
 rec.add_step_stream("train", [FieldSpec("x")])
 rec.add_vector_stream("w", 5)
 rec.start()
