@@ -4,8 +4,9 @@ This follows CleanRL's ``td3_continuous_action.py`` (https://docs.cleanrl.dev/rl
 two-input Q networks and an actor with ``action_scale``/``action_bias`` buffers (256-unit ReLU MLPs),
 twin critics, target networks with Polyak averaging, a replay buffer, Gaussian exploration noise,
 target policy smoothing and a delayed policy update. Its only additions for rl-landscape are the
-lines marked ``# rl-landscape``: an ``ActorCriticRecorder`` around the loop and one
-``rec.record(...)`` per step. Then::
+lines marked ``# rl-landscape``: the import, an ``--out`` option, an ``ActorCriticRecorder`` around
+the loop and one ``rec.record(...)`` per step (and three lines that let ``LANDSCAPE_STEPS`` shorten
+the run for the README's test, :mod:`agents.budget`). Then::
 
     python examples/td3_pendulum.py --total-timesteps 20000 --out runs/td3.mcap
     landscape analyze runs/td3.mcap
@@ -31,6 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
 
+from agents.budget import STEPS_VAR, capped  # rl-landscape (the README's test)
 from agents.recorder import ActorCriticRecorder  # rl-landscape
 
 
@@ -87,7 +89,11 @@ def parse_args() -> Args:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=field.default)
         else:
             parser.add_argument(flag, type=type(field.default), default=field.default)
-    return Args(**vars(parser.parse_args()))
+    args = Args(**vars(parser.parse_args()))
+    # rl-landscape: LANDSCAPE_STEPS (agents.budget) shortens the run, as the README's test does
+    args.total_timesteps = capped(args.total_timesteps, STEPS_VAR)
+    args.learning_starts = min(args.learning_starts, args.total_timesteps // 2)
+    return args
 
 
 def make_env(env_id, seed):

@@ -1,14 +1,14 @@
-"""Command-line helpers every ``landscape`` subcommand shares (standard library only).
-
-Each package keeps its own subcommand (``dynamics/cli.py``, ``agents/cli.py``, ...); they all take
-their argument types and their one usage error from here, so the rules are written once.
-"""
+"""Command-line helpers every ``landscape`` subcommand shares (standard library only): argument
+types, the one usage error and the training length the environment may cap, written once."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-__all__ = ["UsageError", "parse_seeds", "positive_int"]
+from agents.budget import EPISODES_VAR, STEPS_VAR, capped
+
+__all__ = ["UsageError", "parse_seeds", "positive_int", "training_length"]
 
 
 class UsageError(ValueError):
@@ -47,3 +47,19 @@ def positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
     return value
+
+
+def training_length(episodes: int, steps: int) -> tuple[int, int]:
+    """``(episodes, steps per episode)`` as capped by ``LANDSCAPE_EPISODES`` / ``LANDSCAPE_STEPS``
+    (:mod:`agents.budget`), saying so on stderr when a cap shortens them."""
+    try:
+        short = capped(episodes, EPISODES_VAR), capped(steps, STEPS_VAR)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if short != (episodes, steps):
+        print(
+            f"note: {EPISODES_VAR}/{STEPS_VAR} cap the runs at {short[0]} episodes × {short[1]} steps "
+            f"(asked: {episodes} × {steps})",
+            file=sys.stderr,
+        )
+    return short

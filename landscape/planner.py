@@ -14,7 +14,23 @@ from collections.abc import Hashable, Sequence
 from agents.config import ADHDPConfig
 from agents.learners import learner_kind
 
-__all__ = ["group_size", "lockstep_groups", "lockstep_key"]
+__all__ = [
+    "CHECKPOINTS_PER_RUN",
+    "MAX_WEIGHTS_EVERY",
+    "checkpoint_stride",
+    "group_size",
+    "lockstep_groups",
+    "lockstep_key",
+]
+
+#: Strided weight checkpoints a run records by default (besides one at every episode end), at most
+#: :data:`MAX_WEIGHTS_EVERY` steps apart: a paper-length run (100 × 5000 steps) keeps one every 500.
+CHECKPOINTS_PER_RUN, MAX_WEIGHTS_EVERY = 250, 500
+
+
+def checkpoint_stride(episodes: int, steps: int) -> int:
+    """The default weight-vector stride of a run of ``episodes`` × ``steps`` (study and sweep)."""
+    return max(1, min(MAX_WEIGHTS_EVERY, episodes * steps // CHECKPOINTS_PER_RUN))
 
 
 def lockstep_key(config: ADHDPConfig) -> tuple:

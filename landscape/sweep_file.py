@@ -10,8 +10,8 @@ A sweep file is TOML. Every key is optional except that there must be at least o
     [train]                 # training length of every trial (as `landscape train`)
     episodes = 100          # episodes per run (default 100)
     steps = 5000            # steps per episode (default 5000)
-    weights_every = 100     # weight-vector stride (default: about 1000 checkpoints per run, as the study)
-    rrd = true              # also write the run's Rerun .rrd (default true)
+    weights_every = 100     # weight-vector stride (default: about 250 checkpoints per run, as the study)
+    rrd = true              # also write each trial's own Rerun .rrd (default false: sweep.rrd has the views)
 
     [analysis]              # analysis of every trial (as `landscape analyze`)
     resolution = 41         # grid points per axis, odd
@@ -50,7 +50,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.config import VARIANTS, ADHDPConfig
-from landscape.args import UsageError, parse_seeds
+from landscape.args import UsageError, parse_seeds, training_length
+from landscape.planner import checkpoint_stride
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -65,8 +66,6 @@ TOP_KEYS = {"variants", "seeds", "train", "analysis", "grid", "trial", "resource
 #: Trials one Ray task trains in lockstep at most, by default: the learner's agent-steps/s on one CPU
 #: grow with K up to about here, not beyond (benchmarks/sweep_bench.py measures K = 1, 2, 4, 8).
 LOCKSTEP = 8
-#: Study-like default stride: about this many strided checkpoints per run, at most every 500 steps.
-_CHECKPOINTS_PER_RUN, _MAX_WEIGHTS_EVERY = 1000, 500
 
 
 @dataclass(frozen=True)
@@ -77,16 +76,18 @@ class TrainSettings:
     episodes: int = 100
     #: Steps per episode.
     steps: int = 5000
-    #: Weight vectors every this many steps (None: about 1000 checkpoints per run).
+    #: Weight vectors every this many steps (None: :func:`landscape.planner.checkpoint_stride`, as the
+    #: study).
     weights_every: int | None = None
-    #: Also write the run's Rerun .rrd.
-    rrd: bool = True
+    #: Also write each trial's own Rerun .rrd (the viewer's copy of its MCAP; the sweep's views are
+    #: in sweep.rrd).
+    rrd: bool = False
 
     @property
     def stride(self) -> int:
         if self.weights_every is not None:
             return self.weights_every
-        return max(1, min(_MAX_WEIGHTS_EVERY, self.episodes * self.steps // _CHECKPOINTS_PER_RUN))
+        return checkpoint_stride(self.episodes, self.steps)
 
 
 @dataclass(frozen=True)
@@ -292,6 +293,8 @@ def parse_sweep(data: dict) -> Sweep:
     if unknown:
         raise UsageError(f"{unknown[0]}: unknown key; choose from {', '.join(sorted(TOP_KEYS))}")
     train = _settings(TrainSettings, data.get("train", {}), "train")
+    episodes, steps = training_length(train.episodes, train.steps)
+    train = dataclasses.replace(train, episodes=episodes, steps=steps)
     analysis = _settings(AnalysisSettings, data.get("analysis", {}), "analysis")
     resources = _settings(Resources, data.get("resources", {}), "resources")
     # What makes a run and its analysis what they are: part of every configuration's id.

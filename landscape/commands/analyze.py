@@ -161,12 +161,14 @@ def run_analyze(args: argparse.Namespace) -> int:
         from landscape.ray_analysis import analyse_file_on_ray
 
         analyse = functools.partial(analyse_file_on_ray, address=args.address)
+    from landscape.outputs import written_summary
+
     t0 = time.perf_counter()
     result, out = analyse(args.run, args.output, options, force=args.force)
     print(f"analysed {args.run} in {time.perf_counter() - t0:.1f} s")
     for line in summary_lines(result):
         print(line)
-    print(f"wrote {out}, {out.with_suffix('.npz')}, {out.with_suffix('.md')}")
+    print(written_summary([out, out.with_suffix(".npz"), out.with_suffix(".md")]))
     run_rrd = args.run.with_suffix(".rrd")  # the training run's own, when it was recorded
     print(f"open with: rerun {run_rrd} {out}" if run_rrd.exists() else f"open with: rerun {out}")
     return 0

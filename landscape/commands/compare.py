@@ -45,6 +45,7 @@ def run_compare(args: argparse.Namespace) -> int:
 
     from analysis.compare import CompareOptions
     from landscape.compare import compare_files, output_paths
+    from landscape.outputs import written_summary
     from landscape.reports.analysis import fmt
     from landscape.views.compare import TITLES
 
@@ -66,6 +67,6 @@ def run_compare(args: argparse.Namespace) -> int:
         )
         print(f"  {TITLES[network].lower():<18} interpolation barrier: {barriers}")
     rrd, npz, md = output_paths(out)
-    print(f"wrote {rrd}, {npz}, {md}")
+    print(written_summary([rrd, npz, md]))
     print(f"open with: rerun {rrd}")
     return 0

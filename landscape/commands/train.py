@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 from agents.config import DEFAULT_VARIANTS, VARIANTS
-from landscape.args import UsageError, parse_seeds, positive_int
-from telemetry import DEFAULT_WEIGHTS_EVERY
+from landscape.args import UsageError, parse_seeds, positive_int, training_length
+from landscape.planner import CHECKPOINTS_PER_RUN, MAX_WEIGHTS_EVERY, checkpoint_stride
 
 
 def parse_variants(text: str) -> list[str]:
@@ -41,8 +41,9 @@ def add_train(sub: argparse._SubParsersAction):
     p.add_argument(
         "--weights-every",
         type=positive_int,
-        default=DEFAULT_WEIGHTS_EVERY,
-        help=f"record weight vectors every N steps and at each episode end (default {DEFAULT_WEIGHTS_EVERY})",
+        default=None,
+        help="record weight vectors every N steps and at each episode end (default: about "
+        f"{CHECKPOINTS_PER_RUN} per run, at most every {MAX_WEIGHTS_EVERY} steps)",
     )
     p.add_argument("--no-rrd", action="store_true", help="write MCAP only, no Rerun .rrd")
     p.add_argument("--force", action="store_true", help="overwrite existing recordings")
@@ -52,6 +53,7 @@ def add_train(sub: argparse._SubParsersAction):
 
 def run_train(args: argparse.Namespace) -> int:
     from agents.train import format_summary, output_paths, train_agents
+    from landscape.outputs import written_summary
 
     variants = parse_variants(args.variant)
     if args.seed is not None and args.seeds is not None:
@@ -61,15 +63,18 @@ def run_train(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds) if args.seeds is not None else [0 if args.seed is None else args.seed]
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"{args.out}: exists and is not a directory")
+    episodes, steps = training_length(args.episodes, args.steps)
     agents = output_paths(args.out, [VARIANTS[v] for v in variants], seeds)
     summaries = train_agents(
         agents,
-        episodes=args.episodes,
-        steps=args.steps,
-        weights_every=args.weights_every,
+        episodes=episodes,
+        steps=steps,
+        weights_every=args.weights_every or checkpoint_stride(episodes, steps),
         rrd=not args.no_rrd,
         force=args.force,
         progress=not args.no_progress,
     )
     print(format_summary(summaries))
+    written = [a.path for a in agents] + ([] if args.no_rrd else [a.path.with_suffix(".rrd") for a in agents])
+    print(written_summary([p for p in written if p.exists()]))
     return 0
