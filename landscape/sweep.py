@@ -10,13 +10,17 @@ Layout of the output folder ``DIR``::
     DIR/<trial-id>/run.analysis.rrd, .npz, .md    as `landscape analyze` writes them
     DIR/<trial-id>/attempts     one line per attempt (so attempts are counted across worker deaths)
     DIR/<trial-id>/lock         locked (``flock``) by the process training and analysing the trial
-    DIR/<trial-id>/partial-N/   files an earlier, unfinished attempt left (its MCAP recovered beside)
+    DIR/<trial-id>/partial/attempt-N.mcap   the recording of the last unfinished attempt (N), made
+                                complete (recovered; ``attempt-N.torn.mcap`` where it could not be)
 
 A group is up to ``[resources] lockstep`` trials that can share a lockstep (the same network size and
 torque limit; the training settings are the sweep's), fewer where that keeps every worker busy
 (:func:`lockstep_size`). Each trial's files and numbers are those it gets trained alone; its manifest
 record names the trials it shared its lockstep with (``lockstep_with``). A worker killed mid-group
-retries the whole group, each trial's partial files set aside in its own ``partial-N/``.
+retries the whole group. A retried trial keeps one partial recording, that of its most recent
+unfinished attempt (:func:`_set_aside`: recovered, the torn original and the attempt's other files
+removed, an older partial replaced); its record's ``partial`` says where it is and which attempt it
+came from.
 
 While a process writes a trial's folder it holds an exclusive ``flock`` on ``lock`` there (the kernel
 releases it when that process ends, killed or not): ``--resume`` and ``--force`` refuse a folder in
@@ -103,22 +107,75 @@ def trial_spec(sweep: Sweep, trial: Trial, out: Path) -> dict:
     }
 
 
-def _set_aside(trial_dir: Path, attempt: int) -> Path | None:
-    """Move what an unfinished attempt left into ``partial-<attempt>/`` and recover its MCAP there
-    (a killed writer leaves no footer), so a retry never overwrites it."""
+#: A trial's folder of the partial recording its last unfinished attempt left (:func:`_set_aside`).
+PARTIAL = "partial"
+
+
+def _set_aside(trial_dir: Path, attempt: int) -> dict | None:
+    """Keep the recording an unfinished attempt (number ``attempt``) left as
+    ``partial/attempt-<attempt>.mcap``, complete (a killed writer leaves no footer: it is recovered,
+    and the torn file removed; where it cannot be, the torn file is kept as ``attempt-N.torn.mcap``),
+    in place of any older partial; the attempt's other files (its .rrd, a half-written analysis) are
+    removed, so that a retry starts clean. Returns the partial's record (:func:`_partial_record`; the
+    older one's where this attempt left no recording, or an empty one), None if there is none."""
     leftovers = [p for p in trial_dir.iterdir() if p.is_file() and p.name not in ("attempts", LOCK)]
-    if not leftovers:
-        return None
+    mcap, reason = trial_dir / "run.mcap", None
+    if mcap.is_file() and mcap.stat().st_size > 0:  # an empty one holds nothing: removed
+        partial = trial_dir / PARTIAL
+        partial.mkdir(exist_ok=True)
+        kept, reason = _salvage(mcap, partial / f"attempt-{attempt}.mcap")
+        if kept is None:  # nothing to recover from: kept as it is
+            kept = partial / f"attempt-{attempt}.torn.mcap"
+            os.replace(mcap, kept)
+        for path in partial.iterdir():  # an older attempt's partial (or a recovery killed midway)
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path != kept:
+                path.unlink()
+        for old in trial_dir.glob(f"{PARTIAL}-*"):  # the earlier layout: one partial-N/ per attempt
+            if old.is_dir():
+                shutil.rmtree(old)
+    for path in leftovers:
+        path.unlink(missing_ok=True)
+    record = _partial_record(trial_dir)
+    if record is not None and reason is not None:  # this attempt's, kept torn
+        record["reason"] = f"not recovered: {reason}"
+    return record
+
+
+def _salvage(mcap: Path, dst: Path) -> tuple[Path | None, str | None]:
+    """``mcap`` as a complete recording at ``dst`` (moved if it is complete already, recovered and then
+    removed if not); ``(dst, None)``, or ``(None, why)`` with ``mcap`` left in place where it cannot be
+    (e.g. killed before its header was written)."""
+    from telemetry import open_recording
     from telemetry.recovery import recover_recording
 
-    partial = trial_dir / f"partial-{attempt}"
-    partial.mkdir(exist_ok=True)
-    for path in leftovers:
-        os.replace(path, partial / path.name)
-    if (partial / "run.mcap").exists():
-        with contextlib.suppress(Exception):  # nothing recoverable (e.g. killed before the header)
-            recover_recording(partial / "run.mcap", partial / "run.recovered.mcap")
-    return partial
+    try:
+        with open_recording(mcap, salvage=False):
+            pass
+    except Exception:  # torn (no footer), as a killed writer leaves it: recovered
+        try:
+            recover_recording(mcap, dst, overwrite=True)
+        except Exception as exc:
+            return None, first_line(exc)
+        mcap.unlink()
+    else:  # finished (the attempt was killed in its analysis): as it is
+        os.replace(mcap, dst)
+    return dst, None
+
+
+def _partial_record(trial_dir: Path) -> dict | None:
+    """Where ``trial_dir``'s partial recording is (relative to the sweep's folder), the attempt it came
+    from and whether it is a complete recording (False: kept torn); None if it has none."""
+    for path in sorted((trial_dir / PARTIAL).glob("attempt-*.mcap")):
+        number = path.name.removeprefix("attempt-").split(".")[0]
+        if number.isdigit():
+            return {
+                "path": f"{trial_dir.name}/{PARTIAL}/{path.name}",
+                "attempt": int(number),
+                "complete": not path.name.endswith(".torn.mcap"),
+            }
+    return None
 
 
 def run_trial(spec: dict) -> dict:
@@ -256,7 +313,7 @@ def _start_attempt(spec: dict) -> dict:
     record = {"id": spec["id"], "attempts": attempts, "started": time.time(), "pid": os.getpid()}
     partial = _set_aside(trial_dir, attempts - 1)
     if partial is not None:
-        record["partial"] = partial.name
+        record["partial"] = partial
     return record
 
 
@@ -359,9 +416,10 @@ def verify_trial(out: Path, record: dict) -> str | None:
 # The driver
 
 
-def _prepare_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict:
-    """The manifest to continue from: refuses a changed sweep file (unless ``force``) and a finished
-    or foreign folder; ``force`` removes the previous sweep's trial folders first."""
+def _check_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict | None:
+    """The manifest to continue from (None: start afresh); refuses a changed sweep file (unless
+    ``force``: then the previous sweep is to be removed, :func:`_prepare_out`) and a finished or foreign
+    folder. Changes nothing."""
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a directory")
     for trial_dir in sorted(out.iterdir()) if out.exists() else ():
@@ -372,16 +430,7 @@ def _prepare_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict:
                 "again"
             )
     manifest = read_manifest(out) if out.exists() else None
-    if manifest is not None and force:
-        for trial_id in manifest["trials"]:
-            if trial_id and "/" not in trial_id and (out / trial_id).is_dir():
-                shutil.rmtree(out / trial_id)
-        from landscape.views.sweep import SWEEP_RRD
-
-        for name in (MANIFEST, REPORT, SWEEP_RRD):
-            (out / name).unlink(missing_ok=True)
-        manifest = None
-    elif manifest is not None:
+    if manifest is not None and not force:
         if manifest.get("sweep_hash") != sweep.hash:
             raise UsageError(
                 f"{out}: holds a different sweep (the sweep file changed); use another --out, or --force "
@@ -389,10 +438,25 @@ def _prepare_out(sweep: Sweep, out: Path, resume: bool, force: bool) -> dict:
             )
         if not resume:
             raise UsageError(f"{out}: holds this sweep already; --resume finishes it, --force starts over")
-    elif out.exists() and any(out.iterdir()) and not force:
+    elif manifest is None and out.exists() and any(out.iterdir()) and not force:
         raise UsageError(f"{out}: not empty and not a sweep folder; refusing to write into it (use --force)")
+    return manifest
+
+
+def _prepare_out(sweep: Sweep, out: Path, previous: dict | None, force: bool) -> dict:
+    """The manifest to continue from (:func:`_check_out`'s ``previous``), ``out`` created; ``force``
+    removes the previous sweep's trial folders and files first."""
+    if previous is not None and force:
+        for trial_id in previous["trials"]:
+            if trial_id and "/" not in trial_id and (out / trial_id).is_dir():
+                shutil.rmtree(out / trial_id)
+        from landscape.views.sweep import SWEEP_RRD
+
+        for name in (MANIFEST, REPORT, SWEEP_RRD):
+            (out / name).unlink(missing_ok=True)
+        previous = None
     out.mkdir(parents=True, exist_ok=True)
-    return manifest or {"sweep_hash": sweep.hash, "sweep": sweep.canonical, "trials": {}}
+    return previous or {"sweep_hash": sweep.hash, "sweep": sweep.canonical, "trials": {}}
 
 
 def run_sweep(
@@ -412,10 +476,12 @@ def run_sweep(
     ``num_cpus`` sizes a local cluster (default: the machine's); ``crash_first_attempt`` makes each
     group's first attempt kill its worker (tests)."""
     t_start = time.perf_counter()
-    manifest = _prepare_out(sweep, out, resume, force)
-    ray = start_ray(address, num_cpus, hint=INSTALL_HINT)  # trials pass small records: the default store
+    previous = _check_out(sweep, out, resume, force)
+    # trials pass small records: the default store; nothing written (or removed) until it is up
+    ray = start_ray(address, num_cpus, hint=INSTALL_HINT)
     root = out.absolute()  # the workers' own working directory is not this process's
     try:
+        manifest = _prepare_out(sweep, out, previous, force)
         todo = []
         for trial in sweep.trials:
             record = manifest["trials"].get(trial.id)
@@ -498,7 +564,12 @@ def _outcome(ray, ref, out: Path, group: list[Trial]) -> list[dict]:
         reason = first_line(exc)
         failure = {"status": "failed", "reason": f"{type(exc).__name__}: {reason}"}
         lockstep = [t.id for t in group]
-        return [failure | {"attempts": _attempts(out / t.id), "lockstep_with": lockstep} for t in group]
+        records = [failure | {"attempts": _attempts(out / t.id), "lockstep_with": lockstep} for t in group]
+        for trial, record in zip(group, records):
+            partial = _partial_record(out / trial.id)
+            if partial is not None:
+                record["partial"] = partial
+        return records
 
 
 def _attempts(trial_dir: Path) -> int:

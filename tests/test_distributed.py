@@ -103,15 +103,20 @@ def test_an_address_without_a_cluster_is_one_line_and_writes_nothing(run, tmp_pa
     if address == "auto" and _a_ray_cluster_runs():
         pytest.skip("a Ray cluster runs on this machine: `auto` would join it")
     address = f"127.0.0.1:{_closed_port()}" if address == "closed port" else address
+    beside_run = sorted(run.parent.iterdir())
     for args in (
         ["analyze", run, "-o", tmp_path / "x.rrd", "--ray", "--address", address],
+        ["analyze", run, "--ray", "--address", address],  # the outputs' default place: beside the run
         ["sweep", ROOT / "examples" / "sweep.toml", "--out", tmp_path / "sweep", "--address", address],
+        ["sweep", ROOT / "examples" / "sweep.toml", "--out", tmp_path / "a" / "b", "--address", address],
     ):
         out = cli(*args)
         assert out.returncode == 2, out.stderr
         err = out.stderr.strip().splitlines()
         assert len(err) == 1 and f"--address {address}" in err[0] and "Traceback" not in out.stderr, err
-    assert not (tmp_path / "x.rrd").exists() and not list((tmp_path / "sweep").glob("*"))
+    # a refused start leaves nothing new: no output file, no --out folder (nor its parents)
+    assert list(tmp_path.iterdir()) == []
+    assert sorted(run.parent.iterdir()) == beside_run
 
 
 @pytest.mark.parametrize(

@@ -124,22 +124,33 @@ analyse_file({str(mcap)!r}, options=AnalysisOptions(resolution=5, samples=64, pr
 
 
 @pytest.mark.slow
-def test_resume_reruns_only_the_trials_whose_files_are_gone_grouped_anew(swept):
+def test_resume_reruns_only_the_trials_whose_files_are_gone_grouped_anew(swept, capsys):
     path, out = swept
     before = _manifest(out)["trials"]
     victims = [sorted(before)[0], sorted(before)[-1]]  # one trial of each lockstep group
     assert before[victims[0]]["lockstep_with"] != before[victims[1]]["lockstep_with"]
     (out / victims[0] / "run.analysis.npz").unlink()
     (out / victims[1] / "run.mcap").unlink()
+    capsys.readouterr()
     # one worker: the two left train as one new group (of two configurations)
     assert _sweep(str(path), "--out", str(out), "--resume", "--max-parallel", "1") == 0
+    printed = capsys.readouterr().out
     after = _manifest(out)["trials"]
     for victim in victims:
         assert after[victim]["status"] == "finished"
         assert after[victim]["attempts"] == 2  # one more line in its attempts log
         assert sorted(after[victim]["lockstep_with"]) == sorted(victims)
-        assert (out / victim / "partial-1" / "run.analysis.rrd").is_file()  # the old files kept
         assert (out / victim / "run.analysis.npz").is_file()
+    # the first victim's recording was complete: kept as its partial, the rest of attempt 1 removed
+    partial = out / victims[0] / "partial" / "attempt-1.mcap"
+    assert after[victims[0]]["partial"] == {
+        "path": f"{victims[0]}/partial/attempt-1.mcap",
+        "attempt": 1,
+        "complete": True,
+    }
+    assert [p.name for p in partial.parent.iterdir()] == [partial.name]
+    assert f"{victims[0]}: finished on attempt 2; attempt 1's salvaged recording: {partial}" in printed
+    assert "partial" not in after[victims[1]] and not (out / victims[1] / "partial").exists()
     for trial_id in before:
         if trial_id not in victims:
             assert after[trial_id]["started"] == before[trial_id]["started"], trial_id
@@ -227,11 +238,79 @@ def test_a_worker_killed_mid_group_retries_the_group_and_keeps_each_partial_reco
     for record in result.records.values():
         assert record["status"] == "finished" and record["attempts"] == 2, record
         assert sorted(record["lockstep_with"]) == sorted(result.records)
-        partial = out / record["id"] / "partial-1"
-        assert record["partial"] == "partial-1" and (partial / "run.mcap").is_file()
+        trial = out / record["id"]
+        assert record["partial"] == {
+            "path": f"{record['id']}/partial/attempt-1.mcap",
+            "attempt": 1,
+            "complete": True,
+        }
+        # one partial, complete; the torn original and attempt 1's other files gone
+        assert [p.name for p in (trial / "partial").iterdir()] == ["attempt-1.mcap"]
+        assert sorted(p.name for p in trial.iterdir() if p.is_dir()) == ["partial"]
+        assert not list(trial.rglob("*recovered*"))
         # Killed before its first chunk was flushed: the recovery is the header and what it states.
-        with open_recording(partial / "run.recovered.mcap", salvage=False) as rec:
-            assert rec.verify() >= 0  # opening without salvage is the check: it raises on a torn file
+        _assert_complete(trial / "partial" / "attempt-1.mcap")
+
+
+def _assert_complete(path: Path) -> None:
+    """``path`` is a complete recording: ours opens it without salvage, mcap's reader finds its summary
+    and reads every message with its CRCs checked."""
+    from mcap.reader import make_reader
+
+    with open_recording(path, salvage=False) as rec:
+        assert rec.verify() >= 0
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_summary() is not None
+        for _ in reader.iter_messages():
+            pass
+
+
+def _torn_recording(path: Path, steps: int) -> None:
+    """A recording of ``steps`` steps cut short inside its data, as a killed writer leaves it."""
+    from telemetry import FieldSpec, Recorder
+
+    with Recorder(path, weights_every=1, block_rows=16) as rec:
+        rec.add_step_stream("train", [FieldSpec("x")])
+        rec.add_vector_stream("actor", 100)
+        rec.start()
+        for s in range(steps):
+            rec.record_step("train", s, 0, 0.0, x=float(s))
+            rec.record_vector("actor", s, 0, 0.0, np.full(100, s, np.float32))
+    os.truncate(path, path.stat().st_size * 3 // 4)
+
+
+def test_a_retried_trial_keeps_one_partial_the_newest_attempts_recording_made_complete(tmp_path):
+    from landscape.sweep import _set_aside
+
+    trial = tmp_path / "t"
+    trial.mkdir()
+    (trial / "attempts").write_text("1\n2\n3\n4\n5\n")
+    (trial / "lock").touch()
+    (trial / "partial-1").mkdir()  # the earlier layout's folder: replaced too
+    (trial / "partial-1" / "run.mcap").write_bytes(b"old")
+    for attempt, steps in ((1, 200), (2, 300)):
+        _torn_recording(trial / "run.mcap", steps)
+        for name in ("run.rrd", "run.analysis.md"):  # the attempt's other files
+            (trial / name).write_bytes(b"x")
+        record = _set_aside(trial, attempt)
+        partial = trial / "partial" / f"attempt-{attempt}.mcap"
+        assert record == {"path": f"t/partial/attempt-{attempt}.mcap", "attempt": attempt, "complete": True}
+        assert sorted(p.name for p in trial.iterdir()) == ["attempts", "lock", "partial"]
+        assert [p.name for p in partial.parent.iterdir()] == [partial.name]  # the older one replaced
+        _assert_complete(partial)
+        with open_recording(partial, salvage=False) as rec:
+            assert rec.scalars("train")["x"][-1] > steps / 2  # what the torn file held, not a stub
+    # an attempt killed before it recorded anything leaves the partial as it is
+    assert _set_aside(trial, 3) == record
+    (trial / "run.mcap").touch()
+    assert _set_aside(trial, 3) == record and not (trial / "run.mcap").exists()
+    # what cannot be recovered is kept torn, and the record says so
+    (trial / "run.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 5)
+    record = _set_aside(trial, 4)
+    assert record["path"] == "t/partial/attempt-4.torn.mcap" and record["complete"] is False
+    assert record["reason"].startswith("not recovered: ")
+    assert [p.name for p in (trial / "partial").iterdir()] == ["attempt-4.torn.mcap"]
 
 
 def test_a_tuple_field_is_one_list_in_a_trial_and_a_list_of_lists_in_the_grid():

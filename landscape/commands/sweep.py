@@ -59,4 +59,13 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         f"{len(result.ran)} trials run in {result.seconds:.1f} s; {statuses.count('finished')} finished, "
         f"{statuses.count('failed')} failed of {len(statuses)}. Report: {out / 'sweep.md'}"
     )
+    for trial_id in result.ran:  # a retried trial: where its unfinished attempt's recording went
+        record = result.records[trial_id]
+        partial = record.get("partial")
+        if isinstance(partial, dict):
+            kept = "salvaged recording" if partial["complete"] else "torn recording (could not be recovered)"
+            print(
+                f"  {trial_id}: {record['status']} on attempt {record['attempts']}; attempt "
+                f"{partial['attempt']}'s {kept}: {out / partial['path']}"
+            )
     return 0 if "failed" not in statuses else 1
