@@ -7,6 +7,7 @@ study only by a complete new one.
 
 from __future__ import annotations
 
+import io
 import shutil
 import sys
 import tempfile
@@ -200,17 +201,15 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
 
     t0 = time.perf_counter()  # training's time includes the compile, as in one process
     context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
-    episodes_done = context.Queue()
+    messages = context.Queue()  # the workers' episode ends and the lines they print (see _worker)
     total_episodes = len(agents) * train["episodes"]
     bars = dict(disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    training = tqdm(total=total_episodes, unit="episode", desc="training", position=0, **bars)
-    analysing = tqdm(total=len(agents), unit="run", desc="analysing", position=1, **bars)
+    analysing = dict(bars, total=len(agents), unit="run", desc="analysing")
     summaries: list = [None] * len(agents)
     analyses: list = [None] * len(agents)
     train_s = 0.0
-    pool = ProcessPoolExecutor(
-        len(groups), mp_context=context, initializer=_worker, initargs=(episodes_done,)
-    )
+    bar = None
+    pool = ProcessPoolExecutor(len(groups), mp_context=context, initializer=_worker, initargs=(messages,))
     try:
         with sigterm_as_interrupt():
             # Each learner's kernels compiled once, the learners side by side in the workers, before
@@ -223,9 +222,14 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
                 pool.submit(_train_group, [agents[i] for i in group], train): ("train", group)
                 for group in groups
             }
+            # One bar at a time, every other line written above it (two bars at two positions tear
+            # each other and those lines apart, in a terminal and more so in a log file): training's,
+            # with the analyses done so far, then the analyses' once every group has trained.
+            bar = tqdm(total=total_episodes, unit="episode", desc="training", **bars)
+            analysed = 0
             while pending:
                 done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                training.update(_drain(episodes_done))
+                _drain(messages, bar, training=not train_s)
                 for future in done:
                     kind, what = pending.pop(future)
                     if kind == "train":
@@ -234,17 +238,27 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
                             pending[pool.submit(_analyse_run, agents[i].path, options)] = ("analyse", i)
                         if all(s is not None for s in summaries):
                             train_s = time.perf_counter() - t0
+                            _drain(messages, bar, training=True)
+                            bar.update(bar.total - bar.n)  # done (a diverged run ends early)
+                            bar.close()
+                            bar = tqdm(initial=analysed, **analysing)
                     else:
                         analyses[what] = future.result()
-                        analysing.update(1)
+                        analysed += 1
+                        if train_s:
+                            bar.update(1)
+                        else:
+                            bar.set_postfix_str(f"analysed {analysed}/{len(agents)}")
+            _drain(messages, bar, training=False)
     except BaseException:
         for process in list(getattr(pool, "_processes", {}).values()):
             process.terminate()  # SIGTERM: a worker's training finishes its files, as Ctrl-C does
         pool.shutdown(wait=True, cancel_futures=True)
+        _drain(messages, bar, training=False)  # what the workers said as they ended
         raise
     finally:
-        training.close()
-        analysing.close()
+        if bar is not None:
+            bar.close()
     pool.shutdown()
     _print_summaries(summaries, agents, out)
     return analyses, train_s, time.perf_counter() - t0 - train_s
@@ -255,31 +269,57 @@ def _print_summaries(summaries, agents, out: Path) -> None:
     print(format_summary(summaries).replace(str(agents[0].path.parent), str(out)), file=sys.stderr)
 
 
-def _drain(queue) -> int:
+def _drain(queue, bar, training: bool) -> None:
+    """The workers' messages so far: episode ends onto the training ``bar`` (dropped once it is
+    gone, ``training`` False), lines written above ``bar`` (or alone, where there is none)."""
     import queue as queues
 
-    n = 0
+    from tqdm import tqdm
+
     while True:
         try:
-            n += queue.get_nowait()
+            message = queue.get_nowait()
         except queues.Empty:
-            return n
+            return
+        if isinstance(message, str):
+            tqdm.write(message, file=sys.stderr)
+        elif training:
+            bar.update(message)
 
 
-_episodes_done = None  # a worker process's queue of episode ends (see _worker)
+_messages = None  # a worker process's queue to the driver (see _worker)
 
 
-def _worker(episodes_done) -> None:
-    """A study worker process: one thread (it is one of ``workers`` processes), progress to the driver."""
+class _ToDriver(io.TextIOBase):
+    """A study worker's stderr: each line printed (e.g. a run that diverged, a warning) goes to the
+    driver, which writes it above its progress bar, whole."""
+
+    def __init__(self, queue) -> None:
+        self._queue, self._text = queue, ""
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        *lines, self._text = (self._text + text).split("\n")
+        for line in lines:
+            self._queue.put(line)
+        return len(text)
+
+
+def _worker(messages) -> None:
+    """A study worker process: one thread (it is one of ``workers`` processes), progress and the lines
+    it prints to the driver."""
     from analysis.executor import hold_threads
 
-    global _episodes_done
-    _episodes_done = episodes_done
+    global _messages
+    _messages = messages
+    sys.stderr = _ToDriver(messages)
     hold_threads(1)
 
 
 def _episode_ended() -> None:
-    _episodes_done.put(1)
+    _messages.put(1)
 
 
 def _train_group(agents, train: dict) -> list:

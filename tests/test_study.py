@@ -317,3 +317,49 @@ def test_sigterm_ends_a_parallel_study_leaving_the_previous_one_and_no_worker(tm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study"]
     _, alive = psutil.wait_procs(workers, timeout=30)
     assert not alive
+
+
+#: A progress bar's text (``training:  40%|...``), wherever it is in a line.
+BAR = re.compile(r"\w+: +\d+%\|")
+
+
+@pytest.mark.slow
+def test_a_parallel_study_shows_one_bar_at_a_time_and_every_other_line_whole(tmp_path, cli):
+    """Two workers train and analyse at once, stderr no terminal (as in a log file): one bar is live at
+    a time (tqdm's second position moves the cursor, ESC[A, which a log file shows as garbage), and
+    every line printed is a line of its own, never glued to a bar's."""
+    args = ["--variants", "basic,remedy", "--episodes", "1", "--steps", "50", "--resolution", "5"]
+    out = cli("study", *args, "--workers", "2", "--out", tmp_path / "s")
+    assert out.returncode == 0, out.stderr
+    assert "\x1b[" not in out.stderr
+    lines = [line for line in re.split(r"[\r\n]", out.stderr) if line.strip()]
+    bars = [line for line in lines if BAR.search(line)]
+    assert {line.split(":")[0] for line in bars} == {"training", "analysing"}
+    for line in bars:
+        assert len(BAR.findall(line)) == 1 and BAR.match(line), line  # one bar, alone on its line
+    # the training bar closes (at 100 %) before the analysis bar opens: never one between the other's
+    first, last = lines.index(next(b for b in bars if b.startswith("analysing"))), lines.index(bars[-1])
+    assert not any(line.startswith("training") for line in lines[first:last])
+
+
+def test_a_study_workers_lines_reach_the_driver_whole(capsys):
+    import io
+    import queue
+
+    from tqdm import tqdm
+
+    messages = queue.Queue()
+    stderr = run._ToDriver(messages)
+    print("run basic-seed0: diverged", file=stderr)
+    stderr.write("half a ")
+    stderr.write("line\nand the ")
+    assert [messages.get_nowait() for _ in range(messages.qsize())] == [
+        "run basic-seed0: diverged",
+        "half a line",
+    ]
+    messages.put(3)
+    messages.put("a warning")
+    with tqdm(total=10, file=io.StringIO()) as bar:
+        run._drain(messages, bar, training=True)
+        assert bar.n == 3 and messages.empty()
+    assert capsys.readouterr().err == "a warning\n"
