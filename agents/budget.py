@@ -1,10 +1,13 @@
-"""Shortened runs for smoke tests: two environment variables cap how long anything trains.
+"""Shortened runs for smoke tests: environment variables cap how long anything trains and how fine
+the landscapes are.
 
 ``LANDSCAPE_EPISODES=E`` caps the episodes of every ADHDP run (``landscape train``, ``study``,
 ``sweep``) at E; ``LANDSCAPE_STEPS=S`` caps their steps per episode at S, and the total steps of the
-examples (``examples/td3_pendulum.py``) at S. The README's test runs every command of the README
-with both set, so a broken command fails in seconds rather than in hours. Unset (the default), nothing
-is capped; the recorded config says what a run actually did.
+examples (``examples/td3_pendulum.py``) and of a Stable-Baselines3 run recorded by
+:class:`agents.sb3.LandscapeCallback` at S; ``LANDSCAPE_GRID=G`` caps the landscapes' grid points
+per axis at G (odd, ≥ 3) in ``analyze``, ``compare``, ``study`` and ``sweep``. The README's test runs
+every command of the README with them set, so a broken command fails in minutes rather than hours.
+Unset (the default), nothing is capped; the recorded config and the analysis files say what ran.
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ import os
 
 EPISODES_VAR = "LANDSCAPE_EPISODES"
 STEPS_VAR = "LANDSCAPE_STEPS"
+GRID_VAR = "LANDSCAPE_GRID"
 
-__all__ = ["EPISODES_VAR", "STEPS_VAR", "capped"]
+__all__ = ["EPISODES_VAR", "GRID_VAR", "STEPS_VAR", "capped"]
 
 
 def capped(value: int, var: str) -> int:

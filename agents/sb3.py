@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from agents.budget import STEPS_VAR, capped
 from agents.recorder import ActorCriticRecorder
 
 
@@ -96,6 +97,9 @@ class LandscapeCallback(BaseCallback):
         self.path, self.weights_every, self.rrd, self.overwrite = Path(path), weights_every, rrd, overwrite
         self.extra_config = dict(config or {})
         self.recorder: ActorCriticRecorder | None = None
+        #: ``LANDSCAPE_STEPS`` (:mod:`agents.budget`) stops training after this many steps, as SB3 stops
+        #: when a callback returns False (the README's test shortens runs so).
+        self.step_cap = capped(2**62, STEPS_VAR)
 
     # --- SB3 hooks ---------------------------------------------------------------------------------
 
@@ -163,7 +167,7 @@ class LandscapeCallback(BaseCallback):
             critic_value=critic_value,
             entropy_coef=None if self.recorder.policy_distribution is None else self._entropy_coefficient(),
         )
-        return True
+        return self.num_timesteps < self.step_cap
 
     def _on_training_end(self) -> None:
         self.close()

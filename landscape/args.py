@@ -6,9 +6,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from agents.budget import EPISODES_VAR, STEPS_VAR, capped
+from agents.budget import EPISODES_VAR, GRID_VAR, STEPS_VAR, capped
 
-__all__ = ["UsageError", "parse_seeds", "positive_int", "training_length"]
+__all__ = ["UsageError", "grid_resolution", "parse_seeds", "positive_int", "training_length"]
 
 
 class UsageError(ValueError):
@@ -60,6 +60,21 @@ def training_length(episodes: int, steps: int) -> tuple[int, int]:
         print(
             f"note: {EPISODES_VAR}/{STEPS_VAR} cap the runs at {short[0]} episodes × {short[1]} steps "
             f"(asked: {episodes} × {steps})",
+            file=sys.stderr,
+        )
+    return short
+
+
+def grid_resolution(resolution: int) -> int:
+    """Grid points per axis as capped by ``LANDSCAPE_GRID`` (:mod:`agents.budget`; odd, at least 3)."""
+    try:
+        short = capped(resolution, GRID_VAR)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if short != resolution:
+        short = max(3, short - (1 - short % 2))  # odd
+        print(
+            f"note: {GRID_VAR} caps the grids at {short} points per axis (asked: {resolution})",
             file=sys.stderr,
         )
     return short

@@ -19,7 +19,7 @@ from agents.config import VARIANTS
 from agents.train import format_summary, output_paths, train_agents
 from analysis.run import AnalysisOptions, RunAnalysis, analyse
 from landscape.args import UsageError
-from landscape.planner import lockstep_groups, lockstep_key
+from landscape.planner import checkpoint_stride, lockstep_groups, lockstep_key
 from landscape.reports.study import report
 from landscape.study_result import StudyResult, StudyRun
 from landscape.views.study import write_study_rrd
@@ -31,8 +31,6 @@ STUDY_FILES = ("study.rrd", "report.md")
 SPAWN_HOST, SPAWN_PORT = "127.0.0.1", 9876
 #: How long ``--spawn`` waits for the viewer to accept connections.
 SPAWN_TIMEOUT_S = 10.0
-#: About this many strided checkpoints per run (plus one per episode end), at most every 500 steps.
-CHECKPOINTS_PER_RUN, MAX_WEIGHTS_EVERY = 1000, 500
 
 
 class ViewerError(UsageError):
@@ -57,11 +55,6 @@ def previous_study(out: Path) -> bool:
     return out.exists() and (any((out / f).exists() for f in STUDY_FILES) or any(out.glob("*.mcap")))
 
 
-def weights_every(episodes: int, steps: int) -> int:
-    """The vector stride that gives about :data:`CHECKPOINTS_PER_RUN` strided checkpoints."""
-    return max(1, min(MAX_WEIGHTS_EVERY, episodes * steps // CHECKPOINTS_PER_RUN))
-
-
 def run_study(
     variants: list[str],
     seeds: list[int],
@@ -74,9 +67,11 @@ def run_study(
     spawn: bool = False,
     progress: bool = True,
     workers: int = 1,
+    rrd: bool = False,
 ) -> StudyResult:
     """Train, analyse and report into ``out``; returns where everything went. ``workers``: processes
-    that train lockstep groups and analyse in parallel (:func:`study_groups`; 1: all here)."""
+    that train lockstep groups and analyse in parallel (:func:`study_groups`; 1: all here). ``rrd``:
+    also each run's own ``.rrd`` beside its MCAP (always with ``spawn``: the live stream is its copy)."""
     if out.exists() and not out.is_dir():
         raise RecordingExistsError(out, "exists and is not a directory")
     if previous_study(out) and not force:
@@ -86,7 +81,9 @@ def run_study(
     work = Path(tempfile.mkdtemp(prefix=out.name + ".partial-", dir=out.parent))
     try:
         options = analysis or AnalysisOptions()
-        result = _build(variants, seeds, episodes, steps, work, out, options, progress, live_url, workers)
+        result = _build(
+            variants, seeds, episodes, steps, work, out, options, progress, live_url, workers, rrd or spawn
+        )
         if out.exists():  # replace the previous study only now that the new one is complete
             old = out.with_name(out.name + ".old")
             shutil.rmtree(old, ignore_errors=True)
@@ -120,7 +117,7 @@ def _spawn_viewer() -> str:
 
 
 def _build(
-    variants, seeds, episodes, steps, work: Path, out: Path, options, progress, live_url, workers
+    variants, seeds, episodes, steps, work: Path, out: Path, options, progress, live_url, workers, rrd
 ) -> StudyResult:
     agents = output_paths(work, [VARIANTS[v] for v in variants], seeds)
     groups = study_groups(variants, seeds, workers)
@@ -136,7 +133,11 @@ def _build(
         file=sys.stderr,
     )
     train = dict(
-        episodes=episodes, steps=steps, weights_every=weights_every(episodes, steps), live_url=live_url
+        episodes=episodes,
+        steps=steps,
+        weights_every=checkpoint_stride(episodes, steps),
+        live_url=live_url,
+        rrd=rrd,
     )
     if len(groups) == 1:
         analyses, train_s, analysis_s = _in_process(agents, train, options, progress, out)

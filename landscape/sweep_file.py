@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from agents.config import VARIANTS, ADHDPConfig
-from landscape.args import UsageError, parse_seeds, training_length
+from landscape.args import UsageError, grid_resolution, parse_seeds, training_length
 from landscape.planner import checkpoint_stride
 
 if sys.version_info >= (3, 11):
@@ -296,6 +296,7 @@ def parse_sweep(data: dict) -> Sweep:
     episodes, steps = training_length(train.episodes, train.steps)
     train = dataclasses.replace(train, episodes=episodes, steps=steps)
     analysis = _settings(AnalysisSettings, data.get("analysis", {}), "analysis")
+    analysis = dataclasses.replace(analysis, resolution=grid_resolution(analysis.resolution))
     resources = _settings(Resources, data.get("resources", {}), "resources")
     # What makes a run and its analysis what they are: part of every configuration's id.
     settings = {"train": dataclasses.asdict(train), "analysis": dataclasses.asdict(analysis)}

@@ -34,6 +34,7 @@ def study(tmp_path_factory):
             "--workers",
             "2",
             "--no-progress",
+            "--rrd",
         ]
     )
     assert code == 0
@@ -45,13 +46,14 @@ def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(stu
     this process, so no run was mixed up with another between processes."""
     from agents.config import DEFAULT_VARIANTS, VARIANTS
     from agents.train import output_paths, train_agents
+    from landscape.planner import checkpoint_stride
     from telemetry import open_recording
 
     variants, seeds = list(DEFAULT_VARIANTS), [0, 1]
     agents = output_paths(tmp_path, [VARIANTS[v] for v in variants], seeds)
     for group in run.study_groups(variants, seeds, 2):
         mine = [agents[i] for i in group]
-        train_agents(mine, episodes=2, steps=150, weights_every=run.weights_every(2, 150), progress=False)
+        train_agents(mine, episodes=2, steps=150, weights_every=checkpoint_stride(2, 150), progress=False)
         for agent in mine:
             with open_recording(agent.path) as here, open_recording(study / agent.path.name) as there:
                 for stream in ("train", "episodes", "evaluation"):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from analysis.defaults import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, DEVICES, check_resolution
 from analysis.errors import AnalysisError
-from landscape.args import UsageError, positive_int
+from landscape.args import UsageError, grid_resolution, positive_int
 
 
 def resolution_arg(text: str) -> int:
@@ -140,7 +140,7 @@ def run_analyze(args: argparse.Namespace) -> int:
     from landscape.reports.analysis import summary_lines
 
     options = AnalysisOptions(
-        resolution=args.resolution,
+        resolution=grid_resolution(args.resolution),
         samples=args.samples,
         probes=args.probes,
         device=args.device,

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from analysis.defaults import COMPARE_DIRECTIONS, DEFAULT_POINTS
-from landscape.args import positive_int
+from landscape.args import grid_resolution, positive_int
 from landscape.commands.analyze import add_grid_options, add_output_options
 
 
@@ -50,7 +50,7 @@ def run_compare(args: argparse.Namespace) -> int:
     from landscape.views.compare import TITLES
 
     options = CompareOptions(
-        resolution=args.resolution,
+        resolution=grid_resolution(args.resolution),
         samples=args.samples,
         probes=args.probes,
         directions=args.directions,

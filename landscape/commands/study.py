@@ -7,8 +7,9 @@ import os
 import time
 from pathlib import Path
 
-from landscape.args import parse_seeds, positive_int
+from landscape.args import grid_resolution, parse_seeds, positive_int, training_length
 from landscape.commands.analyze import resolution_arg
+from landscape.outputs import WEB_VIEWER_URL, written_summary
 
 #: The paper's protocol (Section 3.2): 100 episodes of up to 5000 steps.
 PAPER_EPISODES, PAPER_STEPS = 100, 5000
@@ -68,6 +69,12 @@ def add_study(sub: argparse._SubParsersAction):
         help="processes that train lockstep groups and analyse in parallel, one thread each "
         "(default: the CPUs this process may use; 1: everything in this process)",
     )
+    p.add_argument(
+        "--rrd",
+        action="store_true",
+        help="also write each run's own Rerun .rrd beside its MCAP (the viewer's copy of the run, "
+        "about twice the MCAP's size; study.rrd has the study's views either way)",
+    )
     p.add_argument("--force", action="store_true", help="replace a previous study in OUT")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return run_study_command
@@ -86,8 +93,10 @@ def run_study_command(args: argparse.Namespace) -> int:
 
     variants = parse_variants(args.variants)
     seeds = parse_seeds(args.seeds)
-    episodes = args.episodes or (QUICK["episodes"] if args.quick else PAPER_EPISODES)
-    steps = args.steps or (QUICK["steps"] if args.quick else PAPER_STEPS)
+    episodes, steps = training_length(
+        args.episodes or (QUICK["episodes"] if args.quick else PAPER_EPISODES),
+        args.steps or (QUICK["steps"] if args.quick else PAPER_STEPS),
+    )
     t0 = time.perf_counter()
     result = run_study(
         variants,
@@ -96,12 +105,15 @@ def run_study_command(args: argparse.Namespace) -> int:
         steps=steps,
         out=args.out,
         analysis=AnalysisOptions(
-            resolution=args.resolution, hessian=args.hessian, checkpoints=args.checkpoints
+            resolution=grid_resolution(args.resolution),
+            hessian=args.hessian,
+            checkpoints=args.checkpoints,
         ),
         force=args.force,
         spawn=args.spawn,
         progress=not args.no_progress,
         workers=args.workers or usable_cpus(),
+        rrd=args.rrd,
     )
     total = time.perf_counter() - t0
     print(
@@ -110,7 +122,12 @@ def run_study_command(args: argparse.Namespace) -> int:
     )
     print(f"  report:     {result.out / 'report.md'}")
     print(f"  recording:  {result.out / 'study.rrd'}")
-    print(f"  runs:       {result.out}/<variant>-seed<N>.mcap (+ .rrd)")
+    own_rrd = " (+ .rrd)" if args.rrd or args.spawn else ""
+    print(f"  runs:       {result.out}/<variant>-seed<N>.mcap{own_rrd}")
+    print(written_summary(result.out))
     print(f"open it with: rerun {result.out / 'study.rrd'}")
-    print(f"or in a browser: rerun --web-viewer --bind 127.0.0.1 {result.out / 'study.rrd'}")
+    print(
+        f"or in a browser: rerun --web-viewer --bind 127.0.0.1 {result.out / 'study.rrd'}"
+        f"  (then open {WEB_VIEWER_URL})"
+    )
     return 0
