@@ -66,7 +66,12 @@ def _env() -> dict[str, str]:
     return {**os.environ, **SHORT, "PYTHONUNBUFFERED": "1"}
 
 
+#: Seconds each README command took, for the report of the slowest (``pytest -s``).
+DURATIONS: dict[str, float] = {}
+
+
 def _run(cmd: str | list[str], cwd: Path, where: str) -> subprocess.CompletedProcess:
+    t0 = time.perf_counter()
     done = subprocess.run(
         cmd,
         shell=isinstance(cmd, str),
@@ -76,6 +81,7 @@ def _run(cmd: str | list[str], cwd: Path, where: str) -> subprocess.CompletedPro
         text=True,
         timeout=COMMAND_TIMEOUT_S,
     )
+    DURATIONS[f"{where} {cmd if isinstance(cmd, str) else ' '.join(cmd[1:])}"] = time.perf_counter() - t0
     assert done.returncode == 0, (
         f"{where}: `{cmd}` exited {done.returncode}\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
     )
@@ -201,6 +207,8 @@ def run_readme(readme: Path, cwd: Path) -> int:
 def test_the_readme_runs_as_written(tmp_path):
     shutil.copytree(ROOT / "examples", tmp_path / "examples")
     assert run_readme(README, tmp_path) >= 20
+    for what, seconds in sorted(DURATIONS.items(), key=lambda kv: -kv[1])[:8]:
+        print(f"{seconds:6.1f} s  {what}")
     study = tmp_path / "runs/study"
     assert (study / "study.rrd").exists() and len(list(study.glob("*-seed0.mcap"))) == 5
     assert not list(study.glob("*-seed0.rrd"))  # per-run viewer copies only with --rrd
@@ -226,3 +234,23 @@ def test_the_readme_names_the_web_viewer_url_and_the_ci_install():
 def test_commands_split_lines_and_and_parts():
     code = '# a comment\npip install "torch==2.13.0" -e . && landscape study  # trailing\n\nrerun a.rrd\n'
     assert commands(code) == ["pip install torch==2.13.0 -e .", "landscape study", "rerun a.rrd"]
+
+
+def test_the_numbers_the_examples_and_the_help_state_are_the_readmes():
+    """Where an example's docstring, a sweep file or ``--help`` states a time or a count, the README
+    states the same (one claim, not two that drift)."""
+    import landscape.cli
+    from landscape.commands.study import QUICK
+
+    text = " ".join(README.read_text(encoding="utf-8").split())
+    td3 = " ".join((ROOT / "examples/td3_pendulum.py").read_text(encoding="utf-8").split())
+    claim = re.search(r"The defaults \(([\d,]+) steps\) train on 2 CPU cores in about (\d+) s", td3)
+    assert claim and f"{claim[1]} steps in about {claim[2]} s on 2 cores" in text
+    sweep = " ".join((ROOT / "examples/sweep.toml").read_text(encoding="utf-8").split())
+    seconds = re.search(r"runs in about (\d+) s on 2 cores", sweep)[1]
+    assert f"8 trials, about {seconds} s on 2 cores" in text
+    quick = f"{QUICK['episodes']} episodes × {QUICK['steps']:,} steps"
+    assert f"`landscape study --quick` ({quick})" in text
+    parser, _ = landscape.cli.build_parser()
+    study = parser._subparsers._group_actions[0].choices["study"]
+    assert f"{QUICK['episodes']} episodes × {QUICK['steps']} steps" in " ".join(study.format_help().split())
