@@ -37,3 +37,27 @@ def test_bad_arguments_give_one_line_and_exit_2(args):
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert out.stderr.strip().splitlines()[-1].startswith("landscape")
+
+
+@pytest.mark.parametrize("var", ["LANDSCAPE_EPISODES", "LANDSCAPE_STEPS", "LANDSCAPE_GRID"])
+@pytest.mark.parametrize("value", ["abc", "0", "-3", "1.5"])
+def test_a_bad_shortening_variable_is_one_line_and_exit_2(cli, monkeypatch, tmp_path, var, value):
+    monkeypatch.setenv(var, value)
+    out = cli("study", "--out", tmp_path / "s", "--no-progress")
+    assert out.returncode == 2, out.stderr
+    expected = f"landscape study: error: {var}={value!r}: expected a positive integer (or leave it unset)"
+    assert out.stderr.strip().splitlines() == [expected]
+    assert not (tmp_path / "s").exists()
+
+
+def test_the_shortening_variables_cap_a_run_and_say_so(cli, monkeypatch, tmp_path):
+    monkeypatch.setenv("LANDSCAPE_EPISODES", "1")
+    monkeypatch.setenv("LANDSCAPE_STEPS", "40")
+    out = cli("train", "--variant", "basic", "--out", tmp_path, "--no-progress", "--no-rrd")
+    assert out.returncode == 0, out.stderr
+    assert "cap the runs at 1 episodes × 40 steps (asked: 100 × 5000)" in out.stderr
+    from telemetry import open_recording
+
+    with open_recording(tmp_path / "basic-seed0.mcap") as rec:
+        assert rec.config["episodes"] == 1 and rec.config["steps_per_episode"] == 40
+        assert rec.scalars("train")["step"].max() < 40
