@@ -8,11 +8,12 @@ lines marked ``# rl-landscape``: the import, an ``--out`` option, an ``ActorCrit
 the loop and one ``rec.record(...)`` per step (and three lines that let ``LANDSCAPE_STEPS`` shorten
 the run for the README's test, :mod:`agents.budget`). Then::
 
-    python examples/td3_pendulum.py --total-timesteps 20000 --out runs/td3.mcap
+    python examples/td3_pendulum.py --out runs/td3.mcap
     landscape analyze runs/td3.mcap
     rerun runs/td3.rrd runs/td3.analysis.rrd
 
-Every field of ``Args`` is a command-line option (``--total-timesteps 20000``, ``--no-torch-deterministic``).
+(the README's commands). Every field of ``Args`` is a command-line option (``--total-timesteps 20000``,
+``--no-torch-deterministic``).
 The defaults (8,000 steps) train on 2 CPU cores in about 75 s and learn (mean episodic returns from
 about -1500 to about -150).
 """

@@ -254,3 +254,20 @@ def test_the_numbers_the_examples_and_the_help_state_are_the_readmes():
     parser, _ = landscape.cli.build_parser()
     study = parser._subparsers._group_actions[0].choices["study"]
     assert f"{QUICK['episodes']} episodes × {QUICK['steps']} steps" in " ".join(study.format_help().split())
+
+
+def test_the_examples_state_the_readmes_commands_and_their_sweep_files_are_valid():
+    """An example's docstring or header states commands the README runs (so they run too), and every
+    sweep file under examples/ passes the sweep's validation."""
+    from landscape.sweep_file import load_sweep
+
+    blocks = readme_blocks(README.read_text(encoding="utf-8"))
+    readme = {c for language, code, _ in blocks if language == "bash" for c in commands(code)}
+    doc = (ROOT / "examples/td3_pendulum.py").read_text(encoding="utf-8").split('"""')[1]
+    stated = [commands(line)[0] for line in doc.splitlines() if line.startswith("    ") and line.strip()]
+    assert len(stated) == 3 and set(stated) <= readme, set(stated) - readme
+    sweep_header = (ROOT / "examples/sweep.toml").read_text(encoding="utf-8")
+    assert "landscape sweep examples/sweep.toml --out runs/sweep" in " ".join(sweep_header.split())
+    assert "landscape sweep examples/sweep.toml --out runs/sweep" in readme
+    for path in sorted((ROOT / "examples").glob("*.toml")):
+        assert load_sweep(path).configurations, path
