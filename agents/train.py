@@ -302,12 +302,17 @@ def sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
+#: Seconds after which :func:`compile_notice` says the kernels are being compiled.
+COMPILE_NOTICE_S = 3.0
+
+
 @contextlib.contextmanager
 def compile_notice():
-    """Say, once, that the kernels are being compiled if the block takes over a second (a machine's
-    first run); nothing otherwise."""
+    """Say, once, that the kernels are being compiled if the block takes over
+    :data:`COMPILE_NOTICE_S` (a machine's first run: about a minute; loading them from numba's cache
+    takes under one second); nothing otherwise."""
     notice = threading.Timer(
-        1.0,
+        COMPILE_NOTICE_S,
         lambda: print(
             "compiling the learners' kernels for this machine (first run only, about a minute) ...",
             file=sys.stderr,
@@ -322,8 +327,7 @@ def compile_notice():
 
 def prepare_kernels(configs: Sequence[ADHDPConfig], notice: bool = True) -> None:
     """Compile the kernels of these agents' learners now (numba caches them: only a machine's first
-    run waits), and say so if it takes a while (``notice``; a caller compiling in several processes
-    says it once itself, with :func:`compile_notice`)."""
+    run waits), and say so if it takes a while (``notice``: :func:`compile_notice`)."""
     with compile_notice() if notice else contextlib.nullcontext():
         for config in {learner_key(c): c for c in configs}.values():
             learner_kind(config).compile(config)

@@ -198,7 +198,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
 
     from tqdm import tqdm
 
-    from agents.train import compile_notice, learner_key, prepare_kernels, sigterm_as_interrupt
+    from agents.train import learner_key, prepare_kernels, sigterm_as_interrupt
 
     t0 = time.perf_counter()  # training's time includes the compile, as in one process
     context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
@@ -215,10 +215,16 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
         with sigterm_as_interrupt():
             # Each learner's kernels compiled once, the learners side by side in the workers, before
             # any training, so that every worker then loads them from numba's cache.
+            # Each worker times its own compile (not its start-up imports) and says so if it takes a
+            # while: one notice shown, however many workers compile.
             kinds = {learner_key(a.config): a.config for a in agents}.values()
-            with compile_notice():
-                for future in [pool.submit(prepare_kernels, [c], False) for c in kinds]:
-                    future.result()
+            compiling = [pool.submit(prepare_kernels, [c]) for c in kinds]
+            shown: set[str] = set()
+            while not all(f.done() for f in compiling):
+                wait(compiling, timeout=0.2)
+                _drain(messages, None, training=False, once=shown)
+            for future in compiling:
+                future.result()
             pending = {
                 pool.submit(_train_group, [agents[i] for i in group], train): ("train", group)
                 for group in groups
@@ -270,9 +276,10 @@ def _print_summaries(summaries, agents, out: Path) -> None:
     print(format_summary(summaries).replace(str(agents[0].path.parent), str(out)), file=sys.stderr)
 
 
-def _drain(queue, bar, training: bool) -> None:
+def _drain(queue, bar, training: bool, once: set[str] | None = None) -> None:
     """The workers' messages so far: episode ends onto the training ``bar`` (dropped once it is
-    gone, ``training`` False), lines written above ``bar`` (or alone, where there is none)."""
+    gone, ``training`` False), lines written above ``bar`` (or alone, where there is none; a line
+    already in ``once`` is not written again)."""
     import queue as queues
 
     from tqdm import tqdm
@@ -283,6 +290,10 @@ def _drain(queue, bar, training: bool) -> None:
         except queues.Empty:
             return
         if isinstance(message, str):
+            if once is not None:
+                if message in once:
+                    continue
+                once.add(message)
             tqdm.write(message, file=sys.stderr)
         elif training:
             bar.update(message)
