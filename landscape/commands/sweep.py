@@ -39,6 +39,7 @@ def add_sweep(sub: argparse._SubParsersAction):
 
 
 def run_sweep_command(args: argparse.Namespace) -> int:
+    from landscape.outputs import written_summary
     from landscape.sweep import run_sweep
     from landscape.sweep_file import load_sweep
 
@@ -68,4 +69,6 @@ def run_sweep_command(args: argparse.Namespace) -> int:
                 f"  {trial_id}: {record['status']} on attempt {record['attempts']}; attempt "
                 f"{partial['attempt']}'s {kept}: {out / partial['path']}"
             )
+    print(written_summary(out))
+    print(f"open it with: rerun {out / 'sweep.rrd'}")
     return 0 if "failed" not in statuses else 1
