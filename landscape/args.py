@@ -49,13 +49,18 @@ def positive_int(text: str) -> int:
     return value
 
 
+def _capped(value: int, var: str) -> int:
+    """:func:`agents.budget.capped`, a bad value as the one usage error."""
+    try:
+        return capped(value, var)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def training_length(episodes: int, steps: int) -> tuple[int, int]:
     """``(episodes, steps per episode)`` as capped by ``LANDSCAPE_EPISODES`` / ``LANDSCAPE_STEPS``
     (:mod:`agents.budget`), saying so on stderr when a cap shortens them."""
-    try:
-        short = capped(episodes, EPISODES_VAR), capped(steps, STEPS_VAR)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    short = _capped(episodes, EPISODES_VAR), _capped(steps, STEPS_VAR)
     if short != (episodes, steps):
         print(
             f"note: {EPISODES_VAR}/{STEPS_VAR} cap the runs at {short[0]} episodes × {short[1]} steps "
@@ -67,10 +72,7 @@ def training_length(episodes: int, steps: int) -> tuple[int, int]:
 
 def grid_resolution(resolution: int) -> int:
     """Grid points per axis as capped by ``LANDSCAPE_GRID`` (:mod:`agents.budget`; odd, at least 3)."""
-    try:
-        short = capped(resolution, GRID_VAR)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    short = _capped(resolution, GRID_VAR)
     if short != resolution:
         short = max(3, short - (1 - short % 2))  # odd
         print(
