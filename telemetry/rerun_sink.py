@@ -232,21 +232,21 @@ class RerunSink(Sink):
         self._write_lines(batch)
         for block in batch.vectors:
             n = block.count
-            # A fresh, aligned copy: Rerun aliases buffers, and arrow aborts the process on a float32
-            # buffer at the records' unaligned offsets (ascontiguousarray would not copy a single row).
-            matrix = np.array(block.values[:n], dtype=np.float32, copy=True)
             times = self._time_columns(
                 block.steps[:n], block.episodes[:n], block.sim_times[:n], block.log_ns[:n]
             )
             if self.vectors:
                 import pyarrow as pa
 
+                # A fresh, aligned copy: Rerun aliases buffers, and arrow aborts the process on a float32
+                # buffer at the records' unaligned offsets (ascontiguousarray would not copy a single row).
+                matrix = np.array(block.values[:n], dtype=np.float32, copy=True)
                 offsets = np.arange(0, matrix.size + 1, matrix.shape[1], dtype=np.int32)
                 values = pa.ListArray.from_arrays(pa.array(offsets), pa.array(matrix.ravel()))
                 rec.send_columns(
                     vector_entity(block.name), indexes=times, columns=rr.AnyValues.columns(values=values)
                 )
-            norms = np.linalg.norm(matrix.astype(np.float64), axis=1)
+            norms = np.linalg.norm(block.values[:n].astype(np.float64), axis=1)  # a fresh array
             norms = rr.Scalars.columns(scalars=norms)
             rec.send_columns(norm_entity(block.name), indexes=times, columns=norms)
         for step, episode, sim_time, log_ns, kind, message in batch.events:
