@@ -214,9 +214,9 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     try:
         with sigterm_as_interrupt():
             # Each learner's kernels compiled once, the learners side by side in the workers, before
-            # any training, so that every worker then loads them from numba's cache.
-            # Each worker times its own compile (not its start-up imports) and says so if it takes a
-            # while: one notice shown, however many workers compile.
+            # any training, so that every worker then loads them from numba's cache. Each worker
+            # times its own compile (not its start-up imports) and says so if it takes a while: the
+            # notice is shown once, however many workers compile.
             kinds = {learner_key(a.config): a.config for a in agents}.values()
             compiling = [pool.submit(prepare_kernels, [c]) for c in kinds]
             shown: set[str] = set()
