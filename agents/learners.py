@@ -49,7 +49,8 @@ class LearnerKind(Protocol):
     description: str
 
     def key(self, config: ADHDPConfig) -> tuple:
-        """Configurations with equal keys train in one lockstep of this learner."""
+        """Configurations with equal keys train in one lockstep of this learner; it holds the torque
+        limit, which the lockstep's spacecraft share."""
 
     def make(self, configs: Sequence[ADHDPConfig], seeds: Sequence[int]) -> Learner:
         """The lockstep of these agents, each with its own seed's initial weights and noise."""

@@ -62,11 +62,22 @@ class Inline:
 INLINE = Inline()
 
 
+#: What BLAS and OpenMP libraries read, when they load, for their thread count.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def hold_threads(n: int) -> None:
     """Hold this process's thread pools to ``n`` threads, the CPUs a task declared: torch's intra-op
     pool, the BLAS that numpy and scikit-learn call, and numba's parallel loops (the grid's kernels),
     whose pool is sized to the machine whatever ``OMP_NUM_THREADS`` says. A pool left at the machine's
-    size makes a 1-CPU task use every core, and two such tasks on two cores slow each other down."""
+    size makes a 1-CPU task use every core, and two such tasks on two cores slow each other down.
+    The thread-count variables are set too, for the libraries loaded later (scikit-learn's and
+    SciPy's BLAS), as Ray sets them in its workers: a task's numbers then do not depend on where it
+    runs."""
+    import os
+
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(n)
     import numba
     import torch
     from threadpoolctl import threadpool_limits

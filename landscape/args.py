@@ -4,6 +4,7 @@ types, the one usage error and the training length the environment may cap, writ
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from agents.budget import EPISODES_VAR, GRID_VAR, STEPS_VAR, capped
@@ -80,3 +81,9 @@ def grid_resolution(resolution: int) -> int:
             file=sys.stderr,
         )
     return short
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the OS has one, e.g. under taskset)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity else os.cpu_count() or 1

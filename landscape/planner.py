@@ -35,8 +35,8 @@ def checkpoint_stride(episodes: int, steps: int) -> int:
 
 def lockstep_key(config: ADHDPConfig) -> tuple:
     """Trials with equal keys can share a lockstep: the learner's own key
-    (:meth:`agents.learners.LearnerKind.key`) and the torque limit (one simulator)."""
-    return (*learner_kind(config).key(config), config.max_torque)
+    (:meth:`agents.learners.LearnerKind.key`), which holds the torque limit (one simulator)."""
+    return learner_kind(config).key(config)
 
 
 def group_size(trials: int, slots: int, most: int) -> int:

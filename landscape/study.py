@@ -19,6 +19,7 @@ from agents.config import VARIANTS
 from agents.train import format_summary, output_paths, train_agents
 from analysis.run import AnalysisOptions, RunAnalysis, analyse
 from landscape.args import UsageError
+from landscape.executors import LocalPool
 from landscape.planner import checkpoint_stride, lockstep_groups, lockstep_key
 from landscape.reports.study import report
 from landscape.study_result import StudyResult, StudyRun
@@ -194,7 +195,6 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     :func:`_in_process` returns; the analysis time is what remains after the last training ends. A
     Ctrl-C or SIGTERM here ends every worker's training as it ends a lone one (files complete)."""
     import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     from tqdm import tqdm
 
@@ -210,7 +210,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     analyses: list = [None] * len(agents)
     train_s = 0.0
     bar = None
-    pool = ProcessPoolExecutor(len(groups), mp_context=context, initializer=_worker, initargs=(messages,))
+    pool = LocalPool(len(groups), initializer=_worker, initargs=(messages,))
     try:
         with sigterm_as_interrupt():
             # Each learner's kernels compiled once, the learners side by side in the workers, before
@@ -220,11 +220,10 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
             kinds = {learner_key(a.config): a.config for a in agents}.values()
             compiling = [pool.submit(prepare_kernels, [c]) for c in kinds]
             shown: set[str] = set()
-            while not all(f.done() for f in compiling):
-                wait(compiling, timeout=0.2)
+            while len(pool.wait(compiling, timeout=0.2)) < len(compiling):
                 _drain(messages, None, training=False, once=shown)
-            for future in compiling:
-                future.result()
+            for task in compiling:
+                pool.result(task)
             pending = {
                 pool.submit(_train_group, [agents[i] for i in group], train): ("train", group)
                 for group in groups
@@ -235,12 +234,12 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
             bar = tqdm(total=total_episodes, unit="episode", desc="training", **bars)
             analysed = 0
             while pending:
-                done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                done = pool.wait(list(pending), timeout=0.2)
                 _drain(messages, bar, training=not train_s)
-                for future in done:
-                    kind, what = pending.pop(future)
+                for task in done:
+                    kind, what = pending.pop(task)
                     if kind == "train":
-                        for i, summary in zip(what, future.result()):
+                        for i, summary in zip(what, pool.result(task)):
                             summaries[i] = summary
                             pending[pool.submit(_analyse_run, agents[i].path, options)] = ("analyse", i)
                         if all(s is not None for s in summaries):
@@ -250,7 +249,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
                             bar.close()
                             bar = tqdm(initial=analysed, **analysing)
                     else:
-                        analyses[what] = future.result()
+                        analyses[what] = pool.result(task)
                         analysed += 1
                         if train_s:
                             bar.update(1)
@@ -258,15 +257,13 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
                             bar.set_postfix_str(f"analysed {analysed}/{len(agents)}")
             _drain(messages, bar, training=False)
     except BaseException:
-        for process in list(getattr(pool, "_processes", {}).values()):
-            process.terminate()  # SIGTERM: a worker's training finishes its files, as Ctrl-C does
-        pool.shutdown(wait=True, cancel_futures=True)
+        pool.close(terminate=True)  # each worker's training finishes its files, as Ctrl-C does
         _drain(messages, bar, training=False)  # what the workers said as they ended
         raise
     finally:
         if bar is not None:
             bar.close()
-    pool.shutdown()
+    pool.close()
     _print_summaries(summaries, agents, out)
     return analyses, train_s, time.perf_counter() - t0 - train_s
 

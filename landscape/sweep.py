@@ -1,5 +1,6 @@
-"""Run a sweep on Ray: trials (one configuration with one seed each) trained in lockstep groups, one
-Ray task per group (train the group's agents with one ``train_agents`` call, then analyse each).
+"""Run a sweep: trials (one configuration with one seed each) trained in lockstep groups, one task
+per group (train the group's agents with one ``train_agents`` call, then analyse each), on Ray or in
+processes of this machine (:mod:`landscape.executors`).
 
 Layout of the output folder ``DIR``::
 
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import importlib.util
 import json
 import os
 import shutil
@@ -43,9 +45,10 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from landscape.args import UsageError
+from landscape.args import UsageError, usable_cpus
+from landscape.executors import LocalPool, RayPool, WorkerLost
 from landscape.planner import group_size, lockstep_groups, lockstep_key
-from landscape.ray_cluster import start_ray, stop_ray
+from landscape.ray_cluster import install_hint
 from landscape.sweep_file import Sweep, Trial
 from telemetry.errors import first_line
 from telemetry.files import replaced_whole
@@ -58,7 +61,7 @@ INDICES = ("sharpness", "anisotropy", "basin_fraction")
 POLL_S = 0.5
 #: ``crash_first_attempt`` kills the worker at this step of a group's first attempt.
 CRASH_AT_STEP = 20
-INSTALL_HINT = 'landscape sweep needs Ray: pip install "rl-landscape[ray]"'
+INSTALL_HINT = install_hint("landscape sweep")
 #: The file in a trial's folder that the process writing the folder holds locked.
 LOCK = "lock"
 
@@ -91,7 +94,7 @@ def trial_groups(trials: list[Trial], size: int) -> list[list[Trial]]:
 
 
 # --------------------------------------------------------------------------------------------------
-# One group of trials (runs in a Ray worker; also callable in-process)
+# One group of trials (runs in a worker: Ray's or a local process; also callable in-process)
 
 
 def trial_spec(sweep: Sweep, trial: Trial, out: Path) -> dict:
@@ -187,7 +190,7 @@ def run_trial(spec: dict) -> dict:
 def run_group(specs: list[dict]) -> list[dict]:
     """Train the trials ``specs`` (:func:`trial_spec`, one training and analysis setting) in one
     lockstep, each into its ``dir``, then analyse each; returns their manifest records, in order. A
-    failure in the trials' own code is returned as ``status: failed`` with its reason (Ray does not
+    failure in the trials' own code is returned as ``status: failed`` with its reason (the executor does not
     retry those): in training, for every trial of the group; in an analysis, for that trial only. Each
     trial's folder is locked (:func:`trial_lock`) from before its attempt is counted until its record
     is returned; a folder locked by another process fails the whole group, untouched."""
@@ -464,6 +467,7 @@ def run_sweep(
     out: Path,
     *,
     address: str | None = None,
+    local: bool = False,
     resume: bool = False,
     force: bool = False,
     max_parallel: int | None = None,
@@ -471,16 +475,15 @@ def run_sweep(
     progress: bool = True,
     crash_first_attempt: bool = False,
 ) -> SweepResult:
-    """Run every trial of ``sweep`` not yet finished in ``out`` as Ray tasks of lockstep groups
-    (:func:`trial_groups`), write the manifest as they finish and the report at the end.
-    ``num_cpus`` sizes a local cluster (default: the machine's); ``crash_first_attempt`` makes each
-    group's first attempt kill its worker (tests)."""
+    """Run every trial of ``sweep`` not yet finished in ``out`` as tasks of lockstep groups
+    (:func:`trial_groups`) on an executor (:func:`executor`), write the manifest as they finish and the
+    report at the end. ``num_cpus`` sizes a local cluster or pool (default: the machine's);
+    ``crash_first_attempt`` makes each group's first attempt kill its worker (tests)."""
     t_start = time.perf_counter()
     previous = _check_out(sweep, out, resume, force)
-    # trials pass small records: the default store; nothing written (or removed) until it is up
-    ray = start_ray(address, num_cpus, hint=INSTALL_HINT)
     root = out.absolute()  # the workers' own working directory is not this process's
-    try:
+    # nothing written (or removed) until the executor is up
+    with executor(sweep, address, local, num_cpus, max_parallel) as pool:
         manifest = _prepare_out(sweep, out, previous, force)
         todo = []
         for trial in sweep.trials:
@@ -489,10 +492,7 @@ def run_sweep(
                 todo.append(trial)
                 manifest["trials"][trial.id] = _pending(trial, record)
         write_manifest(out, manifest)
-        _run_tasks(ray, sweep, root, manifest, todo, max_parallel, progress, crash_first_attempt)
-    finally:
-        if address is None:
-            stop_ray(ray)
+        _run_tasks(pool, sweep, root, manifest, todo, progress, crash_first_attempt)
     from landscape.reports.sweep import report
     from landscape.views.sweep import SWEEP_RRD, write_sweep_rrd
 
@@ -502,6 +502,36 @@ def run_sweep(
     # also when --resume found nothing to do: written whole, beside sweep.md
     write_sweep_rrd(out / SWEEP_RRD, sweep, manifest["trials"], out, markdown)
     return SweepResult(out, manifest["trials"], [t.id for t in todo], time.perf_counter() - t_start)
+
+
+def executor(
+    sweep: Sweep, address: str | None, local: bool, num_cpus: int | None, max_parallel: int | None
+) -> LocalPool | RayPool:
+    """Where the sweep's tasks run: Ray (the cluster at ``address``, or a local one for this sweep),
+    or, with ``local`` or where Ray is not installed (a note says so), a pool of this machine's
+    processes, ``num_cpus`` of them (default: the CPUs this process may use). Either retries a task
+    whose worker dies ``[resources] max_retries`` times."""
+    resources = sweep.resources
+    if local and address is not None:
+        raise UsageError("--local runs on this machine: leave out --address")
+    if not local and address is None and importlib.util.find_spec("ray") is None:
+        print(
+            "Ray is not installed: the trials run in processes of this machine (pip install "
+            '"rl-landscape[ray]" to run them on Ray)',
+            file=sys.stderr,
+        )
+        local = True
+    if not local:
+        return RayPool(
+            address,
+            num_cpus,
+            cpus=resources.cpus_per_trial,
+            retries=resources.max_retries,
+            max_parallel=max_parallel,
+            hint=INSTALL_HINT,
+        )
+    slots = max(1, (num_cpus or usable_cpus()) // resources.cpus_per_trial)
+    return LocalPool(min(slots, max_parallel or slots), retries=resources.max_retries)
 
 
 def _pending(trial: Trial, previous: dict | None) -> dict:
@@ -521,31 +551,27 @@ def _pending(trial: Trial, previous: dict | None) -> dict:
     return record
 
 
-def _run_tasks(ray, sweep, out, manifest, todo, max_parallel, progress, crash_first_attempt) -> None:
+def _run_tasks(pool, sweep, out, manifest, todo, progress, crash_first_attempt) -> None:
     from tqdm import tqdm
 
-    cpus = sweep.resources.cpus_per_trial
-    remote = ray.remote(num_cpus=cpus, max_retries=sweep.resources.max_retries)(run_group)
-    slots = max_parallel or max(1, int(ray.cluster_resources().get("CPU", 1)) // cpus)
-    queue = trial_groups(todo, lockstep_size(sweep, len(todo), slots))
-    running: dict = {}  # object ref -> its group of trials
+    queue = trial_groups(todo, lockstep_size(sweep, len(todo), pool.slots))
+    running: dict = {}  # task -> its group of trials
     failed = 0
     bar = tqdm(total=len(todo), unit="trial", desc="sweep", disable=not progress, file=sys.stderr)
     try:
         while queue or running:
-            while queue and len(running) < slots:
+            while queue and len(running) < pool.slots:
                 group = queue.pop(0)
                 specs = [
                     trial_spec(sweep, t, out) | {"crash_first_attempt": crash_first_attempt} for t in group
                 ]
-                running[remote.remote(specs)] = group
+                running[pool.submit(run_group, specs)] = group
                 for trial in group:
                     manifest["trials"][trial.id]["status"] = "running"
             bar.set_postfix_str(f"running {sum(map(len, running.values()))}, failed {failed}")
-            done, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
-            for ref in done:
-                group = running.pop(ref)
-                for trial, record in zip(group, _outcome(ray, ref, out, group)):
+            for task in pool.wait(list(running), timeout=POLL_S):
+                group = running.pop(task)
+                for trial, record in zip(group, _outcome(pool, task, out, group)):
                     manifest["trials"][trial.id].update(record)
                     failed += record["status"] == "failed"
                 write_manifest(out, manifest)
@@ -555,14 +581,14 @@ def _run_tasks(ray, sweep, out, manifest, todo, max_parallel, progress, crash_fi
         bar.close()
 
 
-def _outcome(ray, ref, out: Path, group: list[Trial]) -> list[dict]:
-    """The group's records; a worker that died on every attempt fails each of its trials with Ray's
-    reason."""
+def _outcome(pool, task, out: Path, group: list[Trial]) -> list[dict]:
+    """The group's records; a worker that died on every attempt (or a task that failed outside the
+    trials' own code) fails each of its trials with the reason."""
     try:
-        return ray.get(ref)
-    except ray.exceptions.RayError as exc:
-        reason = first_line(exc)
-        failure = {"status": "failed", "reason": f"{type(exc).__name__}: {reason}"}
+        return pool.result(task)
+    except Exception as exc:
+        reason = str(exc) if isinstance(exc, WorkerLost) else f"{type(exc).__name__}: {first_line(exc)}"
+        failure = {"status": "failed", "reason": reason}
         lockstep = [t.id for t in group]
         records = [failure | {"attempts": _attempts(out / t.id), "lockstep_with": lockstep} for t in group]
         for trial, record in zip(group, records):

@@ -1,4 +1,4 @@
-"""`landscape sweep` on a local Ray cluster, and SIGTERM finishing a training run's files."""
+"""`landscape sweep` on a local Ray cluster and in local processes; SIGTERM finishing a run's files."""
 
 from __future__ import annotations
 
@@ -209,31 +209,97 @@ def test_bad_sweep_files_give_one_line_naming_the_key_and_create_nothing(text, k
     assert not out.exists()
 
 
-def test_without_ray_the_sweep_says_how_to_install_it(tmp_path):
-    path = tmp_path / "grid.toml"
-    path.write_text(SWEEP)
-    code = (  # `import ray` fails as it does where Ray is not installed
+def _without_ray(*argv: str) -> subprocess.CompletedProcess:
+    """``landscape ARGV`` in a process where ``import ray`` fails as it does where Ray is not
+    installed."""
+    code = (
         "import sys; sys.modules['ray'] = None; import landscape.cli; "
         "sys.exit(landscape.cli.main(sys.argv[1:]))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code, "sweep", str(path), "--out", str(tmp_path / "out")],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300)
+
+
+def test_without_ray_the_sweep_runs_in_processes_of_this_machine_and_says_so(tmp_path):
+    path = tmp_path / "one.toml"
+    path.write_text(SWEEP.replace("[1e-3, 3e-3]", "3e-3"))  # 2 trials: one group
+    out = tmp_path / "out"
+    done = _without_ray("sweep", str(path), "--out", str(out), "--num-cpus", "1", "--no-progress")
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.splitlines()[0] == (
+        'Ray is not installed: the trials run in processes of this machine (pip install "rl-landscape[ray]" '
+        "to run them on Ray)"
     )
-    assert out.returncode == 2
-    assert out.stderr.strip().splitlines() == [
+    trials = _manifest(out)["trials"]
+    assert [r["status"] for r in trials.values()] == ["finished"] * 2
+    assert all(r["pid"] != os.getpid() for r in trials.values())  # trained in a worker process
+    # --address asks for Ray: without it, the install hint, nothing written
+    refused = _without_ray("sweep", str(path), "--out", str(tmp_path / "other"), "--address", "auto")
+    assert refused.returncode == 2
+    assert refused.stderr.strip().splitlines() == [
         'landscape sweep: error: landscape sweep needs Ray: pip install "rl-landscape[ray]"'
     ]
+    assert not (tmp_path / "other").exists()
+
+
+def test_local_and_address_together_are_refused_before_anything_is_written(tmp_path, capsys):
+    path = tmp_path / "grid.toml"
+    path.write_text(SWEEP)
+    assert _sweep(str(path), "--out", str(tmp_path / "out"), "--local", "--address", "auto") == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "landscape sweep: error: --local runs on this machine: leave out --address"
+    ]
+    assert not (tmp_path / "out").exists()
+
+
+#: Every message starts with its timelines (docs/recording-format.md), each always present: step
+#: (fixed64), episode (fixed32), sim_time (double), then wall_time (double, field 4: tag 0x21) at
+#: bytes 23-31, the one field that differs between two runs of the same trial.
+WALL_TIME = slice(23, 32)
+
+
+def _payloads(path: Path) -> list[tuple[str, bytes]]:
+    """Every message of the MCAP ``path`` as (topic, data without its wall time), in file order, read
+    by mcap's own reader."""
+    from mcap.reader import make_reader
+
+    payloads = []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            data = message.data
+            assert data[WALL_TIME.start] == 0x21, channel.topic
+            payloads.append((channel.topic, data[: WALL_TIME.start] + data[WALL_TIME.stop :]))
+    return payloads
 
 
 @pytest.mark.slow
-def test_a_worker_killed_mid_group_retries_the_group_and_keeps_each_partial_recording(tmp_path):
+def test_a_sweep_in_local_processes_records_what_it_records_on_ray(swept, tmp_path):
+    path, on_ray = swept
+    local = tmp_path / "local"
+    result = run_sweep(load_sweep(path), local, local=True, num_cpus=2, progress=False)
+    ray_trials = _manifest(on_ray)["trials"]
+    assert sorted(result.records) == sorted(ray_trials)
+    for trial_id, record in result.records.items():
+        assert record["status"] == "finished", record
+        assert record["lockstep_with"] == ray_trials[trial_id]["lockstep_with"]
+        assert _payloads(local / trial_id / "run.mcap") == _payloads(on_ray / trial_id / "run.mcap")
+        with (
+            np.load(local / trial_id / "run.analysis.npz") as here,
+            np.load(on_ray / trial_id / "run.analysis.npz") as there,
+        ):
+            assert here.files == there.files
+            for key in here.files:
+                np.testing.assert_array_equal(here[key], there[key], err_msg=key)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("local", [False, True], ids=["ray", "local-processes"])
+def test_a_worker_killed_mid_group_retries_the_group_and_keeps_each_partial_recording(local, tmp_path):
     path = tmp_path / "one.toml"
     path.write_text(SWEEP.replace("[1e-3, 3e-3]", "3e-3"))  # 1 configuration x 2 seeds: one group
     out = tmp_path / "out"
-    result = run_sweep(load_sweep(path), out, num_cpus=1, progress=False, crash_first_attempt=True)
+    result = run_sweep(
+        load_sweep(path), out, local=local, num_cpus=1, progress=False, crash_first_attempt=True
+    )
     assert len(result.records) == 2
     for record in result.records.values():
         assert record["status"] == "finished" and record["attempts"] == 2, record

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
-from landscape.args import grid_resolution, parse_seeds, positive_int, training_length
+from landscape.args import grid_resolution, parse_seeds, positive_int, training_length, usable_cpus
 from landscape.commands.analyze import resolution_arg
 from landscape.outputs import WEB_VIEWER_URL, written_summary
 
@@ -78,12 +77,6 @@ def add_study(sub: argparse._SubParsersAction):
     p.add_argument("--force", action="store_true", help="replace a previous study in OUT")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return run_study_command
-
-
-def usable_cpus() -> int:
-    """The CPUs this process may run on (its affinity where the OS has one, e.g. under taskset)."""
-    affinity = getattr(os, "sched_getaffinity", None)
-    return len(affinity(0)) if affinity else os.cpu_count() or 1
 
 
 def run_study_command(args: argparse.Namespace) -> int:

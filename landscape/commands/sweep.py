@@ -1,4 +1,4 @@
-"""`landscape sweep`: train and analyse a grid of configurations × seeds as Ray tasks."""
+"""`landscape sweep`: train and analyse a grid of configurations × seeds as Ray tasks (or local processes)."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ from landscape.args import positive_int
 def add_sweep(sub: argparse._SubParsersAction):
     p = sub.add_parser(
         "sweep",
-        help="train and analyse a grid of configurations × seeds on Ray",
-        description="Run every trial (configuration × seed) of SWEEP.toml as a Ray task: train, then "
+        help="train and analyse a grid of configurations × seeds on Ray (or local processes)",
+        description="Run every trial (configuration × seed) of SWEEP.toml, in lockstep groups, as Ray "
+        "tasks (or, with --local or without Ray installed, in processes of this machine): train, then "
         "analyse; outputs in DIR/<trial-id>/, DIR/manifest.json and DIR/sweep.md. The file format is "
-        "documented in sweep/config.py.",
+        "documented in landscape/sweep_file.py and the README.",
     )
     p.add_argument("sweep_file", type=Path, metavar="SWEEP.toml", help="the sweep file")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/sweep/<file name>)")
@@ -22,6 +23,12 @@ def add_sweep(sub: argparse._SubParsersAction):
         "--address",
         default=None,
         help="join this Ray cluster (auto or HOST:PORT); default: a local cluster for this sweep",
+    )
+    p.add_argument(
+        "--local",
+        action="store_true",
+        help="run the tasks in processes of this machine instead of on Ray (also the default where Ray "
+        "is not installed); --num-cpus of them",
     )
     p.add_argument("--resume", action="store_true", help="re-run only the trials not finished in --out")
     p.add_argument("--force", action="store_true", help="delete a previous sweep in --out and start over")
@@ -32,7 +39,10 @@ def add_sweep(sub: argparse._SubParsersAction):
         help="at most N tasks (lockstep groups of trials) at once",
     )
     p.add_argument(
-        "--num-cpus", type=positive_int, default=None, help="CPUs of the local cluster (default: all)"
+        "--num-cpus",
+        type=positive_int,
+        default=None,
+        help="CPUs of the local cluster or --local pool (default: all)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return run_sweep_command
@@ -49,6 +59,7 @@ def run_sweep_command(args: argparse.Namespace) -> int:
         sweep,
         out,
         address=args.address,
+        local=args.local,
         resume=args.resume,
         force=args.force,
         max_parallel=args.max_parallel,
