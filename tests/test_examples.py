@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+import landscape.cli
 from telemetry import open_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,15 +76,16 @@ def test_landscape_analyze_works_on_the_td3_recording(td3_run):
         assert "vertex_positions" in " ".join(n for b in mesh for n in b.schema.names)
 
 
-def test_the_twin_critic_on_request(td3_run, tmp_path):
-    def analyze(out, *extra):
-        cmd = [sys.executable, "-m", "landscape.cli", "analyze", str(td3_run), "-o", str(out)]
-        cmd += ["--resolution", "5", "--samples", "64", "--probes", "32", *extra]
-        return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+def test_the_twin_critic_on_request(td3_run, tmp_path, capsys):
+    def analyze(out, *extra):  # in this process (the test above runs the CLI as a process)
+        grid = ("--resolution", "5", "--samples", "64", "--probes", "32", "--no-progress")
+        capsys.readouterr()
+        code = landscape.cli.main(["analyze", str(td3_run), "-o", str(out), *grid, *extra])
+        return code, capsys.readouterr().err
 
-    done = analyze(tmp_path / "twin.rrd", "--critic", "critic2")
-    assert done.returncode == 0, done.stdout + done.stderr
+    code, err = analyze(tmp_path / "twin.rrd", "--critic", "critic2")
+    assert code == 0, err
     assert "critic 'critic2'" in (tmp_path / "twin.md").read_text()
-    missing = analyze(tmp_path / "none.rrd", "--critic", "critic3")
-    assert missing.returncode == 2 and "critic3" in missing.stderr.strip().splitlines()[-1]
+    code, err = analyze(tmp_path / "none.rrd", "--critic", "critic3")
+    assert code == 2 and "critic3" in err.strip().splitlines()[-1]
     assert not (tmp_path / "none.rrd").exists()

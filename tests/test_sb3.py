@@ -12,6 +12,7 @@ import torch
 
 sb3 = pytest.importorskip("stable_baselines3")
 
+import landscape.cli  # noqa: E402
 from agents.sb3 import LandscapeCallback  # noqa: E402
 from telemetry import open_recording  # noqa: E402
 
@@ -96,13 +97,31 @@ def test_landscape_analyze_works_on_an_sb3_recording(learned):
     assert verify.returncode == 0, verify.stderr
 
 
-def test_the_second_q_head_on_request_and_a_missing_one_refused(learned, tmp_path):
+def _analyze(capsys, *argv: str) -> subprocess.CompletedProcess:
+    """``landscape analyze ARGV`` in this process (the CLI's own exit status and stderr; one test
+    above runs it as a process of its own)."""
+    capsys.readouterr()
+    code = landscape.cli.main(["analyze", *argv, "--no-progress"])
+    return subprocess.CompletedProcess(argv, code, "", capsys.readouterr().err)
+
+
+def test_the_second_q_head_on_request_and_a_missing_one_refused(learned, tmp_path, capsys):
     _, _, path = learned
 
     def analyze(out, *extra):
-        cmd = [sys.executable, "-m", "landscape.cli", "analyze", str(path), "-o", str(out)]
-        cmd += ["--resolution", "9", "--samples", "256", "--probes", "64", *extra]
-        return subprocess.run(cmd, capture_output=True, text=True)
+        return _analyze(
+            capsys,
+            str(path),
+            "-o",
+            str(out),
+            "--resolution",
+            "9",
+            "--samples",
+            "256",
+            "--probes",
+            "64",
+            *extra,
+        )
 
     for out, extra in (("q1.rrd", ()), ("q2.rrd", ("--critic-output", "1"))):
         done = analyze(tmp_path / out, *extra)
@@ -161,7 +180,7 @@ def test_sac_entropy_surface_equals_sacs_own_actor_loss_by_hand(learned):
     assert not np.allclose(land.values, plain.values)  # the entropy term and the noise change the surface
 
 
-def test_sac_with_gsde_records_its_mean_action_and_no_distribution(tmp_path):
+def test_sac_with_gsde_records_its_mean_action_and_no_distribution(tmp_path, capsys):
     """gSDE's noise is not a function of the state alone: the callback records the mean action only,
     says so in the config, and --entropy is refused in one line."""
     path = tmp_path / "gsde.mcap"
@@ -171,13 +190,10 @@ def test_sac_with_gsde_records_its_mean_action_and_no_distribution(tmp_path):
     with open_recording(path) as rec:
         assert rec.config["user"]["policy_distribution"] == "none (gSDE)"
         assert "entropy_coef" not in rec.scalars("train") and "distribution" not in rec.layouts["actor"]
-    base = [sys.executable, "-m", "landscape.cli", "analyze", str(path), "--resolution", "5",
-            "--samples", "64", "--probes", "16", "--no-progress"]  # fmt: skip
-    done = subprocess.run([*base, "-o", str(tmp_path / "ok.rrd")], capture_output=True, text=True)
+    base = [str(path), "--resolution", "5", "--samples", "64", "--probes", "16"]
+    done = _analyze(capsys, *base, "-o", str(tmp_path / "ok.rrd"))
     assert done.returncode == 0, done.stderr
-    bad = subprocess.run(
-        [*base, "-o", str(tmp_path / "bad.rrd"), "--entropy"], capture_output=True, text=True
-    )
+    bad = _analyze(capsys, *base, "-o", str(tmp_path / "bad.rrd"), "--entropy")
     assert bad.returncode == 2 and "no policy distribution" in bad.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "bad.rrd").exists()
 

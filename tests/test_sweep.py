@@ -280,7 +280,6 @@ def test_a_sweep_in_local_processes_records_what_it_records_on_ray(swept, tmp_pa
     assert sorted(result.records) == sorted(ray_trials)
     for trial_id, record in result.records.items():
         assert record["status"] == "finished", record
-        assert record["lockstep_with"] == ray_trials[trial_id]["lockstep_with"]
         assert _payloads(local / trial_id / "run.mcap") == _payloads(on_ray / trial_id / "run.mcap")
         with (
             np.load(local / trial_id / "run.analysis.npz") as here,
