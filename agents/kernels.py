@@ -484,7 +484,7 @@ PAPER_HIDDEN = 64
 
 
 @njit(**_JIT)
-def _actor_means_paper(actor, scale, x, out):
+def _actor_means_paper(hidden, actor, scale, x, out):  # hidden: PAPER_HIDDEN (as a constant here)
     _actor_means(PAPER_HIDDEN, actor, scale, x, out)
 
 
@@ -496,13 +496,13 @@ def _actor_means_any(hidden, actor, scale, x, out):
 def actor_means(hidden: int, actor, scale, x, out) -> None:
     """π(x_k) for every agent (see :func:`_actor_means`; ``scale`` (K,) float64), compiled for ``hidden``."""
     if hidden == PAPER_HIDDEN:
-        _actor_means_paper(actor, scale, x, out)
+        _actor_means_paper(hidden, actor, scale, x, out)
     else:
         _actor_means_any(hidden, actor, scale, x, out)
 
 
 @njit(**_JIT)
-def _adhdp_update_paper(learner, step, transition, hyper, outputs):
+def _adhdp_update_paper(hidden, learner, step, transition, hyper, outputs):  # hidden: PAPER_HIDDEN
     _adhdp_update(PAPER_HIDDEN, learner, step, transition, hyper, outputs)
 
 
@@ -514,7 +514,7 @@ def _adhdp_update_any(hidden, learner, step, transition, hyper, outputs):
 def adhdp_update(hidden: int, learner: tuple, step: int, transition: tuple, hyper, outputs: tuple) -> None:
     """:func:`_adhdp_update` compiled for ``hidden``."""
     if hidden == PAPER_HIDDEN:
-        _adhdp_update_paper(learner, step, transition, hyper, outputs)
+        _adhdp_update_paper(hidden, learner, step, transition, hyper, outputs)
     else:
         _adhdp_update_any(hidden, learner, step, transition, hyper, outputs)
 
@@ -527,7 +527,7 @@ def tanh_into(x, out):
 
 
 @njit(**_JIT)
-def _quadratic_update_paper(learner, step, transition, hyper, outputs):
+def _quadratic_update_paper(hidden, learner, step, transition, hyper, outputs):  # hidden: PAPER_HIDDEN
     _quadratic_update(PAPER_HIDDEN, learner, step, transition, hyper, outputs)
 
 
@@ -539,6 +539,6 @@ def _quadratic_update_any(hidden, learner, step, transition, hyper, outputs):
 def quadratic_update(hidden: int, learner: tuple, step: int, transition: tuple, hyper, outputs: tuple):
     """:func:`_quadratic_update` compiled for ``hidden``."""
     if hidden == PAPER_HIDDEN:
-        _quadratic_update_paper(learner, step, transition, hyper, outputs)
+        _quadratic_update_paper(hidden, learner, step, transition, hyper, outputs)
     else:
         _quadratic_update_any(hidden, learner, step, transition, hyper, outputs)

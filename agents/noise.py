@@ -74,6 +74,20 @@ class StackedNoise:
         self._pos[name] = pos + 1
         return self._buffers[name][:, pos]
 
+    def window(self, name: str) -> tuple[np.ndarray, int]:
+        """The buffer (K, block, 3) of stream ``name`` and the position of its next draw (refilled
+        first if it is used up): :meth:`next` returns ``buffer[:, position]``, then the next ones
+        in turn; :meth:`advance` takes draws that were read from the window."""
+        pos = self._pos.get(name, self.block)
+        if pos == self.block:
+            self._buffers[name] = np.stack([s.draw_block(name) for s in self.streams], axis=0)
+            self._pos[name] = pos = 0
+        return self._buffers[name], pos
+
+    def advance(self, name: str, n: int) -> None:
+        """Take the next ``n`` draws of stream ``name`` (read from :meth:`window`)."""
+        self._pos[name] += n
+
     def select(self, rows: Sequence[int]) -> StackedNoise:
         """The streams of agents ``rows`` only, each at the same point of its draws."""
         out = StackedNoise([self.streams[i] for i in rows])

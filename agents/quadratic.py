@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents import kernels
+from agents import block, kernels
 from agents.config import ADHDPConfig
 from agents.networks import QuadraticCritic, initial_parameters
 from agents.noise import StackedNoise, agent_generator
@@ -86,6 +86,7 @@ class StackedQuadraticLSTD(StackedADHDP):
     :class:`agents.stacked.StackedADHDP`'s; the critic is fitted by one compiled RLS-TD pass."""
 
     kernel = staticmethod(kernels.quadratic_update)
+    block = staticmethod(block.quadratic_block)
 
     def __init__(
         self,

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents import kernels
+from agents import block, kernels
 from agents.config import ADHDPConfig
 from agents.networks import initial_parameters, layout
 from agents.noise import StackedNoise, agent_generator
@@ -146,6 +146,8 @@ class StackedADHDP(AgentRows):
 
     #: The compiled update of every agent's step (a subclass with another critic brings its own).
     kernel = staticmethod(kernels.adhdp_update)
+    #: The compiled pass over a block of steps (:mod:`agents.block`) with this learner's update.
+    block = staticmethod(block.adhdp_block)
 
     def __init__(
         self,
@@ -196,9 +198,7 @@ class StackedADHDP(AgentRows):
 
     def _means(self, states: np.ndarray) -> np.ndarray:
         """π(states) (K, 3) float32, reusing the π(x') of the last update when ``states`` is x'."""
-        if not (
-            self._mean_at is states or (self._mean_at is not None and np.array_equal(self._mean_at, states))
-        ):
+        if not self._holds_mean(states):
             x = np.ascontiguousarray(states, dtype=np.float32).reshape(self.k, STATE_DIM)
             if self._input_scale is not None:
                 x = x * self._input_scale
@@ -216,6 +216,30 @@ class StackedADHDP(AgentRows):
         np.minimum(actions, self.max_torque, out=actions)
         np.maximum(actions, -self.max_torque, out=actions)
         return actions, noise
+
+    @property
+    def uses_tps(self) -> bool:
+        """Does any agent draw target-policy smoothing noise?"""
+        return self._tps
+
+    def acting(self, states: np.ndarray) -> tuple:
+        """What the compiled pass (:mod:`agents.block`) acts with from ``states``: the actor's mean
+        buffer, whether it holds π(states) already (as :meth:`_means` reuses it), the actor's input
+        scale, and the exploration schedule."""
+        scaled = self._input_scale is not None
+        scale = self._input_scale if scaled else np.ones((self.k, STATE_DIM), np.float32)
+        e = self.exploration
+        return (self._mean, self._holds_mean(states), scale, scaled, e.start, e.span, e.inv_decay)
+
+    def _holds_mean(self, states: np.ndarray) -> bool:
+        """Is the mean buffer π(``states``) already (left by the last update)?"""
+        at = self._mean_at
+        return at is states or (at is not None and bool(np.array_equal(at, states)))
+
+    def acted(self, states: np.ndarray) -> None:
+        """The compiled pass left π(``states``), with the actor after its last update, in the mean
+        buffer (as :meth:`update` does)."""
+        self._mean_at = states
 
     # --- learning ------------------------------------------------------------------------------
 

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents import kernels
+from agents import block, kernels
 from agents.config import ADHDPConfig
 from agents.learners import Learner, learner_kind
 from agents.networks import layout
@@ -141,12 +141,16 @@ class TrainOptions:
     step_limit: int | None = None
     #: Also stream every .rrd to a Rerun viewer at this gRPC URL.
     live_url: str | None = None
-    #: Called with the number of steps done after every lockstep step.
+    #: Called with the number of lockstep steps done after each block of steps (each step in Python).
     on_step: Callable[[int], None] | None = None
     #: Called after every agent's episode end (progress shown by another process: ``landscape study``).
     on_episode: Callable[[], None] | None = None
     #: Record one greedy evaluation episode per agent after its training (stream ``evaluation``).
     evaluate: bool = True
+    #: Steps 1-4 of the loop (act, simulate, learn, record) as one compiled pass over a block of steps
+    #: (:mod:`agents.block`, the same numbers as every spacecraft stepped ``per_row``); False: in
+    #: Python, one step at a time (the benchmarks' baseline).
+    compiled: bool = True
     #: Step each spacecraft as it is stepped alone (:class:`dynamics.SpacecraftBatch` ``per_row``), so
     #: that each agent's numbers equal its run alone to the bit (sweeps); slower beyond 2 agents.
     per_row: bool = False
@@ -248,6 +252,7 @@ def train_agents(
     live_url: str | None = None,
     evaluate: bool = True,
     per_row: bool = False,
+    compiled: bool = True,
 ) -> list[RunSummary]:
     """Train all ``agents`` in lockstep and record each; the keywords are :class:`TrainOptions`."""
     options = TrainOptions(
@@ -263,6 +268,7 @@ def train_agents(
         on_episode=on_episode,
         evaluate=evaluate,
         per_row=per_row,
+        compiled=compiled,
     )
     check_outputs(agents, options.rrd, options.force)
     # Denormal Adam moments make every update ~2x slower and change nothing; flush them while
@@ -331,13 +337,26 @@ def prepare_kernels(configs: Sequence[ADHDPConfig], notice: bool = True) -> None
     with compile_notice() if notice else contextlib.nullcontext():
         for config in {learner_key(c): c for c in configs}.values():
             learner_kind(config).compile(config)
+            _compile_block(config)
 
 
-def _train(agents: Sequence[AgentSpec], options: TrainOptions) -> list[RunSummary]:
+def _compile_block(config: ADHDPConfig) -> None:
+    """Compile the compiled pass of ``config``'s learner (:mod:`agents.block`) with the argument types
+    of training, by training one agent for two steps into a temporary folder."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="landscape-compile-") as folder:
+        agent = AgentSpec(config, 0, Path(folder) / "compile.mcap")
+        options = TrainOptions(episodes=1, steps=2, rrd=False, progress=False, evaluate=False)
+        _train([agent], options, prepare=False)
+
+
+def _train(agents: Sequence[AgentSpec], options: TrainOptions, prepare: bool = True) -> list[RunSummary]:
     task = AttitudeTask(max_steps=options.steps, max_torque=agents[0].config.max_torque)
     if len({a.config.max_torque for a in agents}) != 1:  # one task, one simulator
         raise ValueError("agents trained together must share max_torque")
-    prepare_kernels([a.config for a in agents])
+    if prepare:
+        prepare_kernels([a.config for a in agents])
     # One lockstep per learner key (agents.learners), in turn.
     keys = [learner_key(a.config) for a in agents]
     groups = [[i for i, k in enumerate(keys) if k == key] for key in dict.fromkeys(keys)]
@@ -501,14 +520,27 @@ class Population:
         self.episode[row] += 1
 
 
+@dataclass
+class StepOutcome:
+    """What the loop decides on after a step: per agent (K,), its TD error and attitude error, whether
+    its episode terminated or was truncated, and whether its action was finite."""
+
+    td_error: np.ndarray
+    attitude_error: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    sane: np.ndarray
+
+
 def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.ndarray]]:
-    """The lockstep training loop: act, step the spacecraft, learn, record, end episodes, drop the
-    agents that are done. Returns, for each agent (index in the agents given) that ran all its
-    episodes without diverging: its last step and its final actor weights."""
+    """The lockstep training loop: act, step the spacecraft, learn, record (steps 1-4: one compiled
+    pass over a block of steps, :func:`_compiled_steps`, or one step in Python, :func:`_python_step`),
+    then, after the block's last step, the decisions: checkpoints, episode ends, dropping the agents
+    that are done. Returns, for each agent (index in the agents given) that ran all its episodes
+    without diverging: its last step and its final actor weights."""
     from tqdm import tqdm
 
     task = pop.env.task
-    limit = task.max_torque * SATURATION_THRESHOLD
     bar = tqdm(
         total=pop.k * options.episodes,
         unit="episode",
@@ -522,28 +554,24 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
     finished: list[int] = []  # rows of ``pop`` whose run has ended
     trained: dict[int, tuple[int, np.ndarray]] = {}
     index = {id(a): i for i, a in enumerate(pop.agents)}
+    sim = block.task_constants(task, SATURATION_THRESHOLD)
     x = pop.env.reset()
     try:
         while options.step_limit is None or step < options.step_limit:
-            # 1. Act: π(x) + exploration noise. A diverged actor's torque never reaches the simulator.
-            actions, noise = pop.learner.act(x, step)
-            sane = np.isfinite(actions).all()
-            if not sane:
-                sane = np.logical_and.reduce(np.isfinite(actions), axis=1)
-                actions = np.where(sane[:, None], actions, 0.0)
-            # 2. Step every spacecraft, then 3. learn from the transition (the applied torque).
-            x_next, cost, terminated, truncated, info = pop.env.step(actions)
-            out = pop.learner.update(x, info["applied_torque"], cost, x_next, terminated, step)
-            finite = np.isfinite(out["td_error"]) & sane  # a finite TD error: finite value and target
+            # 1-4. Act, step every spacecraft, learn from the transition, record it: up to the next step
+            # that needs a decision here (a checkpoint, a finite check, an episode end, a divergence).
+            if options.compiled:
+                n, x_next, outcome = _compiled_steps(pop, x, step, _block_length(pop, step, options), sim)
+            else:
+                n, (x_next, outcome) = 1, _python_step(pop, x, step)
+            step += n - 1  # the last step of the block
+            # a finite TD error: finite value and target
+            finite = np.isfinite(outcome.td_error) & outcome.sane
             if step % FINITE_CHECK_EVERY == 0 or not finite.all():
                 finite &= pop.learner.finite()
-            # 4. Record the transition (sim time of x_t within its episode).
-            sim_time = pop.stats.steps * task.dt
-            pop.record_step(step, sim_time, x, noise, cost, terminated, info, out)
-            saturated = np.add.reduce(np.abs(info["applied_torque"]) >= limit, axis=1)
-            pop.stats.add(cost, saturated, out["td_error"])
             # 5. Checkpoints: every agent at the stride (all share it), else the agents whose episode ended.
-            done = terminated | truncated
+            sim_time = (pop.stats.steps - 1) * task.dt  # of x_t within its episode
+            done = outcome.terminated | outcome.truncated
             ended = done | ~finite
             any_ended = ended.any()
             if pop.recorders[0].wants_vector(step):
@@ -558,7 +586,7 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
                         f"non-finite TD error or weights at step {step} (episode {pop.episode[row]}); "
                         "run ended, recording kept"
                     )
-                pop.end_episode(row, step, terminated[row], info["attitude_error"][row], diverged)
+                pop.end_episode(row, step, outcome.terminated[row], outcome.attitude_error[row], diverged)
                 bar.update(1)
                 if options.on_episode is not None:
                     options.on_episode()
@@ -579,7 +607,7 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
                 x_next, done = x_next[keep], done[keep]
                 pop, finished = pop.select(keep), []
             x = pop.env.reset(mask=done) if any_ended and done.any() else x_next
-            if step % PROGRESS_EVERY == 0:
+            if step % PROGRESS_EVERY < n:
                 bar.set_postfix_str(f"{step * pop.k / (time.perf_counter() - t0):,.0f} agent-steps/s")
     finally:
         pop.group.flush()
@@ -588,6 +616,91 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
             if row not in finished:  # still running at the end (step limit, interrupt)
                 summary.steps, summary.seconds = step, time.perf_counter() - t0
     return trained
+
+
+def _python_step(pop: Population, x: np.ndarray, step: int) -> tuple[np.ndarray, StepOutcome]:
+    """Steps 1-4 of one lockstep step in Python: the learner's act and update, the simulator's step,
+    one recorded row (the path :func:`_compiled_steps` performs in one compiled pass)."""
+    # 1. Act: π(x) + exploration noise. A diverged actor's torque never reaches the simulator.
+    actions, noise = pop.learner.act(x, step)
+    sane = np.isfinite(actions).all()
+    if not sane:
+        sane = np.logical_and.reduce(np.isfinite(actions), axis=1)
+        actions = np.where(sane[:, None], actions, 0.0)
+    # 2. Step every spacecraft, then 3. learn from the transition (the applied torque).
+    x_next, cost, terminated, truncated, info = pop.env.step(actions)
+    out = pop.learner.update(x, info["applied_torque"], cost, x_next, terminated, step)
+    # 4. Record the transition (sim time of x_t within its episode).
+    sim_time = pop.stats.steps * pop.env.task.dt
+    pop.record_step(step, sim_time, x, noise, cost, terminated, info, out)
+    limit = pop.env.task.max_torque * SATURATION_THRESHOLD
+    saturated = np.add.reduce(np.abs(info["applied_torque"]) >= limit, axis=1)
+    pop.stats.add(cost, saturated, out["td_error"])
+    sane = np.broadcast_to(np.asarray(sane), (pop.k,))
+    return x_next, StepOutcome(out["td_error"], info["attitude_error"], terminated, truncated, sane)
+
+
+#: The most steps one compiled pass runs (its rows are the recorder group's buffer anyway).
+MAX_BLOCK = 512
+
+
+def _block_length(pop: Population, step: int, options: TrainOptions) -> int:
+    """How many steps the next compiled pass may run from ``step``: up to and including the next
+    checkpoint and finite check, within the step limit."""
+    n = MAX_BLOCK
+    for every in (pop.recorders[0].weights_every, FINITE_CHECK_EVERY):
+        n = min(n, every - step % every if step % every else 1)
+    if options.step_limit is not None:
+        n = min(n, options.step_limit - step)
+    return max(n, 1)
+
+
+_NO_NOISE = np.zeros((1, 1, ACTION_DIM))
+
+
+def _compiled_steps(
+    pop: Population, x: np.ndarray, step: int, n_max: int, sim: np.ndarray
+) -> tuple[int, np.ndarray, StepOutcome]:
+    """Steps 1-4 of up to ``n_max`` lockstep steps from ``step`` in one compiled pass
+    (:mod:`agents.block`), each step's row written into the recorder group's buffers; returns how
+    many steps ran, the states after the last one and its outcome."""
+    learner, env, k = pop.learner, pop.env, pop.k
+    explore, explore_pos = learner.noise.window("explore")
+    n_max = min(n_max, explore.shape[1] - explore_pos)
+    tps, tps_pos = _NO_NOISE, 0
+    if learner.uses_tps:
+        tps, tps_pos = learner.noise.window("tps")
+        n_max = min(n_max, tps.shape[1] - tps_pos)
+    row, columns, sim_times = pop.group.reserve()
+    n_max = min(n_max, pop.group.rows - row)
+    states = np.array(x, dtype=np.float64, order="C")  # stepped in place to the last step's x'
+    outcome = StepOutcome(np.empty(k), np.empty(k), np.empty(k, bool), np.empty(k, bool), np.empty(k, bool))
+    n = learner.block(
+        learner.hidden,
+        learner.state.arrays(),
+        learner.hyper,
+        learner.acting(states),
+        sim,
+        (states, env.steps, env.task.max_steps),
+        (explore, explore_pos, tps, tps_pos, learner.tps_sigma, learner.uses_tps),
+        (pop.stats.steps, pop.stats.total_cost, pop.stats.saturated, pop.stats.td_sum, pop.stats.td_sq,
+         pop.stats.td_abs),
+        (*(columns[f.name] for f in TRAIN_FIELDS), sim_times, row),
+        (outcome.terminated, outcome.truncated, outcome.sane),
+        step,
+        n_max,
+    )  # fmt: skip
+    last = row + n - 1
+    outcome.td_error = columns["td_error"][last].copy()
+    outcome.attitude_error = columns["attitude_error"][last].copy()
+    pop.group.commit(n, step, pop.episode)
+    learner.noise.advance("explore", n)
+    if learner.uses_tps:
+        learner.noise.advance("tps", n)
+    learner.acted(states)
+    env.q, env.omega = states[:, :4].copy(), states[:, 4:].copy()
+    env.done = outcome.terminated | outcome.truncated
+    return n, states, outcome
 
 
 def evaluate_greedy(

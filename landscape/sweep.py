@@ -59,7 +59,7 @@ REPORT = "sweep.md"
 INDICES = ("sharpness", "anisotropy", "basin_fraction")
 #: How often the driver wakes to refresh the bar while no trial finishes.
 POLL_S = 0.5
-#: ``crash_first_attempt`` kills the worker at this step of a group's first attempt.
+#: ``crash_first_attempt`` kills the worker once this many steps of a group's first attempt are done.
 CRASH_AT_STEP = 20
 INSTALL_HINT = install_hint("landscape sweep")
 #: The file in a trial's folder that the process writing the folder holds locked.
@@ -226,7 +226,7 @@ def _run_locked(specs: list[dict], ids: list[str]) -> list[dict]:
     if any(spec.get("crash_first_attempt") for spec in specs) and min(r["attempts"] for r in records) == 1:
 
         def on_step(step: int) -> None:
-            if step == CRASH_AT_STEP:
+            if step >= CRASH_AT_STEP:
                 os.kill(os.getpid(), signal.SIGKILL)
 
     try:

@@ -55,6 +55,23 @@ class RecorderGroup:
         if self._count == self.rows or time.monotonic() - self._last >= self._interval:
             self.flush()
 
+    def reserve(self) -> tuple[int, dict[str, np.ndarray], np.ndarray]:
+        """Where the next rows go, for a producer that writes a block of rows itself: the first free
+        row, the column buffers (name → (rows, K, *shape)) and the sim-time buffer (rows, K); then
+        :meth:`commit` the rows written."""
+        return self._count, self._columns, self._sim_times
+
+    def commit(self, n: int, first_step: int, episodes: np.ndarray) -> None:
+        """Take the ``n`` rows written into :meth:`reserve`'s buffers: steps ``first_step`` onwards,
+        the agents' ``episodes`` (K,)."""
+        i = self._count
+        self._steps[i : i + n] = np.arange(first_step, first_step + n, dtype=np.uint64)
+        self._episodes[i : i + n] = episodes
+        self._log_times[i : i + n] = self.recorders[0].now_ns()
+        self._count = i + n
+        if self._count == self.rows or time.monotonic() - self._last >= self._interval:
+            self.flush()
+
     def flush(self) -> None:
         """Hand every recorder its rows so far."""
         n = self._count
