@@ -1,5 +1,7 @@
 """Loss-grid speed against this machine's arithmetic roofline, measured in the same run.
 
+0. Prints the rate of the grids' tanh (numba's tanh32 on every thread, ``analysis.networks.tanh_``)
+   beside torch's own float32 tanh on this machine, which is 2-15x slower on AVX2-only CPUs.
 1. Measures batched-matmul throughput (FLOP/s) at the grid's own layer shapes and tanh throughput
    (elements/s) with torch on this machine: the best over several chunk sizes, outputs preallocated,
    interleaved with the grid timings (best of five each), since this machine's speed drifts.
@@ -246,6 +248,24 @@ def td3_critic_bench(res: int, samples: int, repeat: int) -> None:
     )
 
 
+def tanh_rates(n: int = 1 << 24, repeat: int = 3) -> tuple[float, float]:
+    """Elements/s of the grid's tanh path (``analysis.networks.tanh_``: numba's tanh32 on every
+    thread) and of torch's own ``tanh_`` on a float32 CPU tensor of ``n`` elements (best of
+    ``repeat``, interleaved)."""
+    from analysis.networks import tanh_
+
+    x = torch.randn(n) * 2
+    ours, torchs = [], []
+    tanh_(x.clone())  # compiled (or loaded) before timing
+    for _ in range(repeat):
+        for fn, times in ((tanh_, ours), (torch.Tensor.tanh_, torchs)):
+            y = x.clone()
+            t0 = time.perf_counter()
+            fn(y)
+            times.append(time.perf_counter() - t0)
+    return n / min(ours), n / min(torchs)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a small run to try the script (no figures)")
@@ -258,6 +278,11 @@ def main() -> None:
     run_steps, run_checkpoints = (50_000, 110) if args.quick else (RUN_STEPS, RUN_CHECKPOINTS)
     started = time.perf_counter()
     torch.set_num_threads(2)
+    ours, torchs = tanh_rates()
+    print(
+        f"tanh of the grids: numba tanh32 (the path used) {ours / 1e9:.2f} G/s, "
+        f"torch tanh_ {torchs / 1e9:.2f} G/s on this machine ({ours / torchs:.1f}x)"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         run = tmp / "paper-shaped.mcap"

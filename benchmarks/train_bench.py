@@ -1,12 +1,14 @@
-"""Training speed: the straightforward loop vs the fast lockstep learner, in one invocation.
+"""Training speed in one invocation: the straightforward loops (agents.reference: autograd + Adam for
+ADHDP, plain LSTD for ``remedy``, no telemetry), the trainer's Python loop (one step at a time:
+the learner's compiled update, the simulator and acting in numpy/Python) and its compiled pass
+(agents.block: act, simulate, learn and record a block of steps in one compiled call).
 
-Baseline: one agent, autograd + torch.optim.Adam on single samples (agents.reference), no telemetry.
-Fast: agents.train with telemetry on at default granularity (scalars every step, weights every 500
-steps and at episode ends), MCAP + .rrd, for one agent and for K agents in lockstep; also K agents
-with MCAP only. Steady-state rates (the first 200 steps, start-up included, are not timed).
+The trainer records at default granularity (scalars every step, weights every 500 steps and at
+episode ends), MCAP + .rrd unless said otherwise. Steady-state rates: the first steps (start-up,
+compile) are not timed. Each rate is the mean of two runs, the baseline's measured before and after.
 
-Targets: one agent >= 10x the baseline; stacked agents >= 40k agent-steps/s.
-Run: python benchmarks/train_bench.py [--steps N] [--k 32]
+Targets: one agent >= 60x the autograd loop; 8 agents in lockstep >= 5x the Python loop.
+Run: python benchmarks/train_bench.py [--steps N] [--k 8]
 """
 
 from __future__ import annotations
@@ -20,17 +22,18 @@ import numpy as np
 import torch
 
 from agents.config import VARIANTS
-from agents.reference import ReferenceADHDP
+from agents.reference import ReferenceADHDP, ReferenceQuadraticLSTD
 from agents.train import output_paths, train_agents
 from dynamics import SpacecraftAttitudeEnv
 
-WARMUP = 200
+WARMUP = 500
 
 
-def baseline(steps: int) -> float:
-    """Steps/s of the straightforward loop."""
-    config = VARIANTS["target"]
-    agent, env = ReferenceADHDP(config, 0), SpacecraftAttitudeEnv()
+def baseline(variant: str, steps: int) -> float:
+    """Steps/s of the straightforward loop of ``variant``'s learner."""
+    config = VARIANTS[variant]
+    reference = ReferenceQuadraticLSTD if config.quadratic else ReferenceADHDP
+    agent, env = reference(config, 0), SpacecraftAttitudeEnv()
     x, _ = env.reset()
     for step in range(steps + WARMUP):
         if step == WARMUP:
@@ -42,57 +45,63 @@ def baseline(steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def fast(steps: int, k: int, rrd: bool, out: Path) -> float:
-    """Agent-steps/s of the lockstep trainer with K target-network agents."""
-    marks = {}
+def trainer(variant: str, steps: int, k: int, out: Path, *, compiled: bool, rrd: bool = True) -> float:
+    """Agent-steps/s of ``agents.train`` with K ``variant`` agents in lockstep."""
+    marks: list[tuple[int, float]] = []
 
-    def on_step(step: int) -> None:
-        if step in (WARMUP, WARMUP + steps):
-            marks[step] = time.perf_counter()
+    def on_step(step: int) -> None:  # after each block (each step in Python)
+        if step >= WARMUP and (not marks or step >= WARMUP + steps):
+            marks.append((step, time.perf_counter()))
 
-    agents = output_paths(out, [VARIANTS["target"]], list(range(k)))
-    train_agents(
-        agents,
-        episodes=10**6,
-        steps=5000,
-        weights_every=500,
-        rrd=rrd,
-        progress=False,
-        on_step=on_step,
-        step_limit=WARMUP + steps,
-    )
-    return k * steps / (marks[WARMUP + steps] - marks[WARMUP])
+    agents = output_paths(out, [VARIANTS[variant]], list(range(k)))
+    train_agents(agents, episodes=10**6, steps=5000, weights_every=500, rrd=rrd, progress=False,
+                 on_step=on_step, step_limit=WARMUP + steps + 600, compiled=compiled, force=True)  # fmt: skip
+    (s0, t0), (s1, t1) = marks[0], marks[1]
+    return k * (s1 - s0) / (t1 - t0)
+
+
+def _twice(fn, *args, **kwargs) -> tuple[float, float]:
+    return fn(*args, **kwargs), fn(*args, **kwargs)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--k", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--k", type=int, default=8)
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
+    n, k = args.steps, args.k
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        base = baseline(args.steps)
-        one1 = fast(args.steps, 1, True, tmp / "one")
-        many_rrd = fast(max(args.steps // 4, 300), args.k, True, tmp / "many_rrd")
-        many = fast(max(args.steps // 4, 300), args.k, False, tmp / "many")
-        one2 = fast(args.steps, 1, True, tmp / "one2")  # again, and the baseline too: the machine drifts
-        base2 = baseline(args.steps)
-    b, one = float(np.mean([base, base2])), float(np.mean([one1, one2]))
-    print(
-        f"baseline (autograd + Adam, no telemetry): {b:,.0f} steps/s = {1e6 / b:,.0f} us/step "
-        f"(runs: {base:,.0f}, {base2:,.0f})"
-    )
-    print(
-        f"fast, 1 agent, MCAP+rrd telemetry:  {one:,.0f} steps/s = {one / b:.1f}x baseline (target >= 10x) "
-        f"(runs: {one1:,.0f}, {one2:,.0f})"
-    )
-    print(f"fast, {args.k} agents lockstep, MCAP+rrd: {many_rrd:,.0f} agent-steps/s = {many_rrd / b:.1f}x")
-    print(
-        f"fast, {args.k} agents lockstep, MCAP:     {many:,.0f} agent-steps/s = {many / b:.1f}x "
-        "(target >= 40,000 agent-steps/s)"
-    )
+        out = Path(tmp)
+        rates = {}
+        for variant in ("target", "remedy"):
+            first = baseline(variant, n // 2)
+            rates[variant, "compiled"] = _twice(trainer, variant, n, 1, out / "c", compiled=True)
+            rates[variant, "python"] = _twice(trainer, variant, n // 2, 1, out / "p", compiled=False)
+            rates[variant, "baseline"] = (first, baseline(variant, n // 2))
+        rates["mcap"] = _twice(trainer, "target", n, 1, out / "m", compiled=True, rrd=False)
+        rates["k compiled"] = _twice(trainer, "target", n, k, out / "kc", compiled=True)
+        rates["k python"] = _twice(trainer, "target", n // 4, k, out / "kp", compiled=False)
+    mean = {key: float(np.mean(v)) for key, v in rates.items()}
+
+    def line(label: str, key, against=None, unit="steps/s") -> None:
+        runs = ", ".join(f"{r:,.0f}" for r in rates[key])
+        ratio = ""
+        if against is not None:
+            name = against if isinstance(against, str) else " ".join(against)
+            ratio = f" = {mean[key] / mean[against]:.1f}x {name}"
+        print(f"{label:<44} {mean[key]:>9,.0f} {unit}{ratio}  (runs: {runs})")
+
+    for variant in ("target", "remedy"):
+        line(f"{variant}: reference loop (no telemetry)", (variant, "baseline"))
+        line(f"{variant}: trainer, Python loop, MCAP+rrd", (variant, "python"), (variant, "baseline"))
+        line(f"{variant}: trainer, compiled pass, MCAP+rrd", (variant, "compiled"), (variant, "baseline"))
+        print(f"{'':<44} compiled / Python loop = {mean[variant, 'compiled'] / mean[variant, 'python']:.1f}x")
+    line("target: compiled pass, MCAP only", "mcap", ("target", "compiled"))
+    line(f"{k} target agents: Python loop, MCAP+rrd", "k python", unit="agent-steps/s")
+    line(f"{k} target agents: compiled pass, MCAP+rrd", "k compiled", "k python", unit="agent-steps/s")
+    print("targets: one agent >= 60x its reference loop; 8 agents >= 5x the Python loop")
 
 
 if __name__ == "__main__":

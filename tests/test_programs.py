@@ -127,6 +127,11 @@ def test_grid_equals_per_point_evaluation_of_the_users_class(method):
     torch.testing.assert_close(got, per_point(CleanRLActor, rows, s), rtol=RTOL, atol=ATOL)
 
 
+#: The MLP path's tanh is ``telemetry.fast_tanh.tanh32`` (within 6.5 ulp of tanh), the program's is
+#: torch's: through the critic's two hidden layers of 64 their values part by up to a few 1e-6.
+TANH32_ATOL = 4e-6
+
+
 def test_paper_critic_matches_the_mlp_fast_path():
     torch.manual_seed(1)
     critic = Critic(hidden=64, max_torque=0.5)
@@ -136,7 +141,8 @@ def test_paper_critic_matches_the_mlp_fast_path():
     rows = plane_rows(critic, shape=(4, 6))
     fast = spec.forward(rows, torch.cat([x, u], dim=1))[..., 0]
     for method in ("direct", "vmap"):
-        torch.testing.assert_close(program.forward(rows, x, u, method=method), fast, rtol=RTOL, atol=ATOL)
+        got = program.forward(rows, x, u, method=method)
+        torch.testing.assert_close(got, fast, rtol=RTOL, atol=TANH32_ATOL)
 
 
 def test_tuple_outputs_and_choosing_one():
