@@ -71,13 +71,8 @@ def hold_threads(n: int) -> None:
     pool, the BLAS that numpy and scikit-learn call, and numba's parallel loops (the grid's kernels),
     whose pool is sized to the machine whatever ``OMP_NUM_THREADS`` says. A pool left at the machine's
     size makes a 1-CPU task use every core, and two such tasks on two cores slow each other down.
-    The thread-count variables are set too, for the libraries loaded later (scikit-learn's and
-    SciPy's BLAS), as Ray sets them in its workers: a task's numbers then do not depend on where it
-    runs."""
-    import os
-
-    for name in THREAD_VARIABLES:
-        os.environ[name] = str(n)
+    Libraries loaded later read their thread count from :data:`THREAD_VARIABLES` when they load:
+    a worker process sets those first (Ray's do; :class:`landscape.executors.LocalPool`'s too)."""
     import numba
     import torch
     from threadpoolctl import threadpool_limits

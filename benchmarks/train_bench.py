@@ -81,8 +81,9 @@ def main() -> None:
             rates[variant, "python"] = _twice(trainer, variant, n // 2, 1, out / "p", compiled=False)
             rates[variant, "baseline"] = (first, baseline(variant, n // 2))
         rates["mcap"] = _twice(trainer, "target", n, 1, out / "m", compiled=True, rrd=False)
-        rates["k compiled"] = _twice(trainer, "target", n, k, out / "kc", compiled=True)
-        rates["k python"] = _twice(trainer, "target", n // 4, k, out / "kp", compiled=False)
+        for variant in ("target", "remedy"):
+            rates[variant, f"{k} compiled"] = _twice(trainer, variant, n, k, out / "kc", compiled=True)
+            rates[variant, f"{k} python"] = _twice(trainer, variant, n // 4, k, out / "kp", compiled=False)
     mean = {key: float(np.mean(v)) for key, v in rates.items()}
 
     def line(label: str, key, against=None, unit="steps/s") -> None:
@@ -99,8 +100,10 @@ def main() -> None:
         line(f"{variant}: trainer, compiled pass, MCAP+rrd", (variant, "compiled"), (variant, "baseline"))
         print(f"{'':<44} compiled / Python loop = {mean[variant, 'compiled'] / mean[variant, 'python']:.1f}x")
     line("target: compiled pass, MCAP only", "mcap", ("target", "compiled"))
-    line(f"{k} target agents: Python loop, MCAP+rrd", "k python", unit="agent-steps/s")
-    line(f"{k} target agents: compiled pass, MCAP+rrd", "k compiled", "k python", unit="agent-steps/s")
+    for variant in ("target", "remedy"):
+        python, compiled = (variant, f"{k} python"), (variant, f"{k} compiled")
+        line(f"{k} {variant} agents: Python loop, MCAP+rrd", python, unit="agent-steps/s")
+        line(f"{k} {variant} agents: compiled pass, MCAP+rrd", compiled, python, unit="agent-steps/s")
     print("targets: one agent >= 60x its reference loop; 8 agents >= 5x the Python loop")
 
 

@@ -19,6 +19,7 @@ Where a group trains does not change what it records: a group is one ``train_age
 from __future__ import annotations
 
 import multiprocessing
+import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -44,16 +45,30 @@ class _Local:
     future: Any = field(default=None, repr=False)
 
 
+def _start_worker(threads: int, initializer: Callable | None, initargs: tuple) -> None:
+    """A pool worker's start: the thread counts that libraries loaded from now on read
+    (:data:`analysis.executor.THREAD_VARIABLES`, as Ray sets them in its workers), then the pool's
+    own ``initializer``."""
+    from analysis.executor import THREAD_VARIABLES
+
+    for name in THREAD_VARIABLES:
+        os.environ[name] = str(threads)
+    if initializer is not None:
+        initializer(*initargs)
+
+
 class LocalPool:
     """``workers`` processes of this machine (started by ``spawn``: no fork of a process holding
-    torch's threads), each set up by ``initializer(*initargs)``. A worker that dies breaks the whole
-    pool (:mod:`concurrent.futures`): the pool is started again and every task it was running gets
-    another attempt, up to ``retries`` in all for each task."""
+    torch's threads), each set up for ``threads`` threads (what a task declares; it still holds its
+    own pools with :func:`analysis.executor.hold_threads`) and by ``initializer(*initargs)``. A
+    worker that dies breaks the whole pool (:mod:`concurrent.futures`): the pool is started again
+    and every task it was running gets another attempt, up to ``retries`` in all for each task."""
 
     def __init__(
         self,
         workers: int,
         *,
+        threads: int = 1,
         retries: int = 0,
         initializer: Callable | None = None,
         initargs: tuple = (),
@@ -62,8 +77,8 @@ class LocalPool:
         self._start = dict(
             max_workers=self.slots,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=initializer,
-            initargs=initargs,
+            initializer=_start_worker,
+            initargs=(threads, initializer, initargs),
         )
         self._pool = ProcessPoolExecutor(**self._start)
 

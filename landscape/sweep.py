@@ -531,7 +531,9 @@ def executor(
             hint=INSTALL_HINT,
         )
     slots = max(1, (num_cpus or usable_cpus()) // resources.cpus_per_trial)
-    return LocalPool(min(slots, max_parallel or slots), retries=resources.max_retries)
+    return LocalPool(
+        min(slots, max_parallel or slots), threads=resources.cpus_per_trial, retries=resources.max_retries
+    )
 
 
 def _pending(trial: Trial, previous: dict | None) -> dict:

@@ -96,7 +96,8 @@ def test_a_trial_equals_training_and_analysing_it_alone(swept, tmp_path):
     mcap = tmp_path / "alone.mcap"
     stride = load_sweep(swept[0]).train.stride
     # Alone, in a fresh process with the 1 CPU the trial's task declares (Ray sets OMP_NUM_THREADS=1 in
-    # its worker; with more BLAS threads the PCA projection sums in another order, 1 ulp apart).
+    # its worker, and the task holds numba to one thread; with more threads the PCA projection sums in
+    # another order, 1 ulp apart).
     alone = f"""
 from agents.config import ADHDPConfig
 from agents.train import AgentSpec, train_agents
