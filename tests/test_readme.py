@@ -8,6 +8,7 @@ fetched and stopped with Ctrl-C).
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata
 import json
 import os
@@ -132,8 +133,6 @@ def check_viewer(words: list[str], cwd: Path, where: str) -> None:
 def check_web_viewer(command: str, cwd: Path, where: str) -> None:
     """The web viewer serves its page at the URL the README gives, and Ctrl-C (SIGINT to its
     process group, as a terminal sends it) ends every process it started."""
-    import psutil
-
     viewer = subprocess.Popen(
         command,
         shell=True,
@@ -141,6 +140,9 @@ def check_web_viewer(command: str, cwd: Path, where: str) -> None:
         start_new_session=True,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        # as in a terminal: a process started in the background by a non-interactive shell (`pytest &`)
+        # inherits SIGINT ignored, and passes that on to the viewer, which then ignores Ctrl-C
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline, status = time.monotonic() + 60, None
@@ -152,16 +154,31 @@ def check_web_viewer(command: str, cwd: Path, where: str) -> None:
         assert status == 200, f"{where}: no page at {WEB_VIEWER_URL}"
     finally:
         os.killpg(viewer.pid, signal.SIGINT)
-        viewer.wait(timeout=30)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        left = [p for p in psutil.process_iter() if _session(p) == viewer.pid]
-        if not left:
-            return
+        with contextlib.suppress(subprocess.TimeoutExpired):  # what is left is named below
+            viewer.wait(timeout=30)
+        left = _left_after_ctrl_c(viewer.pid)  # also when the page never came: nothing left serving
+    if left:
+        pytest.fail(f"{where}: Ctrl-C left {left} running")
+
+
+def _left_after_ctrl_c(session: int, wait_s: float = 30.0) -> list[str]:
+    """The processes of ``session`` still alive ``wait_s`` seconds after Ctrl-C (killed, by name)."""
+    import psutil
+
+    deadline = time.monotonic() + wait_s
+    while True:
+        left = [p for p in psutil.process_iter() if _session(p) == session]
+        if not left or time.monotonic() > deadline:
+            break
         time.sleep(0.5)
+    names = []
     for p in left:
-        p.kill()
-    pytest.fail(f"{where}: Ctrl-C left {[p.name() for p in left]} running")
+        try:
+            names.append(p.name())
+            p.kill()
+        except psutil.Error:
+            pass
+    return names
 
 
 def _session(process) -> int | None:
