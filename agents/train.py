@@ -151,8 +151,9 @@ class TrainOptions:
     #: (:mod:`agents.block`, the same numbers as every spacecraft stepped ``per_row``); False: in
     #: Python, one step at a time (the benchmarks' baseline).
     compiled: bool = True
-    #: Step each spacecraft as it is stepped alone (:class:`dynamics.SpacecraftBatch` ``per_row``), so
-    #: that each agent's numbers equal its run alone to the bit (sweeps); slower beyond 2 agents.
+    #: In the Python loop (and the greedy evaluation), step each spacecraft as it is stepped alone
+    #: (:class:`dynamics.SpacecraftBatch` ``per_row``), so that each agent's numbers equal its run
+    #: alone to the bit, as the compiled pass always does (sweeps); slower beyond 2 agents.
     per_row: bool = False
 
 

@@ -160,10 +160,10 @@ def study_groups(variants: Sequence[str], seeds: Sequence[int], workers: int) ->
     ``workers`` lockstep groups (:func:`landscape.planner.lockstep_groups`), trained in parallel: run
     (variant i, seed j) goes to its learner's group (i + j) mod that learner's groups, so each group
     mixes variants and seeds and the long runs spread evenly. With fewer workers than learners, one
-    process trains them all, each learner's lockstep in turn. Each group is one lockstep per learner
-    (the learner's rows are independent, but the simulator steps one or two spacecraft on floats and
-    more with numpy, the last bit apart: the runs' numbers are reproducible for the same variants,
-    seeds and workers)."""
+    process trains them all, each learner's lockstep in turn. Each group is one lockstep per learner;
+    a run's training numbers do not depend on its group (the learner's rows are independent, and the
+    compiled training pass steps each spacecraft as one alone); its greedy evaluation steps the
+    group's spacecraft together (with numpy beyond two: the last bit can differ)."""
     keys = [lockstep_key(VARIANTS[v]) for v in variants for _ in seeds]
     if len(set(keys)) > workers:
         keys = [None] * len(keys)
