@@ -1,12 +1,16 @@
 """Curvature of the analyzer's losses at a recorded checkpoint: the Hessian's extreme eigenvalues
 (Lanczos), its trace (Hutchinson) and the plane of its top two eigenvectors, all in float64.
 
-* Hessian-vector products by double backward: the gradient graph g(w) = ∇f(w) is built once at w0
-  (``create_graph=True``), and each product H v = ∇_w (g(w) · v) is one backward pass through it.
-* Eigenvalues: ``scipy.sparse.linalg.eigsh`` (ARPACK's implicitly restarted Lanczos) on the product
-  as a ``LinearOperator``: ``which="LA"`` for the k largest algebraic eigenvalues and ``which="SA"``
-  for the smallest, λ_min. Power iteration would converge to the largest-*magnitude* eigenvalue,
-  which can be a negative one; Lanczos gives both ends.
+* Hessian-vector products, for a block of directions at once: written out layer by layer for the
+  critic's residual losses on a recorded MLP (:mod:`analysis.mlp_hessian`, Pearlmutter's
+  R-operator), and by double backward for everything else (users' programs, the actor's losses):
+  the gradient graph g(w) = ∇f(w) is built once at w0 (``create_graph=True``) and each product
+  H v = ∇_w (g(w) · v) is one backward pass through it.
+* Eigenvalues: both ends from one block Krylov space (:func:`lanczos_ends`: block Lanczos with full
+  reorthogonalisation, never restarted), the k largest algebraic eigenvalues and λ_min. Power
+  iteration would converge to the largest-*magnitude* eigenvalue, which can be a negative one;
+  Lanczos gives both ends. Where the basis would grow too large, ARPACK's implicitly restarted
+  Lanczos (``scipy.sparse.linalg.eigsh``, :func:`extreme_eigenpairs`) takes over.
 * Trace: Hutchinson's estimator, the mean of zᵀ H z over Rademacher probes z (each entry ±1), with
   its standard error std(zᵀ H z) / √n. Exact for a diagonal H, since then zᵀ H z = Σ H_ii z_i².
 * :func:`hessian_spectrum`: all of that for the paper's losses as :mod:`analysis.losses` defines
@@ -30,6 +34,7 @@ from analysis.errors import AnalysisError
 from analysis.executor import INLINE, Executor
 from analysis.grids import DEFAULT_PROBES, DEFAULT_SAMPLES, LossData, actor_weight_loss, critic_weight_loss
 from analysis.losses import WeightLoss
+from analysis.mlp_hessian import MLPResidualHessian, supports
 from analysis.planes import Plane, _project
 from analysis.recorded import Checkpoints, checkpoints, objective, spread, train_steps
 from telemetry import Recording
@@ -44,6 +49,12 @@ LANCZOS_TOL = 1e-10
 #: Up to this dimension H is built column by column (D products) and diagonalised densely: exact,
 #: and ARPACK needs a Krylov space wider than k anyway.
 DENSE_DIM = 32
+#: Directions per block of the block Lanczos (:func:`lanczos_ends`) and of Hutchinson's probes: two
+#: keep a block's activations inside a core's cache, where larger blocks ran slower per direction.
+LANCZOS_BLOCK = 2
+#: The most vectors, and bytes, a Lanczos basis may hold before falling back to ARPACK.
+LANCZOS_BASIS = 1024
+LANCZOS_BYTES = 256 * 2**20
 
 
 class HessianOperator(LinearOperator):
@@ -82,6 +93,59 @@ class HessianOperator(LinearOperator):
 
     def _rmatvec(self, v: np.ndarray) -> np.ndarray:
         return self._matvec(v)  # H is symmetric
+
+    def block_products(self, v: torch.Tensor) -> torch.Tensor:
+        """H V for directions V (B, D) float64, one backward pass each (a batched double backward
+        was measured no faster per direction on the CPU)."""
+        return torch.stack([torch.from_numpy(self._matvec(row.numpy())) for row in v.to(torch.float64)])
+
+
+class BlockOperator(LinearOperator):
+    """An operator with ``block_products`` (:class:`analysis.mlp_hessian.MLPResidualHessian`) as a
+    scipy ``LinearOperator`` (ARPACK's fallback, :func:`hutchinson_trace`)."""
+
+    def __init__(self, op) -> None:
+        super().__init__(np.float64, op.shape)
+        self.op, self.value, self.gradient = op, op.value, op.gradient
+
+    @property
+    def products(self) -> int:
+        return self.op.products
+
+    def block_products(self, v: torch.Tensor) -> torch.Tensor:
+        return self.op.block_products(v)
+
+    def _matvec(self, v: np.ndarray) -> np.ndarray:
+        return self.op.block_products(torch.as_tensor(np.asarray(v, dtype=np.float64).reshape(1, -1)))[
+            0
+        ].numpy()
+
+    def _matmat(self, v: np.ndarray) -> np.ndarray:
+        return (
+            self.op.block_products(torch.as_tensor(np.ascontiguousarray(np.asarray(v, dtype=np.float64).T)))
+            .numpy()
+            .T
+        )
+
+    def _rmatvec(self, v: np.ndarray) -> np.ndarray:
+        return self._matvec(v)
+
+
+def hessian_operator(
+    f: Callable[[torch.Tensor], torch.Tensor], w0: np.ndarray | torch.Tensor
+) -> LinearOperator:
+    """H = ∇²f(w0) as an operator with ``block_products``: written out layer by layer
+    (:mod:`analysis.mlp_hessian`) where ``f`` is a critic residual loss of a recorded MLP, by double
+    backward (:class:`HessianOperator`) for everything else."""
+    residual = getattr(getattr(f, "loss", None), "residual", None)
+    if residual is None or not supports(residual.spec, residual.training_loss):
+        return HessianOperator(f, w0)
+    op = BlockOperator(
+        MLPResidualHessian(residual.spec, residual.inputs, residual.targets, residual.training_loss, w0)
+    )
+    if not (np.isfinite(op.value) and np.isfinite(op.gradient).all()):
+        raise AnalysisError(f"the loss or its gradient is not finite at this point (loss {op.value:g})")
+    return op
 
 
 def _sign_fixed(vectors: np.ndarray) -> np.ndarray:
@@ -140,6 +204,91 @@ def extreme_eigenpairs(
     return values[order], _sign_fixed(vectors[:, order].T)
 
 
+def _orthonormal_block(
+    w: torch.Tensor, basis: torch.Tensor, scale: float, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows Q (b, D) orthonormal to ``basis`` and each other, and R (b, b) with Wᵀ ≈ Qᵀ R, from the
+    block W (b, D) already orthogonalised against ``basis``. Directions of W below 1e-12 ``scale``
+    (the Krylov space is invariant there: a breakdown) are replaced by random ones with a zero row
+    of R, so the iteration goes on in a fresh part of the space."""
+    q, r = torch.linalg.qr(w.T)
+    if bool((r.diagonal().abs() > 1e-12 * scale).all()):
+        return q.T, r
+    u, sigma, vh = torch.linalg.svd(w.T, full_matrices=False)
+    kept = sigma > 1e-12 * scale
+    rows, coupling = [u[:, kept].T], [sigma[kept, None] * vh[kept]]
+    for _ in range(int((~kept).sum())):
+        z = torch.from_numpy(rng.standard_normal(w.shape[1]))
+        for _ in range(2):
+            for block in (basis, *rows):
+                z -= block.T @ (block @ z)
+        rows.append((z / torch.linalg.vector_norm(z))[None])
+        coupling.append(torch.zeros(1, len(w), dtype=w.dtype))
+    return torch.cat(rows), torch.cat(coupling)
+
+
+def lanczos_ends(
+    op, k: int, *, tol: float = LANCZOS_TOL, seed: int = 0, block: int = LANCZOS_BLOCK, lowest: bool = True
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
+    """The k largest algebraic eigenpairs (descending, vectors as rows) and the smallest one of the
+    symmetric ``op`` (with ``block_products``), from one block Krylov space: block Lanczos with
+    full reorthogonalisation (classical Gram–Schmidt twice), ``block`` products at a time, the
+    start block drawn from ``seed``. Never restarted, so both ends come from the same products:
+    about half the products of two implicitly restarted ARPACK runs, and in torch throughout (numpy's
+    BLAS threads, spinning between calls, slow torch's next product several times over).
+
+    A Ritz pair (θ, y) is accepted by ARPACK's test: ‖H y − θ y‖ ≤ ``tol``·|θ| for the top k, and
+    ≤ ``tol``·(θ_max − θ_min) for λ_min (as :func:`extreme_eigenpairs` shifts it). None where the
+    basis would pass :data:`LANCZOS_BASIS` vectors or :data:`LANCZOS_BYTES` unconverged (the caller
+    falls back to ARPACK, whose restarts keep memory small). ``lowest=False``: the top k only (λ_min
+    and its vector are then those of the space at that point, unconverged)."""
+    dim = op.shape[0]
+    cap = min(dim, LANCZOS_BASIS, max(LANCZOS_BYTES // (8 * dim), k + 2 * block))
+    rng = np.random.default_rng(seed)
+    q0, _ = torch.linalg.qr(torch.from_numpy(rng.standard_normal((dim, block))))
+    basis = torch.empty(cap + block, dim, dtype=torch.float64)
+    basis[:block] = q0.T
+    t = torch.zeros(cap + block, cap + block, dtype=torch.float64)
+    m, check = 0, k + 1
+    while True:
+        b = min(block, cap - m)
+        w = op.block_products(basis[m : m + b])
+        scale = float(torch.linalg.vector_norm(w, dim=1).max())
+        known = basis[: m + b]
+        for _ in range(2):  # a second pass only where the first lost digits ("twice is enough")
+            before = torch.linalg.vector_norm(w, dim=1)
+            c = known @ w.T
+            w -= c.T @ known
+            t[: m + b, m : m + b] += c
+            if bool((torch.linalg.vector_norm(w, dim=1) > 0.5 * before).all()):
+                break
+        m += b
+        if m < dim:
+            rows, coupling = _orthonormal_block(w, known, max(scale, 1e-300), rng)
+            basis[m : m + b], t[m : m + b, m - b : m] = rows, coupling
+        else:
+            coupling = torch.zeros(b, b, dtype=torch.float64)  # the whole space: exact
+        if m < check and m < cap:
+            continue
+        check = max(m + 4 * block, int(1.08 * m))  # an eigh of the projection per few blocks
+        theta, s = torch.linalg.eigh(0.5 * (t[:m, :m] + t[:m, :m].T))
+        residual = torch.linalg.vector_norm(coupling @ s[m - b : m], dim=0)
+        top, low = torch.arange(m - 1, m - 1 - min(k, m), -1), 0
+        width = float(theta[-1] - theta[0])
+        done = len(top) == k and bool((residual[top] <= tol * theta[top].abs()).all())
+        if done and (not lowest or float(residual[low]) <= tol * width):
+            vectors = (s[:, top].T @ basis[:m]).numpy()
+            low_vector = (s[:, low] @ basis[:m]).numpy()
+            return (
+                theta[top].numpy().copy(),
+                _sign_fixed(vectors),
+                float(theta[low]),
+                _sign_fixed(low_vector)[0],
+            )
+        if m >= cap:
+            return None
+
+
 def hutchinson_trace(
     op: LinearOperator, probes: int = DEFAULT_TRACE_PROBES, seed: int = 0
 ) -> tuple[float, float]:
@@ -148,10 +297,13 @@ def hutchinson_trace(
     if isinstance(probes, bool) or not isinstance(probes, (int, np.integer)) or probes < 2:
         raise AnalysisError(f"the trace needs at least 2 probes (for its standard error), got {probes!r}")
     rng = np.random.default_rng(seed)
-    quads = np.empty(probes)
-    for i in range(probes):
-        z = rng.integers(0, 2, size=op.shape[0]).astype(np.float64) * 2.0 - 1.0
-        quads[i] = z @ (op @ z)
+    z = np.stack([rng.integers(0, 2, size=op.shape[0]).astype(np.float64) * 2.0 - 1.0 for _ in range(probes)])
+    if hasattr(op, "block_products"):
+        blocks = [torch.from_numpy(z[i : i + LANCZOS_BLOCK]) for i in range(0, probes, LANCZOS_BLOCK)]
+        hz = torch.cat([op.block_products(b) for b in blocks]).numpy()
+    else:
+        hz = np.stack([op @ row for row in z])
+    quads = np.einsum("ij,ij->i", z, hz)
     return float(quads.mean()), float(quads.std(ddof=1) / np.sqrt(probes))
 
 
@@ -182,11 +334,18 @@ def curvature(
     (Lanczos, "SA") and its trace (Hutchinson over ``trace_probes`` Rademacher probes; 0 skips it),
     from Hessian-vector products of ``f`` (a scalar torch function of the flat weights (D,)) in
     float64 at ``w0``. ``seed`` draws the Lanczos start vectors and the probes."""
-    op = HessianOperator(f, w0)
-    values, vectors = extreme_eigenpairs(op, k, "LA", tol=tol, seed=seed)
-    low, low_vector = extreme_eigenpairs(op, 1, "SA", tol=tol, seed=seed, top=float(values[0]))
+    op = hessian_operator(f, w0)
+    dim = op.shape[0]
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= dim:
+        raise AnalysisError(f"k must be an integer from 1 to the {dim} weights, got {k!r}")
+    ends = None if dim <= DENSE_DIM or k >= dim - 1 else lanczos_ends(op, k, tol=tol, seed=seed)
+    if ends is None:  # dense, or ARPACK where the Lanczos basis would grow too large
+        values, vectors = extreme_eigenpairs(op, k, "LA", tol=tol, seed=seed)
+        low, low_vectors = extreme_eigenpairs(op, 1, "SA", tol=tol, seed=seed, top=float(values[0]))
+        ends = values, vectors, float(low[0]), low_vectors[0]
+    values, vectors, low, low_vector = ends
     trace, stderr = hutchinson_trace(op, trace_probes, seed) if trace_probes else (np.nan, np.nan)
-    return Curvature(op.value, values, vectors, float(low[0]), low_vector[0], trace, stderr, op.products)
+    return Curvature(op.value, values, vectors, low, low_vector, trace, stderr, op.products)
 
 
 # --- the analyzer's losses at a recorded checkpoint ------------------------------------------------
@@ -390,7 +549,9 @@ def hessian_spectrum(
 
 def _top_eigenpairs(f, w0: np.ndarray, k: int, tol: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` largest eigenpairs of the Hessian of ``f`` at ``w0`` (:func:`extreme_eigenpairs`)."""
-    return extreme_eigenpairs(HessianOperator(f, w0), k, "LA", tol=tol, seed=seed)
+    op = hessian_operator(f, w0)
+    ends = None if op.shape[0] <= DENSE_DIM else lanczos_ends(op, k, tol=tol, seed=seed, lowest=False)
+    return extreme_eigenpairs(op, k, "LA", tol=tol, seed=seed) if ends is None else ends[:2]
 
 
 def hessian_plane(
