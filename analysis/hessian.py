@@ -11,8 +11,10 @@
   iteration would converge to the largest-*magnitude* eigenvalue, which can be a negative one;
   Lanczos gives both ends. Where the basis would grow too large, ARPACK's implicitly restarted
   Lanczos (``scipy.sparse.linalg.eigsh``, :func:`extreme_eigenpairs`) takes over.
-* Trace: Hutchinson's estimator, the mean of zᵀ H z over Rademacher probes z (each entry ±1), with
-  its standard error std(zᵀ H z) / √n. Exact for a diagonal H, since then zᵀ H z = Σ H_ii z_i².
+* Trace: exact for the critic's residual losses on a recorded MLP (:meth:`MLPResidualHessian.trace`,
+  the diagonal of the Hessian carried down the layers; standard error 0), else Hutchinson's
+  estimator, the mean of zᵀ H z over Rademacher probes z (each entry ±1), with its standard error
+  std(zᵀ H z) / √n. Exact for a diagonal H, since then zᵀ H z = Σ H_ii z_i².
 * :func:`hessian_spectrum`: all of that for the paper's losses as :mod:`analysis.losses` defines
   them and the landscapes show them (the same functions, evaluated in float64 with autograd):
   the critic match loss mean_t (J(x_t, u_t; w) − y_t)² on the recorded samples, and the actor loss
@@ -114,6 +116,9 @@ class BlockOperator(LinearOperator):
 
     def block_products(self, v: torch.Tensor) -> torch.Tensor:
         return self.op.block_products(v)
+
+    def exact_trace(self) -> float:
+        return self.op.trace()
 
     def _matvec(self, v: np.ndarray) -> np.ndarray:
         return self.op.block_products(torch.as_tensor(np.asarray(v, dtype=np.float64).reshape(1, -1)))[
@@ -316,8 +321,8 @@ class Curvature:
     eigenvectors: np.ndarray  # (k, D) their unit eigenvectors, float64
     lambda_min: float  # the smallest algebraic eigenvalue
     min_eigenvector: np.ndarray  # (D,) its unit eigenvector
-    trace: float  # Hutchinson's estimate (NaN without probes)
-    trace_stderr: float  # its standard error (NaN without probes)
+    trace: float  # exact, or Hutchinson's estimate (NaN without probes)
+    trace_stderr: float  # its standard error (0 where exact, NaN without probes)
     products: int  # Hessian-vector products it took
 
 
@@ -330,10 +335,11 @@ def curvature(
     seed: int = 0,
     tol: float = LANCZOS_TOL,
 ) -> Curvature:
-    """The top-``k`` eigenpairs of H = ∇²f(w0) (Lanczos, "LA"), its smallest eigenvalue λ_min
-    (Lanczos, "SA") and its trace (Hutchinson over ``trace_probes`` Rademacher probes; 0 skips it),
-    from Hessian-vector products of ``f`` (a scalar torch function of the flat weights (D,)) in
-    float64 at ``w0``. ``seed`` draws the Lanczos start vectors and the probes."""
+    """The top-``k`` eigenpairs of H = ∇²f(w0), its smallest eigenvalue λ_min (both from
+    :func:`lanczos_ends`) and its trace (exact for a critic residual loss on a recorded MLP, else
+    Hutchinson over ``trace_probes`` Rademacher probes; 0 skips it), from Hessian-vector products of
+    ``f`` (a scalar torch function of the flat weights (D,), :func:`hessian_operator`) in float64 at
+    ``w0``. ``seed`` draws the Lanczos start vectors and the probes."""
     op = hessian_operator(f, w0)
     dim = op.shape[0]
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= dim:
@@ -344,7 +350,12 @@ def curvature(
         low, low_vectors = extreme_eigenpairs(op, 1, "SA", tol=tol, seed=seed, top=float(values[0]))
         ends = values, vectors, float(low[0]), low_vectors[0]
     values, vectors, low, low_vector = ends
-    trace, stderr = hutchinson_trace(op, trace_probes, seed) if trace_probes else (np.nan, np.nan)
+    if not trace_probes:
+        trace, stderr = np.nan, np.nan
+    elif hasattr(op, "exact_trace"):
+        trace, stderr = op.exact_trace(), 0.0
+    else:
+        trace, stderr = hutchinson_trace(op, trace_probes, seed)
     return Curvature(op.value, values, vectors, low, low_vector, trace, stderr, op.products)
 
 
@@ -363,8 +374,8 @@ class HessianSpectrum:
     lambda_max: float  # eigenvalues[0]
     lambda_min: float  # the smallest algebraic eigenvalue
     min_eigenvector: np.ndarray  # (D,) its unit eigenvector (the most negative curvature if λ_min < 0)
-    trace: float  # Hutchinson's estimate of tr(H) (NaN for trace_probes=0)
-    trace_stderr: float  # its standard error (NaN for trace_probes=0)
+    trace: float  # tr(H): exact, or Hutchinson's estimate (NaN for trace_probes=0)
+    trace_stderr: float  # its standard error (0 where exact, NaN for trace_probes=0)
     ratio: float | None  # lambda_min / lambda_max (Li et al.'s non-convexity measure); None if λ_max = 0
     sample_steps: np.ndarray  # recorded steps of the samples (critic) or probe states (actor)
     loss: float  # the loss at the checkpoint

@@ -19,6 +19,9 @@ import torch
 
 from analysis.networks import MLPSpec
 
+#: Floats of the per-sample matrices :meth:`MLPResidualHessian.trace` holds at once (64 MB).
+TRACE_FLOATS = 8 * 2**20
+
 
 def _slopes(loss: dict | None, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """ℓ'(r) and ℓ''(r) of the per-sample loss, elementwise."""
@@ -158,3 +161,48 @@ class MLPResidualHessian:
                 g_dot = (d_dot.reshape(s * b, o) @ self._transposed[i].T).view(s, b, n_in)
                 g_dot += (delta @ vw.permute(1, 0, 2).reshape(o, b * n_in)).view(s, b, n_in)
         return torch.cat([t for pair in out for t in pair], dim=1)
+
+    def trace(self) -> float:
+        """tr(H), exactly. A weight W_l[a, b] reaches sample t's loss only through the pre-activation
+        A_l[a] = Σ_b W_l[a, b] H_{l-1}[b] + b_l[a], linearly, so ∂²L/∂W_l[a, b]² = Σ_t H_{l-1,t}[b]²
+        M_{l,t}[a, a] with M_l = ∇²_{A_l} ℓ_t (the 1/S inside), and tr H = Σ_l Σ_t Σ_a M_{l,t}[a, a]
+        (‖H_{l-1,t}‖² + 1). M goes down the layers as M_{l-1} = diag(σ') W_lᵀ M_l W_l diag(σ') +
+        diag(σ'' ⊙ G_{l-1}), from M_L = ℓ''·(s σ')² + ℓ'·s σ'' at the output. Each M is kept as
+        V diag(ω) Vᵀ + diag(c) per sample (the product with W_l adds W_l's rows as factors) until it
+        has more factors than units, then dense; samples go in chunks of :data:`TRACE_FLOATS`."""
+        last, total = len(self._layers) - 1, 0.0
+        widest = max(w.shape[1] for w, _ in self._layers)
+        chunk = max(1, TRACE_FLOATS // (widest * widest))
+        for start in range(0, len(self._inputs[0]), chunk):
+            rows = slice(start, start + chunk)
+            c = self._c_out[rows]  # the diagonal part of M at the output's pre-activation
+            if self._d1[last] is not None:
+                c = c * self._d1[last][rows] ** 2 + self._curl[last][rows]
+            factors = weights = dense = None
+            for i in range(last, -1, -1):
+                diagonal = c
+                if factors is not None:
+                    diagonal = diagonal + (factors.square() * weights[:, None, :]).sum(dim=2)
+                if dense is not None:
+                    diagonal = diagonal + dense.diagonal(dim1=1, dim2=2)
+                lift = self._inputs[i][rows].square().sum(dim=1) + 1.0  # ‖H_{l-1}‖² + 1 (the bias)
+                total += float((diagonal.sum(dim=1) * lift).sum())
+                if not i:
+                    break
+                wl, d1 = self._layers[i][0], self._d1[i - 1][rows]
+                if dense is not None:
+                    dense = d1[:, :, None] * (wl.T @ (dense + torch.diag_embed(c)) @ wl) * d1[:, None, :]
+                else:
+                    parts = [wl.T.expand(len(c), -1, -1)]  # Wᵀ diag(c) W: W's rows, weighted by c
+                    if factors is not None:
+                        parts.append(wl.T @ factors)
+                    factors = d1[:, :, None] * torch.cat(parts, dim=2)
+                    weights = c if weights is None else torch.cat([c, weights], dim=1)
+                    if factors.shape[2] >= factors.shape[1] and i > 1:  # as many factors as units
+                        dense, factors, weights = (
+                            (factors * weights[:, None, :]) @ factors.transpose(1, 2),
+                            None,
+                            None,
+                        )
+                c = self._curl[i - 1][rows]
+        return total

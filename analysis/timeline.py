@@ -45,8 +45,9 @@ MIN_TIMELINE = 2
 
 
 #: Curvature along training (``hessian=True``): Hessian samples (or probe states) per window, Lanczos
-#: tolerance and Hutchinson probes. Looser and smaller than :func:`analysis.hessian_spectrum`'s
-#: defaults, so that K checkpoints of two networks fit in seconds (λ to ~1e-3 relative).
+#: tolerance and Hutchinson probes (where the trace is not exact). Looser and smaller than
+#: :func:`analysis.hessian_spectrum`'s defaults, so that K checkpoints of two networks fit in
+#: seconds (λ to ~1e-3 relative).
 HESSIAN_SAMPLES, HESSIAN_TOL, HESSIAN_TRACE_PROBES, HESSIAN_K = 512, 1e-3, 16, 5
 
 
@@ -63,8 +64,9 @@ class Timeline:
         indices: :func:`analysis.indices.landscape_indices` of each surface.
         hessian: with ``hessian=True``, (K,) series ``lambda_max``, ``lambda_min`` (the top-k's
             largest and the Hessian's smallest eigenvalue), ``ratio`` (λ_min/λ_max), ``trace`` and
-            ``trace_stderr`` (Hutchinson) of the loss at each checkpoint (:mod:`analysis.hessian`,
-            float64, on :data:`HESSIAN_SAMPLES` of the window's samples); else empty.
+            ``trace_stderr`` (0 where the trace is exact, else Hutchinson's) of the loss at each
+            checkpoint (:mod:`analysis.hessian`, float64, on :data:`HESSIAN_SAMPLES` of the window's
+            samples); else empty.
     """
 
     network: str

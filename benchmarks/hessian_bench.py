@@ -1,12 +1,13 @@
 """The Hessian's top 5, λ_min and trace of the paper's critic loss, three ways, in one invocation.
 
 The loss: the critic match loss mean_t (J(x_t, u_t; w) − y_t)² of the paper's critic (64 × 64 tanh,
-4,929 weights) at the final checkpoint of a short ``target`` run trained here, over 512 of its
-recorded samples — what ``landscape analyze --hessian`` differentiates.
+4,929 weights) at the final checkpoint of a ``target`` run trained here (by default at the study's
+protocol, 100 episodes × 5000 steps), over 512 of its recorded samples: what ``landscape analyze
+--hessian`` differentiates.
 
 1. ``analysis.hessian.curvature`` as it is: products written out layer by layer for a block of
-   directions (:mod:`analysis.mlp_hessian`), both ends from one block-Lanczos space, the trace's 64
-   Rademacher probes in blocks; float64, Ritz residuals ≤ 1e-10 |θ|.
+   directions (:mod:`analysis.mlp_hessian`), both ends from one block-Lanczos space, the trace exact
+   (the Hessian's diagonal carried down the layers); float64, Ritz residuals ≤ 1e-10 |θ|.
 2. The previous algorithm, kept here as the baseline: one autograd double-backward product at a
    time (``HessianOperator``), ARPACK for the top 5 and again (shifted) for λ_min, then 64 probes
    one by one; same float64, same tolerance.
@@ -18,7 +19,7 @@ recorded samples — what ``landscape analyze --hessian`` differentiates.
 The three run interleaved, ``--repeat`` times (this machine's speed drifts); medians and best of each
 are printed with the ratios, the products each took and how far each answer is from the exact one.
 
-Run: python benchmarks/hessian_bench.py [--repeat N] [--samples S]
+Run: python benchmarks/hessian_bench.py [--repeat N] [--samples S] [--episodes E] [--steps T]
 """
 
 from __future__ import annotations
@@ -42,12 +43,12 @@ from telemetry import open_recording
 K, PROBES = 5, 64
 
 
-def train_run(folder: Path) -> Path:
-    """A short ``target`` run with the paper's networks (a real critic and its recorded samples)."""
+def train_run(folder: Path, episodes: int, steps: int) -> Path:
+    """A ``target`` run with the paper's networks (a real critic and its recorded samples)."""
+    size = ["--episodes", str(episodes), "--steps", str(steps)]
     code = landscape(
-        ["train", "--variant", "target", "--episodes", "8", "--steps", "2000", "--out", str(folder),
-         "--no-rrd", "--no-progress", "--force"]
-    )  # fmt: skip
+        ["train", "--variant", "target", *size, "--out", str(folder), "--no-rrd", "--no-progress", "--force"]
+    )
     assert code in (0, None), code
     return folder / "target-seed0.mcap"
 
@@ -78,12 +79,14 @@ def previous(f: OneRow, w0: np.ndarray) -> dict:
     for _ in range(PROBES):
         z = rng.integers(0, 2, size=len(w0)).astype(np.float64) * 2.0 - 1.0
         quads.append(z @ (op @ z))
-    return {"top": values, "min": float(low[0]), "trace": float(np.mean(quads)), "products": op.products}
+    trace = f"{np.mean(quads):.2f} ± {np.std(quads, ddof=1) / np.sqrt(PROBES):.2f}"
+    return {"top": values, "min": float(low[0]), "trace": trace, "products": op.products}
 
 
 def current(f: OneRow, w0: np.ndarray) -> dict:
     c = curvature(f, w0, K, trace_probes=PROBES)
-    return {"top": c.eigenvalues, "min": c.lambda_min, "trace": c.trace, "products": c.products}
+    trace = f"{c.trace:.2f} (exact)" if c.trace_stderr == 0 else f"{c.trace:.2f} ± {c.trace_stderr:.2f}"
+    return {"top": c.eigenvalues, "min": c.lambda_min, "trace": trace, "products": c.products}
 
 
 class _Weights(torch.nn.Module):
@@ -120,7 +123,7 @@ def pyhessian(f32: OneRow, w0: np.ndarray) -> dict | None:
         trace = float(np.mean(h.trace()))
     finally:
         module.hessian_vector_product = product
-    return {"top": np.array(values), "min": float("nan"), "trace": trace, "products": count[0]}
+    return {"top": np.array(values), "min": float("nan"), "trace": f"{trace:.2f}", "products": count[0]}
 
 
 def timed(fn, *args) -> tuple[float, dict | None]:
@@ -133,9 +136,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--samples", type=int, default=512)
+    parser.add_argument("--episodes", type=int, default=100, help="of the target run (default 100)")
+    parser.add_argument("--steps", type=int, default=5000, help="per episode (default 5000)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="hessian-bench-") as folder:
-        f64, f32, w0 = losses(train_run(Path(folder)), args.samples)
+        f64, f32, w0 = losses(train_run(Path(folder), args.episodes, args.steps), args.samples)
     threads = torch.get_num_threads()
     print(f"critic match loss: {len(w0)} weights, {args.samples} samples, torch threads {threads}")
     op = hessian_operator(f64, w0)
@@ -152,7 +157,7 @@ def main() -> None:
     exact = answers["previous"]
     scale = float(np.abs(exact["top"]).max())
     print(f"exact (the previous algorithm's): top {np.array2string(exact['top'], precision=6)}, "
-          f"λ_min {exact['min']:.6f}, trace {exact['trace']:.2f}")  # fmt: skip
+          f"λ_min {exact['min']:.6f}, trace {exact['trace']}")  # fmt: skip
     for name in runs:
         out = answers[name]
         if out is None:
@@ -163,7 +168,7 @@ def main() -> None:
         top = np.array2string(out["top"], precision=2)
         print(f"{name:10s} median {statistics.median(times[name]):.3f} s, best {min(times[name]):.3f} s, "
               f"{out['products']} products; top-5 error {top_err:.1e}, λ_min error {min_err:.1e} "
-              f"(relative to λ_max), trace {out['trace']:.2f}; top {top}")  # fmt: skip
+              f"(relative to λ_max), trace {out['trace']}; top {top}")  # fmt: skip
     now, before = statistics.median(times["current"]), statistics.median(times["previous"])
     best = min(times["previous"]) / min(times["current"])
     print(f"current vs previous: {before / now:.2f}x faster (median; best {best:.2f}x)")

@@ -266,7 +266,9 @@ def test_critic_spectrum_equals_the_dense_hessian_of_the_match_loss(mlp_run):
         for i in range(3):
             assert abs(spectrum.eigenvectors[i] @ vectors[:, -1 - i]) == pytest.approx(1.0, abs=1e-6)
         assert abs(spectrum.min_eigenvector @ vectors[:, 0]) == pytest.approx(1.0, abs=1e-6)
-        assert abs(spectrum.trace - np.trace(h)) <= TRACE_SIGMAS * spectrum.trace_stderr
+        # the critic's trace is exact (its diagonal carried down the layers), not an estimate
+        assert spectrum.trace_stderr == 0.0
+        assert spectrum.trace == pytest.approx(np.trace(h), rel=1e-12, abs=1e-12 * np.abs(h).max())
         assert spectrum.loss == pytest.approx(float(f(torch.tensor(w))), rel=1e-12)
     np.testing.assert_array_equal(final.sample_steps, rows)  # the step of row i is i here
     assert final.network == final.stream == "critic" and final.critic_step is None
@@ -412,6 +414,6 @@ def test_the_timelines_curvature_is_the_dense_hessian_of_each_windows_loss(mlp_r
         assert critic_tl.hessian["lambda_min"][k] == pytest.approx(values[0], abs=HESSIAN_TOL * scale)
         assert critic_tl.hessian["ratio"][k] == pytest.approx(values[0] / values[-1], abs=1e-2)
         trace, stderr = critic_tl.hessian["trace"][k], critic_tl.hessian["trace_stderr"][k]
-        assert abs(trace - np.trace(h)) <= TRACE_SIGMAS * stderr
+        assert stderr == 0.0 and trace == pytest.approx(np.trace(h), rel=1e-12, abs=1e-12 * np.abs(h).max())
     # the windows split the run between the checkpoints: no window sees the whole run
     assert critic_tl.windows[0][1] < CRITIC_STEPS[2] < critic_tl.windows[2][0]

@@ -20,22 +20,22 @@ from analysis.networks import MLPSpec
 SIZES = [5, 9, 7, 1]
 
 
-def _spec(output_activation: str, output_scale: float) -> MLPSpec:
-    scale = np.linspace(0.5, 2.0, SIZES[0]).astype(np.float32)
-    return MLPSpec(SIZES, output_activation, output_scale, scale)
+def _spec(output_activation: str, output_scale: float, sizes: list[int] = SIZES) -> MLPSpec:
+    scale = np.linspace(0.5, 2.0, sizes[0]).astype(np.float32)
+    return MLPSpec(sizes, output_activation, output_scale, scale)
 
 
 def _plain_residual(spec: MLPSpec, x: torch.Tensor, y: torch.Tensor):
     """r_t(w) = J(x_t; w) − y_t from the flat vector with F.linear: the reference."""
 
     def residual(w: torch.Tensor) -> torch.Tensor:
-        h, offset = x * torch.as_tensor(spec.input_scale, dtype=torch.float64), 0
-        for n, (i, o) in enumerate(zip(SIZES[:-1], SIZES[1:])):
+        h, offset, sizes = x * torch.as_tensor(spec.input_scale, dtype=torch.float64), 0, spec.sizes
+        for n, (i, o) in enumerate(zip(sizes[:-1], sizes[1:])):
             weight = w[offset : offset + o * i].view(o, i)
             bias = w[offset + o * i : offset + o * i + o]
             offset += o * i + o
             h = F.linear(h, weight, bias)
-            if n < len(SIZES) - 2 or spec.output_activation == "tanh":
+            if n < len(sizes) - 2 or spec.output_activation == "tanh":
                 h = torch.tanh(h)
         return spec.output_scale * h[:, 0] - y
 
@@ -99,6 +99,23 @@ def test_the_dense_hessian_column_by_column():
         torch.eye(spec.num_params, dtype=torch.float64)
     )
     torch.testing.assert_close(got, dense, rtol=0, atol=1e-12 * float(dense.abs().max()))
+
+
+@pytest.mark.parametrize("training_loss", LOSSES, ids=["squared", "half_squared", "huber"])
+@pytest.mark.parametrize("output", [("identity", 1.0), ("tanh", 2.5)], ids=["identity", "tanh-scaled"])
+@pytest.mark.parametrize("sizes", [SIZES, [3, 4, 6, 5, 1], [4, 1]], ids=["low-rank", "dense", "linear"])
+def test_the_exact_trace_is_the_dense_hessians(training_loss, output, sizes, monkeypatch):
+    """Three nets: M stays low-rank + diagonal (5-9-7-1), turns dense (3-4-6-5-1), one layer (4-1)."""
+    spec = _spec(*output, sizes=sizes)
+    rng = np.random.default_rng(8)
+    x, y = torch.tensor(rng.standard_normal((33, sizes[0]))), torch.tensor(rng.standard_normal(33))
+    w0 = rng.standard_normal(spec.num_params) * 0.8
+    dense = torch.autograd.functional.hessian(_plain_loss(spec, x, y, training_loss), torch.tensor(w0))
+    exact, scale = float(torch.trace(dense)), float(dense.abs().max())
+    op = MLPResidualHessian(spec, x, y, training_loss, w0)
+    assert op.trace() == pytest.approx(exact, rel=1e-12, abs=1e-12 * scale)
+    monkeypatch.setattr("analysis.mlp_hessian.TRACE_FLOATS", max(sizes) ** 2 * 5)  # chunks of 5 samples
+    assert op.trace() == pytest.approx(exact, rel=1e-12, abs=1e-12 * scale)
 
 
 def test_the_analyzers_critic_losses_take_this_path_and_others_do_not():

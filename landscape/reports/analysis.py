@@ -195,10 +195,14 @@ def _curvature_lines(spectra: dict[str, HessianSpectrum]) -> list[str]:
     """The Hessian at each network's final checkpoint, in words."""
     lines = ["## Curvature at the final checkpoints (Hessian)", ""]
     for network, h in spectra.items():
+        how = (
+            "exact"
+            if h.trace_stderr == 0
+            else f"± {fmt(h.trace_stderr)} (Hutchinson, {HESSIAN_TRACE_PROBES} probes)"
+        )
         lines += [
             f"- {network} (step {h.step}): λ_max {fmt(h.lambda_max)}, λ_min {fmt(h.lambda_min)}, "
-            f"λ_min/λ_max {fmt(h.ratio)}, trace {fmt(h.trace)} ± {fmt(h.trace_stderr)} (Hutchinson, "
-            f"{HESSIAN_TRACE_PROBES} probes); top {len(h.eigenvalues)}: "
+            f"λ_min/λ_max {fmt(h.ratio)}, trace {fmt(h.trace)} {how}; top {len(h.eigenvalues)}: "
             + ", ".join(fmt(v) for v in h.eigenvalues),
             f"  - of {h.description}; Lanczos to {HESSIAN_TOL:g} relative",
         ]
