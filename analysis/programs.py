@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 
+from analysis.networks import tanh_
 from telemetry import programs as _format
 from telemetry.programs import (
     CHECK_TOLERANCE,
@@ -206,7 +207,7 @@ _POINTWISE = _aten(
 )
 #: Unary activations the direct evaluator applies in place to a fresh, single-use input.
 _IN_PLACE = {
-    "aten.tanh.default": torch.Tensor.tanh_,
+    "aten.tanh.default": tanh_,  # numba's tanh32 on float32 CPU tensors, as the MLP path
     "aten.relu.default": torch.Tensor.relu_,
     "aten.sigmoid.default": torch.Tensor.sigmoid_,
 }

@@ -4,19 +4,23 @@
    beside torch's own float32 tanh on this machine, which is 2-15x slower on AVX2-only CPUs.
 1. Measures batched-matmul throughput (FLOP/s) at the grid's own layer shapes and tanh throughput
    (elements/s) with torch on this machine: the best over several chunk sizes, outputs preallocated,
-   interleaved with the grid timings (best of five each), since this machine's speed drifts.
+   interleaved with the grid timings (best of five each), since this machine's speed drifts. The
+   roofline's tanh rate is the faster of torch's and the grid's own path (0.).
 2. Derives the roofline time of a critic-match-loss grid: per (grid point, sample) the critic does
    2·(10·64 + 64·64 + 64·1) FLOPs of matmul and 128 tanh.
 3. Times ``analysis.critic_landscape`` at the default settings (51×51 grid, 2048 samples) on a
-   synthetic recording and prints the achieved fraction of the roofline (target >= 60 %).
+   synthetic recording and prints the achieved fraction of the roofline (target >= 60 %), beside
+   a Li-style per-point loop and the loss-landscapes package (``pip install loss-landscapes==3.0.6``;
+   ``random_plane`` with a ``Loss`` metric, the same 51 × 51 × 2048 evaluations of the same critic
+   as a module), all interleaved.
 4. Times the whole ``landscape analyze`` of a recording shaped like a paper run (1,100 checkpoints
    of critic and actor, 500k steps) — target under a minute.
-5. Issue #12, the generic (program) path on the paper's critic: ``agents.networks.Critic(64, 0.5)``
+5. The generic (program) path on the paper's critic: ``agents.networks.Critic(64, 0.5)``
    exported with :func:`analysis.programs.export_program`, evaluated through
    :class:`analysis.networks.ProgramNetwork` + ``critic_match_loss`` on the same plane, grid (51×51)
    and 2048 samples as the MLP fast path of 3., interleaved with it (best of five each). Prints the
    time ratio program / MLP (target: within 1.5×) and checks both give the same grid.
-6. Issue #12, CleanRL's TD3 critic (two inputs, 256-unit ReLU: Linear(obs+act, 256), ReLU,
+6. CleanRL's TD3 critic (two inputs, 256-unit ReLU: Linear(obs+act, 256), ReLU,
    Linear(256, 256), ReLU, Linear(256, 1), Pendulum sizes obs 3, act 1): the generic path's grid
    against a Li-style per-point loop (for each grid point: ``vector_to_parameters`` into the module,
    all samples in one batch under ``no_grad``, next point) on the same filter-normalised random
@@ -199,6 +203,37 @@ def timed(fn) -> tuple[float, object]:
     return time.perf_counter() - t0, out
 
 
+class _JoinedCritic(torch.nn.Module):
+    """The paper's critic taking (state, action) as one tensor, as loss-landscapes' ``Loss`` calls it."""
+
+    def __init__(self, critic: torch.nn.Module) -> None:
+        super().__init__()
+        self.critic = critic
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.critic(z[:, :7], z[:, 7:]).reshape(-1)
+
+
+def loss_landscapes_plane(critic: torch.nn.Module, inputs: torch.Tensor, targets: torch.Tensor):
+    """The loss-landscapes package's own grid of the same size (``random_plane`` with a ``Loss``
+    metric, its recommended filter normalisation), as a thunk; None where it is not installed."""
+    try:
+        import loss_landscapes
+        import loss_landscapes.metrics
+    except ImportError:
+        return None
+    model = _JoinedCritic(copy.deepcopy(critic))
+    metric = loss_landscapes.metrics.Loss(torch.nn.functional.mse_loss, inputs, targets)
+
+    def plane():
+        with torch.no_grad():
+            return loss_landscapes.random_plane(
+                model, metric, distance=1.0, steps=RES, normalization="filter"
+            )
+
+    return plane
+
+
 def relative_difference(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-30))
 
@@ -320,8 +355,10 @@ def main() -> None:
                 return evaluate_plane(land.plane, land.alphas, land.betas, loss, device=torch.device("cpu"),
                                       algebra=True)  # fmt: skip
 
+            package = loss_landscapes_plane(module, inputs, targets)
+
             # interleaved, best of each: this machine's speed drifts by tens of percent within a minute
-            grid_s = program_s = loop_s = algebra_s = math.inf
+            grid_s = program_s = loop_s = algebra_s = package_s = math.inf
             flops, tanhs = 0.0, 0.0
             for _ in range(repeat):
                 t, mlp_values = timed(grid)
@@ -332,6 +369,8 @@ def main() -> None:
                 algebra_s = min(algebra_s, t)
                 t, program_values = timed(lambda: grid(program_loss))
                 program_s = min(program_s, t)
+                if package is not None:
+                    package_s = min(package_s, timed(package)[0])
                 # the machine's best over chunk sizes, so a cache-friendlier chunk would not beat the roofline
                 for c in sorted({1, 4, 8, 16, chunk}):
                     f, t = machine_rates(c)
@@ -341,6 +380,7 @@ def main() -> None:
         # unit (P0 + α Pδ + β Pη), the second a 64x64 matrix product, the output a dot product; 2·64 tanh
         algebra_flops = 2 * 2 * HIDDEN + 2 * (HIDDEN * HIDDEN + HIDDEN)
         plain_flops = 2 * (INPUTS * HIDDEN + HIDDEN * HIDDEN + HIDDEN)
+        tanhs = max(tanhs, ours)  # the grid's own tanh path, where it beats torch's
         roof = evals * algebra_flops / flops + evals * 2 * HIDDEN / tanhs
         plain_roof = evals * plain_flops / flops + evals * 2 * HIDDEN / tanhs
         print(
@@ -357,6 +397,14 @@ def main() -> None:
             f"  analyzer vs the per-point loop: {loop_s / grid_s:.2f}x faster (target >= 4x); "
             f"the algebra vs the analyzer's default: {grid_s / algebra_s:.2f}x"
         )
+        if package is None:
+            print("  loss-landscapes not installed (pip install loss-landscapes==3.0.6): not compared")
+        else:
+            print(
+                f"  the loss-landscapes package (random_plane, steps={RES}, filter-normalised, a Loss "
+                f"metric over the same {SAMPLES} samples, the same critic as a module) {package_s:.2f} s: "
+                f"the analyzer is {package_s / grid_s:.2f}x faster"
+            )
         print(
             f"  roofline ({plain_flops:,} FLOP + {2 * HIDDEN} tanh per evaluation) {plain_roof:.2f} s -> "
             f"achieved {plain_roof / grid_s:.0%} of it (target >= 60%); after the algebra "
