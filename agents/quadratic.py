@@ -25,9 +25,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import inspect
 import json
+import os
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -147,17 +152,57 @@ CRITIC_FORM = "quadratic: J(x, u) = sum_{i<=j} w_ij z_i z_j + b, z = [sign(q0) q
 CRITIC_PROGRAM = "program/critic.json"
 
 
+def program_cache() -> Path:
+    """Where exported critic programs are kept between runs: ``$XDG_CACHE_HOME/rl-landscape``, else
+    ``~/.cache/rl-landscape``."""
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "rl-landscape"
+
+
 @functools.cache
 def critic_program(max_torque: float) -> bytes:
     """The quadratic critic J(x, u) as a network program (JSON; :mod:`telemetry.programs`): the
-    function the analyzers evaluate at each critic vector."""
+    function the analyzers evaluate at each critic vector. Exporting it takes ~3 s (torch.export
+    imports torch._dynamo), in every process that records the critic, so the program is kept in
+    :func:`program_cache` under a name made of everything it depends on (torch's version, the
+    module's and the exporter's code, the torque limit); a missing, unreadable or damaged file is
+    exported again, and an unwritable folder only costs the export."""
     import torch
 
-    from telemetry.programs import export_program
+    from telemetry import programs
 
+    made_of = (
+        torch.__version__,
+        inspect.getsource(QuadraticCritic),
+        inspect.getsource(programs),
+        repr(float(max_torque)),
+    )
+    path = (
+        program_cache()
+        / f"quadratic-critic-{hashlib.sha256(chr(0).join(made_of).encode()).hexdigest()[:20]}.json"
+    )
+    try:
+        data = path.read_bytes()
+        if json.loads(data).get("format") == "rl_landscape.program":
+            return data
+    except (OSError, ValueError, AttributeError):
+        pass
     module = QuadraticCritic(max_torque)
-    program = export_program(module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic")
-    return json.dumps(program, separators=(",", ":")).encode()
+    program = programs.export_program(
+        module, (torch.zeros(1, STATE_DIM), torch.zeros(1, ACTION_DIM)), name="critic"
+    )
+    data = json.dumps(program, separators=(",", ":")).encode()
+    written = None
+    try:  # written beside, then renamed over: a reader never sees half a file
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name, delete=False) as handle:
+            written = handle.name
+            handle.write(data)
+        os.replace(written, path)
+    except OSError:
+        if written is not None:
+            Path(written).unlink(missing_ok=True)
+    return data
 
 
 class QuadraticLearner:

@@ -106,13 +106,14 @@ class LocalPool:
             attempts = self.retries + 1
             raise WorkerLost(f"its worker died on each of {attempts} attempts ({first_line(exc)})") from None
 
-    def close(self, *, terminate: bool = False) -> None:
+    def close(self, *, terminate: bool = False, wait: bool = True) -> None:
         """Stop the workers: at once, each sent SIGTERM, with ``terminate`` (an interrupted driver);
-        else once their tasks are done."""
+        else once their tasks are done. ``wait=False``: return while idle workers are still exiting
+        (an interpreter holding torch takes most of a second to exit); they are joined at exit."""
         if terminate:
             for process in list((getattr(self._pool, "_processes", None) or {}).values()):
                 process.terminate()  # a worker's training finishes its files, as Ctrl-C does
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool.shutdown(wait=wait or terminate, cancel_futures=True)
 
     def __enter__(self) -> LocalPool:
         return self

@@ -263,7 +263,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     finally:
         if bar is not None:
             bar.close()
-    pool.close()
+    pool.close(wait=False)  # every result is in: the workers exit while the study's files are written
     _print_summaries(summaries, agents, out)
     return analyses, train_s, time.perf_counter() - t0 - train_s
 

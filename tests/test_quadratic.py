@@ -3,6 +3,8 @@ critic against the analytic action-value of a linear-quadratic problem, and its 
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -10,9 +12,16 @@ import torch
 
 from agents.config import VARIANTS, ADHDPConfig
 from agents.networks import Actor, QuadraticCritic
-from agents.quadratic import StackedQuadraticLSTD, quadratic_inputs, quadratic_matrix
+from agents.quadratic import (
+    StackedQuadraticLSTD,
+    critic_program,
+    program_cache,
+    quadratic_inputs,
+    quadratic_matrix,
+)
 from agents.reference import ReferenceQuadraticLSTD
 from agents.train import learner_key, output_paths, train_agents
+from analysis.programs import Program
 from analysis.recorded import network_of
 from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
 from telemetry import open_recording
@@ -242,3 +251,26 @@ def test_linear_actor_module_matches_its_layout():
     assert [name for name, _ in actor.named_parameters()] == ["out.weight", "out.bias"]
     x = torch.tensor([[1.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0]])
     assert actor(x).shape == (1, ACTION_DIM)
+
+
+def test_the_critic_program_is_kept_between_runs_and_remade_when_damaged(tmp_path, monkeypatch):
+    """The cached program is the export's own bytes; a damaged or unwritable cache costs an export."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    export = critic_program.__wrapped__  # past the in-process cache
+    fresh = export(0.5)
+    (kept,) = program_cache().iterdir()
+    assert kept.read_bytes() == fresh and program_cache() == tmp_path / "cache" / "rl-landscape"
+    program = Program.from_json(json.loads(fresh), source="critic")
+    z = torch.randn(5, STATE_DIM), torch.randn(5, ACTION_DIM)
+    critic = QuadraticCritic(0.5)
+    flat = torch.nn.utils.parameters_to_vector(critic.parameters()).detach()[None]
+    torch.testing.assert_close(program.forward(flat, *z)[0], critic(*z))
+    with monkeypatch.context() as patched:  # read back, not exported again
+        patched.setattr("telemetry.programs.export_program", lambda *a, **k: pytest.fail("exported"))
+        assert export(0.5) == fresh
+    kept.write_bytes(fresh[: len(fresh) // 2])  # torn
+    assert export(0.5) == fresh and kept.read_bytes() == fresh
+    assert export(0.25) != fresh and len(list(program_cache().iterdir())) == 2  # another torque limit
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "file"))
+    (tmp_path / "file").write_text("not a folder")
+    assert export(0.5) == fresh

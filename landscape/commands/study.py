@@ -14,8 +14,11 @@ from landscape.outputs import WEB_VIEWER_URL, written_summary
 PAPER_EPISODES, PAPER_STEPS = 100, 5000
 
 
-#: The quick look: long enough for the delayed actors to leave their 10,000-step freeze.
-QUICK = {"episodes": 30, "steps": 2500}
+#: The quick look: long enough for the delayed actors to leave their 10,000-step freeze, on grids
+#: of a third the points (the grids are most of a run's analysis).
+QUICK = {"episodes": 30, "steps": 2500, "resolution": 31}
+#: Grid points per axis of the full study.
+RESOLUTION = 51
 
 
 def add_study(sub: argparse._SubParsersAction):
@@ -41,14 +44,17 @@ def add_study(sub: argparse._SubParsersAction):
     )
     p.add_argument("--out", type=Path, default=Path("runs/study"), help="output folder (default runs/study)")
     p.add_argument(
-        "--quick", action="store_true", help="30 episodes × 2500 steps: a first look in under a minute"
+        "--quick",
+        action="store_true",
+        help=f"{QUICK['episodes']} episodes × {QUICK['steps']} steps, {QUICK['resolution']} × "
+        f"{QUICK['resolution']} grids: a first look in under a minute",
     )
     p.add_argument("--spawn", action="store_true", help="also stream to a live Rerun viewer while training")
     p.add_argument(
         "--resolution",
         type=resolution_arg,
-        default=51,
-        help="landscape grid points per axis, odd (default 51)",
+        default=None,
+        help=f"landscape grid points per axis, odd (default {RESOLUTION}; --quick: {QUICK['resolution']})",
     )
     p.add_argument(
         "--hessian",
@@ -98,7 +104,9 @@ def run_study_command(args: argparse.Namespace) -> int:
         steps=steps,
         out=args.out,
         analysis=AnalysisOptions(
-            resolution=grid_resolution(args.resolution),
+            resolution=grid_resolution(
+                args.resolution or (QUICK["resolution"] if args.quick else RESOLUTION)
+            ),
             hessian=args.hessian,
             checkpoints=args.checkpoints,
         ),

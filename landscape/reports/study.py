@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from analysis.stats import spearman
 from landscape.study_result import StudyResult, StudyRun
 
 #: The variants of the paper's Table 2 (the others, e.g. ``remedy``, are ours).
@@ -94,8 +95,6 @@ def _lambda_max(runs: list[StudyRun], network: str) -> list[float | None]:
 def _landscape_lines(result: StudyResult) -> list[str]:
     """The landscape indices of every variant side by side, and a test of the paper's explanation
     (an anisotropic, wedge-shaped actor valley goes with saturated torques) across all runs."""
-    from scipy.stats import spearmanr
-
     hessian = any(r.analysis.curvature for runs in result.runs.values() for r in runs)
     head = (
         "| variant | greedy successes | critic sharpness | critic anisotropy | actor anisotropy | "
@@ -146,7 +145,7 @@ def _landscape_lines(result: StudyResult) -> list[str]:
     ]
     lines.append("")
     if len(pairs) >= 4 and len({p[1] for p in pairs}) > 1 and len({p[0] for p in pairs}) > 1:
-        rho, p_value = spearmanr([p[0] for p in pairs], [p[1] for p in pairs])
+        rho, p_value = spearman([p[0] for p in pairs], [p[1] for p in pairs])
         verdict = (
             "supports" if rho > 0 and p_value < 0.05 else "contradicts" if rho < 0 and p_value < 0.05 else
             "neither supports nor contradicts"
