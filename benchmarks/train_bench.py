@@ -7,7 +7,10 @@ The trainer records at default granularity (scalars every step, weights every 50
 episode ends), MCAP + .rrd unless said otherwise. Steady-state rates: the first steps (start-up,
 compile) are not timed. Each rate is the mean of two runs, the baseline's measured before and after.
 
-Targets: one agent >= 60x the autograd loop; 8 agents in lockstep >= 5x the Python loop.
+The recorder's share of a step: 1 − (recorded rate / the rate with the recorders' calls no-ops).
+
+Targets: one agent >= 60x the autograd loop; 8 agents in lockstep >= 5x the Python loop; the
+recorder <= 15 % of a step.
 Run: python benchmarks/train_bench.py [--steps N] [--k 8]
 """
 
@@ -60,6 +63,19 @@ def trainer(variant: str, steps: int, k: int, out: Path, *, compiled: bool, rrd:
     return k * (s1 - s0) / (t1 - t0)
 
 
+def unrecorded(variant: str, steps: int, k: int, out: Path, *, rrd: bool = True) -> float:
+    """:func:`trainer`'s compiled pass with the recorders' step and vector calls doing nothing (the
+    pass still fills its block buffers): the rest of a training step, for the recorder's share."""
+    from telemetry.recorder import Recorder
+
+    kept = Recorder.record_steps, Recorder.record_vector
+    Recorder.record_steps = Recorder.record_vector = lambda *args, **kwargs: None
+    try:
+        return trainer(variant, steps, k, out, compiled=True, rrd=rrd)
+    finally:
+        Recorder.record_steps, Recorder.record_vector = kept
+
+
 def _twice(fn, *args, **kwargs) -> tuple[float, float]:
     return fn(*args, **kwargs), fn(*args, **kwargs)
 
@@ -81,6 +97,7 @@ def main() -> None:
             rates[variant, "python"] = _twice(trainer, variant, n // 2, 1, out / "p", compiled=False)
             rates[variant, "baseline"] = (first, baseline(variant, n // 2))
         rates["mcap"] = _twice(trainer, "target", n, 1, out / "m", compiled=True, rrd=False)
+        rates["unrecorded"] = _twice(unrecorded, "target", n, 1, out / "u")
         for variant in ("target", "remedy"):
             rates[variant, f"{k} compiled"] = _twice(trainer, variant, n, k, out / "kc", compiled=True)
             rates[variant, f"{k} python"] = _twice(trainer, variant, n // 4, k, out / "kp", compiled=False)
@@ -100,6 +117,10 @@ def main() -> None:
         line(f"{variant}: trainer, compiled pass, MCAP+rrd", (variant, "compiled"), (variant, "baseline"))
         print(f"{'':<44} compiled / Python loop = {mean[variant, 'compiled'] / mean[variant, 'python']:.1f}x")
     line("target: compiled pass, MCAP only", "mcap", ("target", "compiled"))
+    line("target: compiled pass, recorder calls no-ops", "unrecorded", ("target", "compiled"))
+    for label, key in (("MCAP+rrd", ("target", "compiled")), ("MCAP only", "mcap")):
+        share = 1.0 - mean[key] / mean["unrecorded"]  # of a recorded step's time
+        print(f"{'':<44} the recorder's share of a step, {label}: {share:.0%} (target <= 15%)")
     for variant in ("target", "remedy"):
         python, compiled = (variant, f"{k} python"), (variant, f"{k} compiled")
         line(f"{k} {variant} agents: Python loop, MCAP+rrd", python, unit="agent-steps/s")

@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 runs=${1:-runs/pictures}
 rrshot=${RRSHOT:-../shared/tools/rrshot}
 mkdir -p docs/images
-landscape study --quick --out "$runs/study" --force --no-progress
+landscape study --quick --resolution 51 --out "$runs/study" --force --no-progress
 landscape analyze "$runs/study/target-seed0.mcap" --timeline 10 -o "$runs/target-timeline.rrd" --force \
     --no-progress
 RRSHOT_TAB=target "$rrshot" "$runs/study/study.rrd" docs/images/study-variant.png 1600 1000

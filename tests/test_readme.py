@@ -266,11 +266,14 @@ def test_the_numbers_the_examples_and_the_help_state_are_the_readmes():
     sweep = " ".join((ROOT / "examples/sweep.toml").read_text(encoding="utf-8").split())
     seconds = re.search(r"runs in about (\d+) s on 2 cores", sweep)[1]
     assert f"8 trials, about {seconds} s on 2 cores" in text
-    quick = f"{QUICK['episodes']} episodes × {QUICK['steps']:,} steps"
+    grids = f"{QUICK['resolution']} × {QUICK['resolution']} grids"
+    quick = f"{QUICK['episodes']} episodes × {QUICK['steps']:,} steps, {grids}"
     assert f"`landscape study --quick` ({quick})" in text
     parser, _ = landscape.cli.build_parser()
     study = parser._subparsers._group_actions[0].choices["study"]
-    assert f"{QUICK['episodes']} episodes × {QUICK['steps']} steps" in " ".join(study.format_help().split())
+    assert f"{QUICK['episodes']} episodes × {QUICK['steps']} steps, {grids}" in " ".join(
+        study.format_help().split()
+    )
 
 
 def test_the_examples_state_the_readmes_commands_and_their_sweep_files_are_valid():
