@@ -7,7 +7,6 @@ study only by a complete new one.
 
 from __future__ import annotations
 
-import io
 import shutil
 import sys
 import tempfile
@@ -17,14 +16,15 @@ from pathlib import Path
 
 from agents.config import VARIANTS
 from agents.train import format_summary, output_paths, train_agents
-from analysis.run import AnalysisOptions, RunAnalysis, analyse
+from analysis.run import AnalysisOptions
 from landscape.args import UsageError
 from landscape.executors import LocalPool
 from landscape.planner import checkpoint_stride, lockstep_groups, lockstep_key
 from landscape.reports.study import report
 from landscape.study_result import StudyResult, StudyRun
+from landscape.study_workers import analyse_run, compile_learners, train_group, worker
 from landscape.views.study import write_study_rrd
-from telemetry import RecordingExistsError, open_recording
+from telemetry import RecordingExistsError
 
 #: What a study writes beside its runs.
 STUDY_FILES = ("study.rrd", "report.md")
@@ -183,7 +183,7 @@ def _in_process(agents, train: dict, options, progress: bool, out: Path):
     print(f"[2/3] analysing {len(agents)} recordings", file=sys.stderr)
     t0 = time.perf_counter()
     analyses = [
-        _analyse_run(agent.path, options)
+        analyse_run(agent.path, options)
         for agent in tqdm(agents, disable=not progress, file=sys.stderr, unit="run", desc="analysing")
     ]
     return analyses, train_s, time.perf_counter() - t0
@@ -198,7 +198,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
 
     from tqdm import tqdm
 
-    from agents.train import learner_key, prepare_kernels, sigterm_as_interrupt
+    from agents.train import learner_key, sigterm_as_interrupt
 
     t0 = time.perf_counter()  # training's time includes the compile, as in one process
     context = multiprocessing.get_context("spawn")  # no fork of a process with torch's threads
@@ -210,7 +210,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
     analyses: list = [None] * len(agents)
     train_s = 0.0
     bar = None
-    pool = LocalPool(len(groups), initializer=_worker, initargs=(messages,))
+    pool = LocalPool(len(groups), initializer=worker, initargs=(messages,))
     try:
         with sigterm_as_interrupt():
             # Each learner's kernels compiled once, the learners side by side in the workers, before
@@ -218,14 +218,14 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
             # times its own compile (not its start-up imports) and says so if it takes a while: the
             # notice is shown once, however many workers compile.
             kinds = {learner_key(a.config): a.config for a in agents}.values()
-            compiling = [pool.submit(prepare_kernels, [c]) for c in kinds]
+            compiling = [pool.submit(compile_learners, [c]) for c in kinds]
             shown: set[str] = set()
             while len(pool.wait(compiling, timeout=0.2)) < len(compiling):
                 _drain(messages, None, training=False, once=shown)
             for task in compiling:
                 pool.result(task)
             pending = {
-                pool.submit(_train_group, [agents[i] for i in group], train): ("train", group)
+                pool.submit(train_group, [agents[i] for i in group], train): ("train", group)
                 for group in groups
             }
             # One bar at a time, every other line written above it (two bars at two positions tear
@@ -241,7 +241,7 @@ def _in_processes(agents, groups: list[list[int]], train: dict, options, progres
                     if kind == "train":
                         for i, summary in zip(what, pool.result(task)):
                             summaries[i] = summary
-                            pending[pool.submit(_analyse_run, agents[i].path, options)] = ("analyse", i)
+                            pending[pool.submit(analyse_run, agents[i].path, options)] = ("analyse", i)
                         if all(s is not None for s in summaries):
                             train_s = time.perf_counter() - t0
                             _drain(messages, bar, training=True)
@@ -294,47 +294,3 @@ def _drain(queue, bar, training: bool, once: set[str] | None = None) -> None:
             tqdm.write(message, file=sys.stderr)
         elif training:
             bar.update(message)
-
-
-_messages = None  # a worker process's queue to the driver (see _worker)
-
-
-class _ToDriver(io.TextIOBase):
-    """A study worker's stderr: each line printed (e.g. a run that diverged, a warning) goes to the
-    driver, which writes it above its progress bar, whole."""
-
-    def __init__(self, queue) -> None:
-        self._queue, self._text = queue, ""
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, text: str) -> int:
-        *lines, self._text = (self._text + text).split("\n")
-        for line in lines:
-            self._queue.put(line)
-        return len(text)
-
-
-def _worker(messages) -> None:
-    """A study worker process: one thread (it is one of ``workers`` processes), progress and the lines
-    it prints to the driver."""
-    from analysis.executor import hold_threads
-
-    global _messages
-    _messages = messages
-    sys.stderr = _ToDriver(messages)
-    hold_threads(1)
-
-
-def _episode_ended() -> None:
-    _messages.put(1)
-
-
-def _train_group(agents, train: dict) -> list:
-    return train_agents(agents, progress=False, on_episode=_episode_ended, **train)
-
-
-def _analyse_run(path: Path, options) -> RunAnalysis:
-    with open_recording(path) as rec:
-        return analyse(rec, options)

@@ -350,8 +350,10 @@ def test_a_study_workers_lines_reach_the_driver_whole(capsys):
 
     from tqdm import tqdm
 
+    from landscape.study_workers import ToDriver
+
     messages = queue.Queue()
-    stderr = run._ToDriver(messages)
+    stderr = ToDriver(messages)
     print("run basic-seed0: diverged", file=stderr)
     stderr.write("half a ")
     stderr.write("line\nand the ")
