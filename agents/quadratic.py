@@ -162,8 +162,8 @@ def program_cache() -> Path:
 @functools.cache
 def critic_program(max_torque: float) -> bytes:
     """The quadratic critic J(x, u) as a network program (JSON; :mod:`telemetry.programs`): the
-    function the analyzers evaluate at each critic vector. Exporting it takes ~3 s (torch.export
-    imports torch._dynamo), in every process that records the critic, so the program is kept in
+    function the analyzers evaluate at each critic vector. Exporting it (torch.export, which loads
+    torch._dynamo) is slow, in every process that records the critic, so the program is kept in
     :func:`program_cache` under a name made of everything it depends on (torch's version, the
     module's and the exporter's code, the torque limit); a missing, unreadable or damaged file is
     exported again, and an unwritable folder only costs the export."""

@@ -51,8 +51,8 @@ LANCZOS_TOL = 1e-10
 #: Up to this dimension H is built column by column (D products) and diagonalised densely: exact,
 #: and ARPACK needs a Krylov space wider than k anyway.
 DENSE_DIM = 32
-#: Directions per block of the block Lanczos (:func:`lanczos_ends`) and of Hutchinson's probes: two
-#: keep a block's activations inside a core's cache, where larger blocks ran slower per direction.
+#: Directions per block of the block Lanczos (:func:`lanczos_ends`) and of Hutchinson's probes: a
+#: small block keeps its activations inside a core's cache.
 LANCZOS_BLOCK = 2
 #: The most vectors, and bytes, a Lanczos basis may hold before falling back to ARPACK.
 LANCZOS_BASIS = 1024
@@ -97,8 +97,8 @@ class HessianOperator(LinearOperator):
         return self._matvec(v)  # H is symmetric
 
     def block_products(self, v: torch.Tensor) -> torch.Tensor:
-        """H V for directions V (B, D) float64, one backward pass each (a batched double backward
-        was measured no faster per direction on the CPU)."""
+        """H V for directions V (B, D) float64, one backward pass each (batching the double backward
+        does not make a direction cheaper on the CPU: docs/benchmarks.md)."""
         return torch.stack([torch.from_numpy(self._matvec(row.numpy())) for row in v.to(torch.float64)])
 
 
@@ -238,9 +238,9 @@ def lanczos_ends(
     """The k largest algebraic eigenpairs (descending, vectors as rows) and the smallest one of the
     symmetric ``op`` (with ``block_products``), from one block Krylov space: block Lanczos with
     full reorthogonalisation (classical Gram–Schmidt twice), ``block`` products at a time, the
-    start block drawn from ``seed``. Never restarted, so both ends come from the same products:
-    about half the products of two implicitly restarted ARPACK runs, and in torch throughout (numpy's
-    BLAS threads, spinning between calls, slow torch's next product several times over).
+    start block drawn from ``seed``. Never restarted, so both ends come from the same products (two
+    implicitly restarted ARPACK runs repeat work), and in torch throughout (numpy's BLAS threads,
+    spinning after a call, would slow torch's next product).
 
     A Ritz pair (θ, y) is accepted by ARPACK's test: ‖H y − θ y‖ ≤ ``tol``·|θ| for the top k, and
     ≤ ``tol``·(θ_max − θ_min) for λ_min (as :func:`extreme_eigenpairs` shifts it). None where the
@@ -248,15 +248,19 @@ def lanczos_ends(
     falls back to ARPACK, whose restarts keep memory small). ``lowest=False``: the top k only (λ_min
     and its vector are then those of the space at that point, unconverged)."""
     dim = op.shape[0]
-    cap = min(dim, LANCZOS_BASIS, max(LANCZOS_BYTES // (8 * dim), k + 2 * block))
+    # whole blocks, and room beyond the basis for a breakdown's fresh directions
+    cap = min(dim - block, LANCZOS_BASIS, max(LANCZOS_BYTES // (8 * dim), k + 2 * block))
+    cap -= cap % block
+    if cap <= k:
+        return None
     rng = np.random.default_rng(seed)
     q0, _ = torch.linalg.qr(torch.from_numpy(rng.standard_normal((dim, block))))
     basis = torch.empty(cap + block, dim, dtype=torch.float64)
     basis[:block] = q0.T
     t = torch.zeros(cap + block, cap + block, dtype=torch.float64)
     m, check = 0, k + 1
+    b = block
     while True:
-        b = min(block, cap - m)
         w = op.block_products(basis[m : m + b])
         scale = float(torch.linalg.vector_norm(w, dim=1).max())
         known = basis[: m + b]
@@ -268,11 +272,8 @@ def lanczos_ends(
             if bool((torch.linalg.vector_norm(w, dim=1) > 0.5 * before).all()):
                 break
         m += b
-        if m < dim:
-            rows, coupling = _orthonormal_block(w, known, max(scale, 1e-300), rng)
-            basis[m : m + b], t[m : m + b, m - b : m] = rows, coupling
-        else:
-            coupling = torch.zeros(b, b, dtype=torch.float64)  # the whole space: exact
+        rows, coupling = _orthonormal_block(w, known, max(scale, 1e-300), rng)
+        basis[m : m + b], t[m : m + b, m - b : m] = rows, coupling
         if m < check and m < cap:
             continue
         check = max(m + 4 * block, int(1.08 * m))  # an eigh of the projection per few blocks

@@ -5,8 +5,8 @@ one output) on fixed samples, with ℓ(r) = r² (the paper's critic match loss),
 Its products H V for a block of directions V (B, D) are Pearlmutter's R-operator applied to the
 gradient's backward pass: tangents of the forward pass (Ȧ_l, Ḣ_l), then of the backward pass
 (Δ̇_l, Ġ_l), with the forward pass and gradient computed once at w0. Every product is a contiguous
-matrix product over all B directions at once, about three times fewer operations than autograd's
-double backward (whose transposed operands make its matmuls and elementwise passes strided).
+matrix product over all B directions at once (autograd's double backward of the same loss runs on
+transposed, strided operands).
 
 Layout: samples × directions × units, (S, B, n), so each layer's products with W_l are one GEMM of
 (S·B, n) and each product with a direction's V_l one GEMM against the B directions side by side.

@@ -109,7 +109,7 @@ class LocalPool:
     def close(self, *, terminate: bool = False, wait: bool = True) -> None:
         """Stop the workers: at once, each sent SIGTERM, with ``terminate`` (an interrupted driver);
         else once their tasks are done. ``wait=False``: return while idle workers are still exiting
-        (an interpreter holding torch takes most of a second to exit); they are joined at exit."""
+        (an interpreter holding torch is slow to exit); they are joined at exit."""
         if terminate:
             for process in list((getattr(self._pool, "_processes", None) or {}).values()):
                 process.terminate()  # a worker's training finishes its files, as Ctrl-C does
