@@ -37,6 +37,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from analysis import budgets
 from analysis.defaults import COMPARE_DIRECTIONS
 from analysis.errors import AnalysisError
 from analysis.grids import (
@@ -62,7 +63,8 @@ from analysis.interpolation import (
 )
 from analysis.networks import check_device
 from analysis.planes import Plane
-from analysis.run import run_label
+from analysis.recorded import network_of
+from analysis.run import check_networks, run_label
 from telemetry import Recording
 
 #: How the shared plane's directions are chosen.
@@ -81,6 +83,7 @@ class CompareOptions:
         points: values of t of each interpolation (0 and 1 added if missed).
         device: "cpu" or "cuda", where the losses are evaluated.
         progress: show a progress bar on stderr.
+        max_memory, max_flops: the budgets of :class:`analysis.run.AnalysisOptions`.
     """
 
     resolution: int = DEFAULT_RESOLUTION
@@ -90,9 +93,12 @@ class CompareOptions:
     points: int = DEFAULT_POINTS
     device: str = "cpu"
     progress: bool = True
+    max_memory: int | None = None
+    max_flops: float = budgets.DEFAULT_FLOPS
 
     def __post_init__(self) -> None:
         check_resolution(self.resolution)
+        self.budget  # noqa: B018 (checks both limits)
         check_device(self.device)
         interpolation_t(self.points)
         if self.directions not in COMPARE_DIRECTIONS:
@@ -100,6 +106,11 @@ class CompareOptions:
         for name in ("samples", "probes"):
             if getattr(self, name) < 1:
                 raise AnalysisError(f"{name} must be positive, got {getattr(self, name)}")
+
+    @property
+    def budget(self) -> budgets.Budget:
+        memory = budgets.default_memory() if self.max_memory is None else self.max_memory
+        return budgets.Budget(memory=memory, flops=self.max_flops)
 
 
 @dataclass
@@ -242,10 +253,43 @@ def check_runs(recordings: Sequence[Recording]) -> None:
 
 def compare(recordings: Sequence[Recording], options: CompareOptions | None = None) -> Comparison:
     """Everything ``landscape compare`` shows, for open ``recordings`` (no files written)."""
-    from tqdm import tqdm
 
     options = options or CompareOptions()
     check_runs(recordings)
+    with budgets.applied(options.budget):
+        check_compare_budget(recordings, options)
+        return _compare(recordings, options)
+
+
+def compare_work(recordings: Sequence[Recording], options: CompareOptions) -> float:
+    """The floating-point operations of :func:`compare`, estimated as :func:`analysis.run.analysis_work`
+    estimates an analysis's: every run's loss on the grid, at every run's checkpoints and along the
+    interpolations, on its samples."""
+    rows, cols = (options.resolution,) * 2 if isinstance(options.resolution, int) else options.resolution
+    pairs = len(recordings) - 1
+    work = 0.0
+    for rec in recordings:
+        critic, actor = network_of(rec, "critic"), network_of(rec, "actor")
+        checkpoints = sum(rec.vector_count(n) or 0 for n in NETWORKS) * len(recordings)
+        points = rows * cols + options.points * pairs + checkpoints
+        work += points * (options.samples * critic.flops_per_sample
+                          + options.probes * (actor.flops_per_sample + critic.flops_per_sample))  # fmt: skip
+    return work
+
+
+def check_compare_budget(recordings: Sequence[Recording], options: CompareOptions) -> None:
+    """Refuse, before any work, a comparison above the compute or memory budget."""
+    for rec in recordings:
+        for network in NETWORKS:
+            if network not in rec.vector_streams:
+                return  # the losses refuse it, naming the streams there are
+        check_networks(rec, "critic", 0, max(options.samples, options.probes))
+    budgets.check_work(compare_work(recordings, options), ", ".join(str(r.path) for r in recordings))
+
+
+def _compare(recordings: Sequence[Recording], options: CompareOptions) -> Comparison:
+    from tqdm import tqdm
+
     paths = [str(r.path) for r in recordings]
     kw = dict(samples=options.samples, probes=options.probes, device=options.device)
     # every run's loss (and checkpoints) per network, shapes checked before any long work

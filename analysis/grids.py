@@ -39,6 +39,7 @@ from analysis.planes import Plane, PlaneKind, check_plane_kind, trajectory_plane
 from analysis.recorded import (
     Checkpoints,
     PolicyDistribution,
+    TrainRows,
     checkpoints,
     objective,
     policy_distribution,
@@ -232,7 +233,7 @@ class LossData:
 
     recording: Recording
     ckpt: Checkpoints
-    train: dict[str, np.ndarray]
+    train: TrainRows
     rows: np.ndarray
     device: torch.device
     loss: LossChoice
@@ -249,11 +250,11 @@ class LossData:
         ckpt = checkpoints(recording, network, output)
         stated = training_loss(recording, network) if loss == "trained" else None
         train = train_steps(recording)
-        return cls(recording, ckpt, train, spread(len(train["step"]), n), device, loss, stated)
+        return cls(recording, ckpt, train, spread(len(train), n), device, loss, stated)
 
     def tensor(self, *fields: str) -> torch.Tensor:
         """The recorded ``fields`` at the sample rows, side by side, in ``dtype`` on ``device``."""
-        columns = [self.train[f][self.rows].reshape(len(self.rows), -1) for f in fields]
+        columns = [self.train.at(f, self.rows).reshape(len(self.rows), -1) for f in fields]
         return torch.as_tensor(np.concatenate(columns, axis=1), dtype=self.dtype, device=self.device)
 
 
@@ -391,7 +392,7 @@ def landscape_on_plane(
         memory_budget=grid.memory_budget,
     )
     finite = np.isfinite(values)
-    sample_steps = data.train["step"][data.rows]
+    sample_steps = data.train.at("step", data.rows)
     return Landscape(
         name=LANDSCAPE_NAMES[role, data.loss],
         loss=loss.description,

@@ -38,7 +38,7 @@ from analysis.grids import DEFAULT_PROBES, DEFAULT_SAMPLES, LossData, actor_weig
 from analysis.losses import WeightLoss
 from analysis.mlp_hessian import MLPResidualHessian, supports
 from analysis.planes import Plane, _project
-from analysis.recorded import Checkpoints, checkpoints, objective, spread, train_steps
+from analysis.recorded import Checkpoints, TrainRows, checkpoints, objective, spread, train_steps
 from telemetry import Recording
 
 #: The networks whose Hessian :func:`hessian_spectrum` computes.
@@ -399,9 +399,9 @@ def _checkpoint_index(ckpt: Checkpoints, step: int | None, path) -> int:
     return int(earlier[ckpt.steps[earlier] == latest][-1])
 
 
-def _rows(train: dict[str, np.ndarray], n: int, sample_rows) -> np.ndarray:
+def _rows(train: TrainRows, n: int, sample_rows) -> np.ndarray:
     """``spread(N, n)`` of the N recorded steps (as the landscapes choose them), or ``sample_rows``."""
-    total = len(train["step"])
+    total = len(train)
     if sample_rows is None:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise AnalysisError(f"the number of samples must be a positive integer, got {n!r}")
@@ -414,7 +414,7 @@ def _rows(train: dict[str, np.ndarray], n: int, sample_rows) -> np.ndarray:
     return rows.astype(np.int64)
 
 
-def _float64(recording: Recording, ckpt: Checkpoints, train: dict, rows: np.ndarray) -> LossData:
+def _float64(recording: Recording, ckpt: Checkpoints, train: TrainRows, rows: np.ndarray) -> LossData:
     """The paper's loss data at ``rows``, in float64 on the CPU (where the Hessian-vector products run)."""
     return LossData(recording, ckpt, train, rows, torch.device("cpu"), "paper", None, torch.float64)
 
@@ -472,7 +472,7 @@ def _point(
             f"the paper's critic match loss, mean (J(x, u; w) − y)² over {len(rows)} recorded "
             f"(state, action, TD target) samples, at the {critic!r} checkpoint of step {ckpt.steps[index]}"
         )
-        return _Point(ckpt, index, loss, train["step"][rows], what, None)
+        return _Point(ckpt, index, loss, train.at("step", rows), what, None)
     ckpt = checkpoints(recording, "actor")
     index = _checkpoint_index(ckpt, step, recording.path)
     judge = checkpoints(recording, critic, critic_output)
@@ -487,7 +487,7 @@ def _point(
         f"the paper's actor loss, {value} over {len(rows)} recorded probe states, the {critic!r} "
         f"checkpoint of step {judge.steps[j]} frozen, at the actor checkpoint of step {ckpt.steps[index]}"
     )
-    return _Point(ckpt, index, loss, train["step"][rows], what, int(judge.steps[j]))
+    return _Point(ckpt, index, loss, train.at("step", rows), what, int(judge.steps[j]))
 
 
 def hessian_spectrum(

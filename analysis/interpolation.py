@@ -116,7 +116,7 @@ def paper_loss(
         judge = checkpoints(recording, critic, critic_output)
         loss = actor_weight_loss(data, judge, len(judge.steps) - 1)
     return PaperLoss(
-        str(recording.path), network, loss, data.ckpt, data.train["step"][data.rows], data.device
+        str(recording.path), network, loss, data.ckpt, data.train.at("step", data.rows), data.device
     )
 
 

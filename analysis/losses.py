@@ -62,6 +62,7 @@ def _critic_residual_loss(
     training_loss: dict | None = None,
 ) -> WeightLoss:
     """mean_t per_sample(J(x_t, u_t; w), y_t) for each row w, on ``inputs`` (S, 10), ``targets`` (S,)."""
+    one_value_per_sample(spec)
     workspace = Workspace()
 
     def loss(weights: torch.Tensor) -> torch.Tensor:
@@ -74,6 +75,15 @@ def _critic_residual_loss(
         description,
         CriticResidual(spec, inputs, targets, training_loss),
     )
+
+
+def one_value_per_sample(critic_spec, where: str = "the critic") -> None:
+    """Refuse a critic whose output is not one value per sample (it would be broadcast against the
+    TD targets); ``where`` names it in the message."""
+    if critic_spec.output_floats != 1:
+        raise AnalysisError(
+            f"{where} gives {critic_spec.output_floats} values per sample; a critic gives one"
+        )
 
 
 def critic_match_loss(spec: MLPSpec, inputs: torch.Tensor, targets: torch.Tensor) -> WeightLoss:
@@ -127,6 +137,7 @@ def actor_loss(
     """L(w) = mean_x Ĵ(x, π_w(x)) for each row w of a (G, D) actor-weight tensor, on probe ``states``
     (S, obs), under one frozen ``critic`` weight row (1, D_c). With ``objective="reward"`` the critic
     estimates a return, so L = −mean_x Q(x, π_w(x)): every surface reads "lower is better"."""
+    one_value_per_sample(critic_spec)
     workspace = Workspace()
     sign = -1.0 if objective == "reward" else 1.0
 

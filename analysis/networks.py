@@ -13,9 +13,13 @@ import numpy as np
 import torch
 from numba import njit, prange
 
+from analysis import budgets
 from analysis.defaults import DEVICES
 from analysis.errors import AnalysisError
 from telemetry.fast_tanh import tanh32
+
+#: The widest layer an MLP layout may declare.
+MAX_WIDTH = 2**20
 
 
 @dataclass(frozen=True)
@@ -38,18 +42,33 @@ class MLPSpec:
         try:
             mlp = layout["mlp"]
             sizes = [int(s) for s in mlp["sizes"]]
+            if len(sizes) < 2 or not all(1 <= s <= MAX_WIDTH for s in sizes):
+                raise AnalysisError(
+                    f"an MLP's sizes must be 2 or more widths from 1 to {MAX_WIDTH}, got {sizes}"
+                )
             if mlp.get("activation", "tanh") != "tanh":
                 raise AnalysisError(f"unsupported activation {mlp['activation']!r}")
+            if mlp.get("output_activation", "identity") not in ("identity", "tanh"):
+                raise AnalysisError(f"unsupported output activation {mlp['output_activation']!r}")
             spec = cls(
                 sizes=sizes,
                 output_activation=mlp.get("output_activation", "identity"),
                 output_scale=float(mlp.get("output_scale", 1.0)),
                 input_scale=np.asarray(mlp.get("input_scale", [1.0] * sizes[0]), dtype=np.float32),
             )
-        except (KeyError, TypeError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             raise AnalysisError(f"vector layout does not describe an MLP ({exc})") from None
+        if spec.input_scale.shape != (sizes[0],) or not (
+            np.isfinite(spec.input_scale).all() and np.isfinite(spec.output_scale)
+        ):
+            raise AnalysisError(
+                f"an MLP's input_scale must be {sizes[0]} finite numbers and its output_scale finite"
+            )
         if spec.num_params != int(layout.get("dim", spec.num_params)):
-            raise AnalysisError("vector layout sizes do not add up to the vector's dimension")
+            dim = layout.get("dim")
+            raise AnalysisError(
+                f"vector layout sizes {sizes} make {spec.num_params} weights, the vectors have {dim}"
+            )
         return spec
 
     @property
@@ -64,6 +83,16 @@ class MLPSpec:
     @property
     def input_floats(self) -> int:
         return self.sizes[0]
+
+    @property
+    def output_floats(self) -> int:
+        return self.sizes[-1]
+
+    @property
+    def flops_per_sample(self) -> int:
+        """Floating-point operations of one evaluation on one sample: the products and bias adds of
+        every layer and its activation."""
+        return sum(2 * i * o + 2 * o for i, o in zip(self.sizes[:-1], self.sizes[1:]))
 
     def filters(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, bool]]:
         """Views of stacked flat vectors (G, P) for filter normalisation: per tensor, (G, out, -1)
@@ -182,6 +211,7 @@ class ProgramNetwork:
         self._input_sizes = [math.prod(shape) for shape in program.input_shapes]  # per sample
         self.input_floats = sum(self._input_sizes)
         self.activation_floats = program.activations
+        self.output_floats = math.prod(program.output_shapes[output])
 
     def forward(
         self, flat: torch.Tensor, inputs: torch.Tensor, workspace: Workspace | None = None
@@ -197,8 +227,23 @@ class ProgramNetwork:
             start += size
         if start != inputs.shape[1]:
             raise AnalysisError(f"the network takes {start} input values per sample, got {inputs.shape[1]}")
-        out = self.program.forward(flat, *parts, output=self.output)
+        # in chunks of samples whose intermediate values fit the memory budget: the values are the
+        # same, each sample's evaluation is independent of the others'
+        wide = flat.dtype == torch.float64 or (torch.is_grad_enabled() and flat.requires_grad)
+        pair = self.program.activations * (flat.element_size() * (3 if wide else 1))
+        what = self.program.source or f"the {self.program.name!r} program"
+        chunk = budgets.sample_chunk(len(flat), pair, len(inputs), what)
+        outs = [
+            self.program.forward(flat, *(p[a : a + chunk] for p in parts), output=self.output)
+            for a in range(0, len(inputs), chunk)
+        ]
+        out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=1)
         return out.reshape(len(flat), len(inputs), -1)
+
+    @property
+    def flops_per_sample(self) -> int:
+        """Floating-point operations of one evaluation on one sample (the meta pass's estimate)."""
+        return self.program.flops
 
     def filters(self, flat: torch.Tensor) -> list[tuple[torch.Tensor, bool]]:
         """As :meth:`MLPSpec.filters`: tensors of two or more dimensions are weights (normalised per

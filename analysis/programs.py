@@ -74,24 +74,32 @@ class Program(_format.Program):
             op = ops[name]
             a = _values(args, env, device)
             kw = dict(zip(kwargs, _values(list(kwargs.values()), env, device)))
-            first = args[0] if args else None
-            if (
-                op in _IN_PLACE
-                and not kw
-                and len(a) == 1
-                and isinstance(first, _Ref)
-                and ops.get(first.name) in _FRESH
-                and uses.get(first.name) == 1
-                and a[0].is_contiguous()
-            ):
-                env[name] = _IN_PLACE[op](a[0])
-            else:
-                env[name] = _direct_op(op, fn, a, kw)
+            try:
+                env[name] = self._direct_node(op, fn, a, kw, args, ops, uses)
+            except (RuntimeError, ValueError, TypeError, ArithmeticError, IndexError) as exc:
+                raise self.value_error(name, exc) from None
         result = []
         for o in outputs:
             v = env[o]
             result.append(v.expand(g, len(samples[0]), *v.shape[2:])[:, :, 0])
         return tuple(result)
+
+    @staticmethod
+    def _direct_node(op: str, fn, a: list, kw: dict, args: list, ops: dict, uses: dict):
+        """One node's value in the direct evaluation: in place on its only argument where that is a
+        fresh value used nowhere else."""
+        first = args[0] if args else None
+        if (
+            op in _IN_PLACE
+            and not kw
+            and len(a) == 1
+            and isinstance(first, _Ref)
+            and ops.get(first.name) in _FRESH
+            and uses.get(first.name) == 1
+            and a[0].is_contiguous()
+        ):
+            return _IN_PLACE[op](a[0])
+        return _direct_op(op, fn, a, kw)
 
     def point_bytes(self, num_samples: int) -> int:
         """Bytes of the float32 intermediate values of one weight row on ``num_samples`` samples

@@ -21,15 +21,18 @@ Recorded attitude errors are radians; the analyzers' outputs carry them in degre
 
 from __future__ import annotations
 
-import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
+from analysis import budgets
 from analysis.errors import AnalysisError
 from analysis.networks import MLPSpec, ProgramNetwork
 from analysis.programs import Program
 from telemetry import Recording, StreamNotFoundError
+from telemetry.format import layout_metadata
+from telemetry.metadata import MetadataError, parse_json
 
 #: The trainer's per-step stream and its per-episode summaries.
 TRAIN_STREAM = "train"
@@ -103,6 +106,11 @@ def checkpoints(recording: Recording, network: str, output: int = 0) -> Checkpoi
             f"{recording.path}: the recording has no {network!r} weight vectors "
             f"(vector streams: {sorted(recording.vector_streams) or 'none'})"
         )
+    count = recording.vector_count(network)
+    if count is not None:  # before reading them: the matrix is held whole
+        dim = recording.vector_streams[network]
+        budgets.check_memory(4 * count * dim, f"{recording.path}: the {network!r} checkpoints",
+                             f"{count:,} checkpoints of {dim:,} weights")  # fmt: skip
     steps, weights = recording.vectors(network)
     if len(steps) < MIN_CHECKPOINTS:
         raise AnalysisError(
@@ -122,6 +130,11 @@ def network_of(recording: Recording, network: str, output: int = DEFAULT_OUTPUT)
     user's network from the program its layout names (validated before anything is built; nothing
     in a recording is executed or unpickled)."""
     layout = recording.layouts.get(network, {})
+    if set(layout) <= {"dim"}:
+        raise AnalysisError(
+            f"{recording.path}: the recording holds no layout for the {network!r} weights (its "
+            f"{layout_metadata(network)!r} metadata record is missing)"
+        )
     if "mlp" in layout:
         return MLPSpec.from_layout(layout)
     if layout.get("kind") == PROGRAM_KEY:
@@ -132,12 +145,18 @@ def network_of(recording: Recording, network: str, output: int = DEFAULT_OUTPUT)
     )
 
 
+#: The most bytes of a network program's JSON (its buffers travel inside it, base64).
+MAX_PROGRAM_BYTES = 256 * 2**20
+
+
 def _program(recording: Recording, network: str, layout: dict, what: str) -> Program:
     """The validated program the ``layout`` names (under ``program``) for the vectors of ``network``."""
     source = f"{recording.path}: {what}"
     try:
-        data = json.loads(recording.attachment(layout[PROGRAM_KEY]))
-    except (KeyError, TypeError, StreamNotFoundError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        data = parse_json(
+            recording.attachment(layout[PROGRAM_KEY]), "the program", max_bytes=MAX_PROGRAM_BYTES
+        )
+    except (KeyError, TypeError, StreamNotFoundError, UnicodeDecodeError, MetadataError) as exc:
         raise AnalysisError(f"{source} cannot be read ({exc})") from None
     program = Program.from_json(data, source=source)
     if program.dim != recording.vector_streams.get(network):
@@ -190,9 +209,9 @@ def policy_distribution(recording: Recording, network: str = "actor") -> PolicyD
             "action_scale and action_bias per action dimension"
         )
     train = train_steps(recording)
-    if ENTROPY_FIELD not in train or not len(train[ENTROPY_FIELD]):
+    if ENTROPY_FIELD not in train or not len(train):
         raise AnalysisError(f"{recording.path}: the {TRAIN_STREAM!r} stream has no {ENTROPY_FIELD!r} field")
-    return PolicyDistribution(program, squash, float(train[ENTROPY_FIELD][-1]))
+    return PolicyDistribution(program, squash, float(train.at(ENTROPY_FIELD, [len(train) - 1])[0]))
 
 
 #: What the recorded ``reward`` or cost means: minimised ("cost", the paper's ADHDP) or maximised.
@@ -218,11 +237,39 @@ def is_spacecraft(recording: Recording) -> bool:
 SPACECRAFT_PRODUCER = "agents.train"
 
 
-def train_steps(recording: Recording) -> dict[str, np.ndarray]:
-    """Every field of the ``train`` stream, as arrays."""
-    if TRAIN_STREAM not in recording.step_streams:
-        raise AnalysisError(f"{recording.path}: no {TRAIN_STREAM!r} step stream")
-    return recording.scalars(TRAIN_STREAM)
+class TrainRows:
+    """The ``train`` stream as the analyzers read it, never whole: its length (from the chunk
+    indexes), every column at chosen rows (one streaming pass, kept), chosen columns whole, or chosen
+    columns chunk by chunk. Memory does not grow with the run beyond the columns asked whole."""
+
+    def __init__(self, recording: Recording) -> None:
+        if TRAIN_STREAM not in recording.step_streams:
+            raise AnalysisError(f"{recording.path}: no {TRAIN_STREAM!r} step stream")
+        self.recording = recording
+        self.fields = recording.step_fields(TRAIN_STREAM)
+
+    def __len__(self) -> int:
+        return self.recording.num_records(TRAIN_STREAM)
+
+    def __contains__(self, field: str) -> bool:
+        return field in self.fields
+
+    def at(self, field: str, rows: np.ndarray) -> np.ndarray:
+        """``field`` at the (sorted) ``rows``."""
+        return self.recording.take(TRAIN_STREAM, rows)[field]
+
+    def columns(self, *fields: str) -> dict[str, np.ndarray]:
+        """``fields`` of every record (e.g. ``step``: 8 bytes a record)."""
+        return self.recording.scalars(TRAIN_STREAM, fields)
+
+    def chunks(self, *fields: str) -> Iterator[dict[str, np.ndarray]]:
+        """``fields`` chunk by chunk (a few thousand records each), in order."""
+        return self.recording.iter_scalars(TRAIN_STREAM, fields)
+
+
+def train_steps(recording: Recording) -> TrainRows:
+    """The ``train`` stream (:class:`TrainRows`)."""
+    return TrainRows(recording)
 
 
 def spread(n_total: int, n: int) -> np.ndarray:

@@ -6,7 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis import trajectories
+import numpy as np
+
+from analysis import budgets, trajectories
 from analysis.errors import AnalysisError
 from analysis.executor import Executor
 from analysis.grids import (
@@ -19,15 +21,20 @@ from analysis.grids import (
     check_resolution,
     critic_landscape,
 )
-from analysis.hessian import HessianSpectrum, hessian_plane, hessian_spectrum
+from analysis.hessian import LANCZOS_BASIS, HessianSpectrum, hessian_plane, hessian_spectrum
 from analysis.indices import landscape_indices
 from analysis.interpolation import Interpolation, first_to_last, interpolation_t, paper_loss
-from analysis.networks import check_device
+from analysis.losses import one_value_per_sample
+from analysis.networks import MLPSpec, check_device
 from analysis.recorded import (
     CHECKPOINT_SETS,
+    TRAIN_STREAM,
     RecordedTask,
+    checkpoints,
+    network_of,
     objective,
     policy_distribution,
+    spread,
     training_loss,
     with_checkpoints,
 )
@@ -75,6 +82,10 @@ class AnalysisOptions:
         checkpoints: which recorded weight vectors make the trajectories, planes and timelines:
             "all", or "episode-ends", the paper's set (the weights at the end of each episode; the
             trainer also records every ``weights_every`` steps).
+        max_memory: bytes the intermediate values of one evaluation may take
+            (:mod:`analysis.budgets`); None: a quarter of the memory available when it starts.
+        max_flops: floating-point operations the analysis may take; an analysis estimated to need
+            more is refused before any work.
     """
 
     resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
@@ -90,9 +101,12 @@ class AnalysisOptions:
     hessian: bool = False
     progress: bool = False
     checkpoints: str = "all"
+    max_memory: int | None = None
+    max_flops: float = budgets.DEFAULT_FLOPS
 
     def __post_init__(self) -> None:
         check_resolution(self.resolution)
+        self.budget  # noqa: B018 (checks both limits)
         if self.checkpoints not in CHECKPOINT_SETS:
             raise AnalysisError(
                 f"checkpoints must be one of {', '.join(CHECKPOINT_SETS)}, got {self.checkpoints!r}"
@@ -105,6 +119,13 @@ class AnalysisOptions:
         for name in ("samples", "probes"):
             if getattr(self, name) < 1:
                 raise AnalysisError(f"{name} must be positive, got {getattr(self, name)}")
+
+    @property
+    def budget(self) -> budgets.Budget:
+        return budgets.Budget(
+            memory=budgets.default_memory() if self.max_memory is None else self.max_memory,
+            flops=self.max_flops,
+        )
 
     @property
     def grid(self) -> GridOptions:
@@ -169,7 +190,17 @@ def analyse(
     default here): where the landscapes' grids, the timeline's surfaces and the Hessians are computed,
     e.g. as Ray tasks (:mod:`landscape.ray_analysis`); at the same thread count, the same to the bit."""
     options = options or AnalysisOptions()
-    recording = with_checkpoints(recording, options.checkpoints)
+    with budgets.applied(options.budget):
+        return _analyse(with_checkpoints(recording, options.checkpoints), options, executor)
+
+
+def _analyse(recording: Recording, options: AnalysisOptions, executor: Executor | None) -> RunAnalysis:
+    check_budget(recording, options)
+    if TRAIN_STREAM in recording.step_streams:  # every sample row the analysis reads, in one pass
+        total = recording.num_records(TRAIN_STREAM)
+        counts = (options.samples, options.probes, HESSIAN_SAMPLES, trajectories.STATE_TD_MAX_POINTS)
+        if total:
+            recording.take(TRAIN_STREAM, np.unique(np.concatenate([spread(total, n) for n in counts])))
     grid = options.grid
     if options.trained_loss:  # refuse before the long work if the recording does not state them
         for network in ("critic", "actor"):
@@ -224,6 +255,7 @@ def analyse(
         network: first_to_last(paper_loss(recording, network, **sizes, **judge), interpolation_t())
         for network in ("critic", "actor")
     }
+    sums = trajectories.train_sums(recording, checkpoints(recording, "actor").steps)
     label = run_label(recording)
     return RunAnalysis(
         recording_path=recording.path,
@@ -237,15 +269,63 @@ def analyse(
         actor=actor,
         critic_indices=landscape_indices(critic),
         actor_indices=landscape_indices(actor),
-        actor_td=trajectories.actor_td_trajectory(recording),
-        state_td=trajectories.state_td(recording),
+        actor_td=trajectories.actor_td_trajectory(recording, sums),
+        state_td=trajectories.state_td(recording, sums=sums),
         td_by_episode=trajectories.td_by_episode(recording),
-        traces=trajectories.last_episode_traces(recording),
+        traces=trajectories.last_episode_traces(recording, sums),
         objective=objective(recording),
         evaluation=trajectories.evaluation_outcome(recording),
         cost_scale=float(((recording.config or {}).get("agent") or {}).get("cost_scale", 1.0)),
         **trained,
     )
+
+
+def analysis_work(recording: Recording, options: AnalysisOptions) -> float:
+    """The floating-point operations of :func:`analyse` with ``options``, estimated from the
+    networks' per-sample work before anything is evaluated: every grid point and interpolation
+    point on every sample it uses, and every Hessian-vector product (four evaluations) on its."""
+    critic = network_of(recording, options.critic, options.critic_output)
+    actor = network_of(recording, "actor") if "actor" in recording.vector_streams else critic
+    resolution = options.resolution
+    rows, cols = (resolution, resolution) if isinstance(resolution, int) else resolution
+    points = (1 + options.trained_loss + options.timeline) * rows * cols + len(interpolation_t())
+    hessians = int(options.hessian or options.directions == "hessian") + options.hessian * options.timeline
+    work = 0.0
+    for net, samples, per_sample in (
+        (critic, options.samples, critic.flops_per_sample),
+        (actor, options.probes, actor.flops_per_sample + critic.flops_per_sample),
+    ):
+        products = min(net.num_params, LANCZOS_BASIS) + HESSIAN_TRACE_PROBES
+        work += points * samples * per_sample + hessians * products * 4 * HESSIAN_SAMPLES * per_sample
+    return work
+
+
+def check_budget(recording: Recording, options: AnalysisOptions) -> None:
+    """Refuse, before any work, an analysis whose estimated work (:func:`analysis_work`) exceeds the
+    compute budget or whose networks do not fit the memory budget (:func:`check_networks`)."""
+    if options.critic not in recording.vector_streams:
+        return  # the landscapes refuse it, naming the streams there are
+    check_networks(recording, options.critic, options.critic_output, max(options.samples, options.probes))
+    budgets.check_work(analysis_work(recording, options), str(recording.path))
+
+
+def check_networks(recording: Recording, critic: str, critic_output: int, samples: int) -> None:
+    """Refuse a critic that does not give one value per sample, and a network whose evaluation does
+    not fit the memory budget: a plain MLP is evaluated on all ``samples`` at once, a program in
+    chunks of samples (one sample must fit)."""
+    for network in dict.fromkeys((critic, "actor")):
+        if network not in recording.vector_streams:
+            continue
+        net = network_of(recording, network, critic_output if network == critic else 0)
+        where = f"{recording.path}: the {network!r} network"
+        if network == critic:
+            one_value_per_sample(net, where)
+        if isinstance(net, MLPSpec):
+            budgets.check_memory(
+                4 * net.activation_floats * samples, where, "all samples' intermediate values"
+            )
+        else:
+            budgets.check_memory(4 * net.activation_floats, where, "one sample's intermediate values")
 
 
 #: The Hessian at the final checkpoint (``--hessian``, ``--directions hessian``): as along training.

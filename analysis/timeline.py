@@ -149,7 +149,7 @@ def timeline(
     ckpt = data.ckpt
     rows = timeline_rows(len(ckpt.steps), count)
     steps = ckpt.steps[rows]
-    train = data.train["step"]
+    train = data.train.columns("step")["step"]
     wins = windows(train, steps)
     judge = checkpoints(recording, critic, critic_output) if network == "actor" else None
     surfaces, indices, judged, spectra = [], [], [], []

@@ -20,6 +20,7 @@ from analysis.recorded import (
     EPISODE_STREAM,
     STATE_ANGULAR_VELOCITY,
     STATE_QUATERNION,
+    TRAIN_STREAM,
     RecordedTask,
     checkpoints,
     is_spacecraft,
@@ -59,8 +60,9 @@ class ActorTDTrajectory:
     frozen: bool  # the actor never moved: every checkpoint is the same
 
 
-def actor_td_trajectory(recording: Recording) -> ActorTDTrajectory:
-    """Time – TD – actor-weight PC1 (the paper's third index)."""
+def actor_td_trajectory(recording: Recording, sums: TrainSums | None = None) -> ActorTDTrajectory:
+    """Time – TD – actor-weight PC1 (the paper's third index). ``sums``: the train stream's pass
+    (:func:`train_sums`), if it was already made."""
     ckpt = checkpoints(recording, "actor")
     steps = ckpt.steps
     if ckpt.moved:
@@ -68,20 +70,19 @@ def actor_td_trajectory(recording: Recording) -> ActorTDTrajectory:
         pc1, explained = plane.coords[:, 0], float(plane.explained_variance_ratio[0])
     else:  # a frozen actor: no direction of change
         pc1, explained = np.zeros(len(steps)), float("nan")
-    train = train_steps(recording)
-    td, rec_steps = train["td_error"], train["step"]
-    ends = np.searchsorted(rec_steps, steps, side="right")
+    windows = (sums or train_sums(recording, steps)).td_windows
+    if not np.array_equal(windows.steps, steps):
+        windows = train_sums(recording, steps).td_windows
+    ends, cum, cum_abs = windows.ends, windows.td, windows.td_abs
     starts = np.concatenate([[0], ends[:-1]])
-    cum = np.concatenate([[0.0], np.cumsum(np.nan_to_num(td))])
-    cum_abs = np.concatenate([[0.0], np.cumsum(np.abs(np.nan_to_num(td)))])
     n = np.maximum(ends - starts, 1)
     dt = RecordedTask.from_recording(recording).require_dt(recording)
     return ActorTDTrajectory(
         steps=steps,
         time=steps * dt,
         pc1=pc1,
-        td_error=(cum[ends] - cum[starts]) / n,
-        td_abs=(cum_abs[ends] - cum_abs[starts]) / n,
+        td_error=(cum - np.concatenate([[0.0], cum[:-1]])) / n,
+        td_abs=(cum_abs - np.concatenate([[0.0], cum_abs[:-1]])) / n,
         explained_variance=explained,
         frozen=not ckpt.moved,
     )
@@ -95,24 +96,27 @@ class StateTD:
     explained_variance: float
 
 
-def state_td(recording: Recording, max_points: int = STATE_TD_MAX_POINTS) -> StateTD:
-    """State PC1 against TD error (the paper's fourth index); PCA over every recorded state, the
-    returned points thinned evenly to at most ``max_points``."""
+def state_td(
+    recording: Recording, max_points: int = STATE_TD_MAX_POINTS, sums: TrainSums | None = None
+) -> StateTD:
+    """State PC1 against TD error (the paper's fourth index); PCA over every recorded finite state
+    (from their running mean and scatter, :func:`train_sums`), the returned points thinned evenly to
+    at most ``max_points``."""
     train = train_steps(recording)
-    states = train["state"]
-    ok = np.isfinite(states).all(axis=1)
-    if ok.sum() < _MIN_STATES:
+    moments = (sums or train_sums(recording)).states
+    if moments.n < _MIN_STATES:
         raise AnalysisError(f"{recording.path}: fewer than {_MIN_STATES} finite states")
-    from sklearn.decomposition import PCA  # imported where used: it takes seconds
-
-    pca = PCA(n_components=1).fit(states[ok])
-    idx = spread(len(states), max_points)
-    idx = idx[ok[idx]]
+    values, vectors = np.linalg.eigh(moments.scatter / (moments.n - 1))
+    component = vectors[:, -1]
+    component = component * np.sign(component[np.argmax(np.abs(component))])  # sklearn's sign (svd_flip)
+    idx = spread(len(train), max_points)
+    states = train.at("state", idx).reshape(len(idx), -1)
+    ok = np.isfinite(states).all(axis=1)
     return StateTD(
-        steps=train["step"][idx],
-        pc1=pca.transform(states[idx])[:, 0],
-        td_error=train["td_error"][idx],
-        explained_variance=float(pca.explained_variance_ratio_[0]),
+        steps=train.at("step", idx)[ok],
+        pc1=(states[ok] - moments.mean) @ component,
+        td_error=train.at("td_error", idx)[ok],
+        explained_variance=float(values[-1] / values.sum()) if values.sum() > 0 else float("nan"),
     )
 
 
@@ -138,49 +142,169 @@ def td_by_episode(recording: Recording) -> dict[str, np.ndarray]:
                     name, value = _EPISODE_DEGREES[name], np.rad2deg(value)
                 out[name] = value
             return out
-    train = train_steps(recording)  # no summaries (e.g. a salvaged run): compute from the steps
-    episodes = np.unique(train["episode"])
-    rows = [train["episode"] == e for e in episodes]
-    td = [train["td_error"][r] for r in rows]
-    final_error_deg = (
-        np.rad2deg(np.array([train["attitude_error"][r][-1] for r in rows]))
-        if "attitude_error" in train
-        else np.full(len(episodes), np.nan)
-    )
-    totals = {"total_reward": np.array([train["reward"][r].sum() for r in rows])} if "reward" in train else {}
+    # no summaries (e.g. a salvaged run): per-episode sums from the steps, one chunk at a time
+    train = train_steps(recording)
+    wanted = [f for f in ("episode", "td_error", "terminal", "attitude_error", "reward") if f in train]
+    sums: dict[str, dict[int, float]] = {
+        k: {} for k in ("n", "td", "td2", "abs", "terminal", "error", "reward")
+    }
+    for chunk in train.chunks(*wanted):
+        episodes, inverse = np.unique(chunk["episode"], return_inverse=True)
+        td = chunk["td_error"]
+        last = len(inverse) - 1 - np.unique(inverse[::-1], return_index=True)[1]
+        per = {
+            "n": np.bincount(inverse).astype(np.float64),
+            "td": np.bincount(inverse, td),
+            "td2": np.bincount(inverse, td * td),
+            "abs": np.bincount(inverse, np.abs(td)),
+            "terminal": np.bincount(inverse, chunk["terminal"].astype(np.float64))
+            if "terminal" in chunk
+            else None,
+            "reward": np.bincount(inverse, chunk["reward"]) if "reward" in chunk else None,
+        }
+        for i, e in enumerate(episodes.tolist()):
+            for key, values in per.items():
+                if values is not None:
+                    sums[key][e] = sums[key].get(e, 0.0) + values[i]
+            if "attitude_error" in chunk:
+                sums["error"][e] = chunk["attitude_error"][last[i]]  # the episode's latest record
+    episodes = np.array(sorted(sums["n"]), dtype=np.int64)
+
+    def per_episode(key: str) -> np.ndarray:
+        return np.array([sums[key][e] for e in episodes.tolist()], dtype=np.float64)
+
+    count = per_episode("n")
+    mean = per_episode("td") / count
+    totals = {"total_reward": per_episode("reward")} if "reward" in train else {}
     return {
         **totals,
         "episode": episodes,
-        "mean_td": np.array([t.mean() for t in td]),
-        "std_td": np.array([t.std() for t in td]),
-        "mean_abs_td": np.array([np.abs(t).mean() for t in td]),
-        "terminated": np.array([bool(train["terminal"][r].any()) for r in rows]),
+        "mean_td": mean,
+        "std_td": np.sqrt(np.maximum(per_episode("td2") / count - mean**2, 0.0)),
+        "mean_abs_td": per_episode("abs") / count,
+        "terminated": per_episode("terminal") > 0 if "terminal" in train else np.zeros(len(episodes), bool),
         "saturation_fraction": np.full(len(episodes), np.nan),  # not recorded per step
-        "final_attitude_error_deg": final_error_deg,
+        "final_attitude_error_deg": (
+            np.rad2deg(per_episode("error")) if "attitude_error" in train else np.full(len(episodes), np.nan)
+        ),
     }
 
 
-def last_episode_traces(recording: Recording) -> dict[str, np.ndarray]:
+def last_episode_traces(recording: Recording, sums: TrainSums | None = None) -> dict[str, np.ndarray]:
     """The last episode's states and actions against sim time (and their ``step``): for the
     spacecraft its quaternion, angular velocity and applied torque; for a user's agent ``state`` and
     ``action`` (of the first environment, where a vector env recorded several)."""
-    train = train_steps(recording)
-    rows = train["env"] == 0 if "env" in train else np.ones(len(train["step"]), bool)
-    last = rows & (train["episode"] == train["episode"][rows].max())
-    out = {
-        "episode": int(train["episode"][rows].max()),
-        "sim_time": train["sim_time"][last],
-        "step": train["step"][last],
-    }
+    latest = (sums or train_sums(recording)).last_episode
+    if latest.episode is None:
+        raise AnalysisError(f"{recording.path}: the {TRAIN_STREAM!r} stream holds no records")
+    last = latest.records()
+    out = {"episode": latest.episode, "sim_time": last["sim_time"], "step": last["step"]}
     if is_spacecraft(recording):
         out.update(
-            quaternion=train["state"][last, STATE_QUATERNION],
-            angular_velocity=train["state"][last, STATE_ANGULAR_VELOCITY],
-            torque=train["action"][last],
+            quaternion=last["state"][:, STATE_QUATERNION],
+            angular_velocity=last["state"][:, STATE_ANGULAR_VELOCITY],
+            torque=last["action"],
         )
     else:
-        out.update(state=train["state"][last], action=train["action"][last])
+        out.update(state=last["state"], action=last["action"])
     return out
+
+
+# --- one pass over the train stream ---------------------------------------------------------------
+
+
+class _TDWindows:
+    """Per checkpoint step: the records up to it and the sums of their TD errors (and |TD|)."""
+
+    fields = ("step", "td_error")
+
+    def __init__(self, steps: np.ndarray) -> None:
+        self.steps = np.asarray(steps, dtype=np.int64)
+        self.ends = np.zeros(len(self.steps), np.int64)
+        self.td, self.td_abs = np.zeros(len(self.steps)), np.zeros(len(self.steps))
+
+    def update(self, chunk: dict[str, np.ndarray]) -> None:
+        upto = np.searchsorted(chunk["step"], self.steps, side="right")  # the steps are in order
+        td = np.nan_to_num(chunk["td_error"])
+        self.ends += upto
+        self.td += np.concatenate([[0.0], np.cumsum(td)])[upto]
+        self.td_abs += np.concatenate([[0.0], np.cumsum(np.abs(td))])[upto]
+
+
+class _StateMoments:
+    """Count, mean and scatter matrix of the finite states, merged chunk by chunk (Chan et al.)."""
+
+    fields = ("state",)
+
+    def __init__(self) -> None:
+        self.n, self.mean, self.scatter = 0, None, None
+
+    def update(self, chunk: dict[str, np.ndarray]) -> None:
+        x = chunk["state"].reshape(len(chunk["state"]), -1).astype(np.float64)
+        x = x[np.isfinite(x).all(axis=1)]
+        if not len(x):
+            return
+        m = x.mean(axis=0)
+        d = x - m
+        if self.mean is None:
+            self.n, self.mean, self.scatter = len(x), m, d.T @ d
+            return
+        total, delta = self.n + len(x), m - self.mean
+        self.scatter = self.scatter + d.T @ d + np.outer(delta, delta) * self.n * len(x) / total
+        self.mean = self.mean + delta * len(x) / total
+        self.n = total
+
+
+class _LatestEpisode:
+    """The records of the latest episode of the first environment, kept while the pass goes on."""
+
+    def __init__(self, available: tuple[str, ...]) -> None:
+        wanted = ("episode", "env", "sim_time", "step", "state", "action")
+        self.fields = tuple(f for f in wanted if f in available)
+        self.episode: int | None = None
+        self.kept: list[dict[str, np.ndarray]] = []
+
+    def update(self, chunk: dict[str, np.ndarray]) -> None:
+        rows = chunk["env"] == 0 if "env" in chunk else np.ones(len(chunk["step"]), bool)
+        if not rows.any():
+            return
+        latest = int(chunk["episode"][rows].max())
+        if self.episode is None or latest > self.episode:
+            self.episode, self.kept = latest, []
+        if latest == self.episode:
+            take = rows & (chunk["episode"] == latest)
+            self.kept.append({f: chunk[f][take] for f in self.fields})
+
+    def records(self) -> dict[str, np.ndarray]:
+        return {f: np.concatenate([k[f] for k in self.kept]) for f in self.fields}
+
+
+@dataclass
+class TrainSums:
+    """What one streaming pass over the ``train`` stream gives the trajectories: the TD sums per
+    actor checkpoint, the states' moments and the last episode's records."""
+
+    td_windows: _TDWindows
+    states: _StateMoments
+    last_episode: _LatestEpisode
+
+
+def train_sums(recording: Recording, actor_steps: np.ndarray | None = None) -> TrainSums:
+    """One pass over the ``train`` stream, a chunk at a time (memory: one chunk and one episode),
+    for :func:`actor_td_trajectory` (at ``actor_steps``, default the actor's checkpoints),
+    :func:`state_td` and :func:`last_episode_traces`."""
+    train = train_steps(recording)
+    if actor_steps is None:
+        actor_steps = (
+            recording.vector_timelines("actor")["step"] if "actor" in recording.vector_streams else []
+        )
+    sums = TrainSums(_TDWindows(actor_steps), _StateMoments(), _LatestEpisode(train.fields))
+    parts = (sums.td_windows, sums.states, sums.last_episode)
+    fields = tuple(dict.fromkeys(f for part in parts for f in part.fields))
+    for chunk in train.chunks(*fields):
+        for part in parts:
+            part.update(chunk)
+    return sums
 
 
 #: The stream of the greedy evaluation episode a training run records after training (agents.train).

@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from telemetry.errors import first_line
 
@@ -100,6 +101,13 @@ SUPPORTED_OPS: frozenset[str] = _aten(
 
 #: Operations that evaluate to nothing (checks made while tracing).
 _SKIPPED_OPS = frozenset({"aten._assert_tensor_metadata.default"})
+
+#: Matrix products: their operands must be floating point (the meta pass does not check it, the
+#: evaluation fails on integers and bools).
+_FLOAT_ONLY_OPS = frozenset(
+    f"aten.{n}" for n in ("mm.default", "bmm.default", "addmm.default", "matmul.default", "linear.default",
+                          "baddbmm.default", "addmv.default", "mv.default", "dot.default", "einsum.default")
+)  # fmt: skip
 
 #: dtypes a buffer, a constant or an input may have, by name, with their little-endian numpy form.
 BUFFER_DTYPES = {"float32": "<f4", "float64": "<f8", "int64": "<i8", "bool": "|b1"}
@@ -452,6 +460,7 @@ class Program:
 
     def __init__(self) -> None:  # use from_json
         self.name = ""
+        self.source = ""  # where it was read from, for messages
         self.tensors: list[dict] = []
         self.dim = 0
         self.num_inputs = 0
@@ -461,6 +470,7 @@ class Program:
         self.input_dtypes: list[torch.dtype] = []
         self.output_shapes: list[tuple[int, ...]] = []
         self.activations = 0
+        self.flops = 0
         self._params: list[tuple[str, int, int, tuple[int, ...]]] = []  # node, offset, size, shape
         self._consts: dict[str, torch.Tensor] = {}
         self._inputs: list[tuple[str, int]] = []  # node, index
@@ -482,6 +492,7 @@ class Program:
             raise ProgramError(
                 f"{source}: refused program: malformed ({type(exc).__name__}: {first_line(exc)})"
             ) from None
+        program.source = source
         try:
             program._dry_run()
         except _Invalid as exc:
@@ -616,11 +627,21 @@ class Program:
         device, needed = row.device, self._needed(tuple(outputs))
         for name, fn, args, kwargs in self._nodes if nodes is None else nodes:
             if fn is not None and name in needed:
-                env[name] = fn(
-                    *_values(args, env, device),
-                    **dict(zip(kwargs, _values(list(kwargs.values()), env, device))),
-                )
+                try:
+                    env[name] = fn(
+                        *_values(args, env, device),
+                        **dict(zip(kwargs, _values(list(kwargs.values()), env, device))),
+                    )
+                except (RuntimeError, ValueError, TypeError, ArithmeticError, IndexError) as exc:
+                    raise self.value_error(name, exc) from None
         return [env[o][0] for o in outputs]
+
+    def value_error(self, node: str, exc: Exception) -> ProgramError:
+        """The refusal of a program whose node ``node`` failed on real values (what the shapes-only
+        meta pass cannot see: an integer division by zero, a dtype a kernel lacks)."""
+        op = dict(self._ops).get(node, "?")
+        where = self.source or self.name
+        return ProgramError(f"{where}: node {node} ({op}) fails on the recorded values: {first_line(exc)}")
 
     def _nodes_in(self, dtype: torch.dtype) -> list:
         """The nodes, for evaluating the graph in ``dtype``: float32 dtype arguments (e.g. a module's
@@ -662,18 +683,24 @@ class Program:
             env[node] = row[offset : offset + size].view(shape)
         for (node, _), shape, dtype in zip(self._inputs, self.input_shapes, self.input_dtypes):
             env[node] = torch.empty((1, *shape), dtype=dtype, device=meta)
-        total = 0
-        for name, fn, args, kwargs in self._nodes:
-            if fn is None:
-                continue
-            out = fn(
-                *_values(args, env, meta), **dict(zip(kwargs, _values(list(kwargs.values()), env, meta)))
-            )
-            env[name] = out
-            for v in out if isinstance(out, tuple | list) else [out]:
-                if isinstance(v, torch.Tensor):
-                    total += v.numel()
-            _require(total <= MAX_ACTIVATIONS, "its intermediate values are too large")
+        total, ops = 0, dict(self._ops)
+        with FlopCounterMode(display=False) as products:  # counts the matrix products on meta tensors
+            for name, fn, args, kwargs in self._nodes:
+                if fn is None:
+                    continue
+                values = _values(args, env, meta)
+                if ops[name] in _FLOAT_ONLY_OPS:
+                    for v in values:
+                        _require(
+                            not isinstance(v, torch.Tensor) or v.dtype.is_floating_point,
+                            f"node {name} ({ops[name]}) multiplies {getattr(v, 'dtype', '')} matrices",
+                        )
+                out = fn(*values, **dict(zip(kwargs, _values(list(kwargs.values()), env, meta))))
+                env[name] = out
+                for v in out if isinstance(out, tuple | list) else [out]:
+                    if isinstance(v, torch.Tensor):
+                        total += v.numel()
+                _require(total <= MAX_ACTIVATIONS, "its intermediate values are too large")
         for o in self._outputs:
             out = env.get(o)
             _require(
@@ -682,6 +709,8 @@ class Program:
             )
         self.output_shapes = [tuple(env[o].shape[1:]) for o in self._outputs]
         self.activations = total
+        # every intermediate element costs at least one operation; matrix products cost 2·m·n·k
+        self.flops = total + products.get_total_flops()
 
     def evaluate(self, row: torch.Tensor, *inputs: torch.Tensor) -> list[torch.Tensor]:
         """Every output of the network given by the weight row ``row`` (D,) on the S samples of

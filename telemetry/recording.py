@@ -9,7 +9,6 @@ reading scalars never pays for weights.
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from telemetry import metadata
 from telemetry.errors import (
     CorruptRecordingError,
     ForeignRecordingError,
@@ -42,6 +42,10 @@ FOREIGN_AFTER_BYTES = 4096
 _EVENT_KEYS = ("step", "episode", "sim_time", "wall_time", "kind", "message")  # decode_event's order
 #: A batch size no stream reaches: :meth:`Recording.vectors` takes the whole stream as one batch.
 _ONE_BATCH = 2**62
+#: How many row selections :meth:`Recording.take` keeps (each a few thousand rows).
+_TAKE_CACHE = 16
+#: The Message record's opcode (MCAP).
+_MESSAGE_OPCODE = 5
 
 
 class RecordingWarning(UserWarning):
@@ -109,27 +113,42 @@ class Recording:
                 )
             self._salvage_chunks()
         try:
-            self.metadata: dict[str, Any] = dict(run)
-            for key in ("config", "versions", "step_streams", "vector_streams"):
-                self.metadata[key] = json.loads(run[key])
-        except (KeyError, json.JSONDecodeError) as exc:
+            self._read_run_metadata(run, layout)
+        except KeyError as exc:
+            raise CorruptRecordingError(self.path, f"run metadata is malformed (no {exc})") from None
+        except ValueError as exc:  # metadata.MetadataError, and FieldSpec's own checks
             raise CorruptRecordingError(self.path, f"run metadata is malformed ({exc})") from None
-        self.run_id: str = run["run_id"]
-        self.seed = int(run["seed"]) if run.get("seed") else None
-        self.config: dict[str, Any] = self.metadata["config"]
         self.format_version = version
-        self.step_streams = {
-            name: [FieldSpec(f["name"], tuple(f["shape"]), f["dtype"]) for f in specs]
-            for name, specs in self.metadata["step_streams"].items()
-        }
-        self.vector_streams: dict[str, int] = {k: int(v) for k, v in self.metadata["vector_streams"].items()}
-        self.layouts = {}
-        for name in self.vector_streams:
-            entry = layout.metadata.get(layout_metadata(name))
-            self.layouts[name] = json.loads(entry["layout"]) if entry else {"dim": self.vector_streams[name]}
         self._codecs = {name: StepCodec(name, specs) for name, specs in self.step_streams.items()}
         self._topic_ids = {channel.topic: cid for cid, channel in layout.channels.items()}
-        self._cache: dict[str, Any] = {}
+        self._cache: dict[Any, Any] = {}
+        self._takes: dict[str, list[tuple[np.ndarray, dict[str, np.ndarray]]]] = {}
+
+    def _read_run_metadata(self, run: dict[str, str], layout) -> None:
+        """The run record and the layouts, parsed within :mod:`telemetry.metadata`'s limits and
+        checked for type and range before anything reads them."""
+        self.metadata: dict[str, Any] = dict(run)
+        for key in ("config", "versions", "step_streams", "vector_streams"):
+            self.metadata[key] = metadata.parse_json(run[key], key)
+        self.run_id: str = metadata.name(run["run_id"], "run_id")
+        self.seed = (
+            metadata.count(run["seed"], "seed", low=-(2**63), high=2**64 - 1) if run.get("seed") else None
+        )
+        self.config: dict[str, Any] = metadata.config(self.metadata["config"])
+        metadata.mapping(self.metadata["versions"], "versions")
+        self.step_streams = {
+            name: [FieldSpec(f["name"], tuple(f.get("shape", [])), f.get("dtype", "float64")) for f in specs]
+            for name, specs in metadata.step_streams(self.metadata["step_streams"]).items()
+        }
+        self.vector_streams: dict[str, int] = metadata.vector_streams(self.metadata["vector_streams"])
+        self.layouts = {}
+        for name, dim in self.vector_streams.items():
+            entry = layout.metadata.get(layout_metadata(name))
+            if entry is None:
+                self.layouts[name] = {"dim": dim}
+                continue
+            what = f"layout of {name!r}"
+            self.layouts[name] = metadata.layout(metadata.parse_json(entry["layout"], what), name, dim)
 
     def _salvage_chunks(self) -> None:
         """Keep only complete, CRC-valid chunks of a file without footer; warn once."""
@@ -197,7 +216,11 @@ class Recording:
         return out
 
     def message_counts(self) -> dict[str, int]:
-        """Messages per topic (reads every chunk's records, not the payloads' contents)."""
+        """Messages per topic: from the chunks' message indexes, or where they are lost (a salvaged
+        file) from every chunk's records."""
+        indexed = {topic: self._indexed_count(topic) for topic in self._topic_ids}
+        if all(count is not None for count in indexed.values()):
+            return indexed
         counts = dict.fromkeys(self._topic_ids, 0)
         names = {cid: topic for topic, cid in self._topic_ids.items()}
         every = set(names)
@@ -227,26 +250,159 @@ class Recording:
 
     # --- step streams ---------------------------------------------------------------------------
 
-    def scalars(self, stream: str) -> dict[str, np.ndarray]:
-        """All records of a step stream as arrays: ``step``, ``episode``, ``sim_time``, ``wall_time``
-        and every field (shape (N,) or (N, n)). Bit-exact."""
-        key = "steps:" + stream
-        if key not in self._cache:
-            if stream not in self._codecs:
-                raise StreamNotFoundError(self.path, "step stream", stream, self._codecs)
-            codec = self._codecs[stream]
-            parts = [bytes(payload) for _, payload in self._iter_payloads(step_topic(stream))]
+    def _codec(self, stream: str) -> StepCodec:
+        if stream not in self._codecs:
+            raise StreamNotFoundError(self.path, "step stream", stream, self._codecs)
+        return self._codecs[stream]
+
+    def _decoded_chunks(self, stream: str) -> Iterator[np.ndarray]:
+        """The records of a step stream, one chunk at a time: a structured array over that chunk's
+        decompressed bytes (one ``frombuffer`` where the chunk is our writer's single run of
+        records), its tags checked. Only one chunk is held at a time."""
+        codec = self._codec(stream)
+        topic = step_topic(stream)
+        if topic not in self._topic_ids and self.salvaged:
+            return
+        cid = self._channel_id(topic)
+        head = [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+                ("log_time", "<u8"), ("publish_time", "<u8")]  # fmt: skip
+        framed = np.dtype([*head, ("payload", codec.dtype)])
+        for chunk in self._layout.chunks:
+            if chunk.channels is not None and cid not in chunk.channels:
+                continue
+            data = read_chunk(self._file, chunk, self.path)
+            whole = len(data) % framed.itemsize == 0 and len(data) > 0
+            if whole:
+                frames = np.frombuffer(data, dtype=framed)
+                whole = bool(
+                    np.all(frames["opcode"] == _MESSAGE_OPCODE)
+                    & np.all(frames["length"] == framed.itemsize - 9)
+                    & np.all(frames["channel"] == cid)
+                )
             try:
-                records = codec.decode(b"".join(parts), len(parts))
+                if whole:
+                    payload = frames["payload"]
+                    codec.check_tags(payload)
+                else:  # several channels or record sizes in one chunk: message by message
+                    parts = [bytes(p) for _, _, p in iter_messages(data, {cid})]
+                    payload = codec.decode(b"".join(parts), len(parts))
             except ValueError as exc:
                 raise CorruptRecordingError(self.path, str(exc)) from None
-            out = {name: np.array(records[name]).astype(np.int64) for name in ("step", "episode")}
-            out.update({name: np.array(records[name]) for name in ("sim_time", "wall_time")})
-            for spec in codec.fields:
-                values = np.array(records[spec.name])
-                out[spec.name] = values.astype(bool) if spec.dtype == "bool" else values
-            self._cache[key] = out
-        return {k: v.copy() for k, v in self._cache[key].items()}
+            yield payload
+
+    def _columns(self, stream: str, records: np.ndarray, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """Copies of ``fields`` of decoded ``records`` as :meth:`scalars` gives them."""
+        dtypes = {spec.name: spec.dtype for spec in self._codec(stream).fields}
+        out = {}
+        for name in fields:
+            values = records[name]
+            if name in ("step", "episode"):
+                out[name] = values.astype(np.int64)
+            elif dtypes.get(name) == "bool":
+                out[name] = values.astype(bool)
+            else:
+                out[name] = np.array(values)
+        return out
+
+    def step_fields(self, stream: str) -> tuple[str, ...]:
+        """The columns of a step stream: the four timelines, then its fields."""
+        return (
+            "step",
+            "episode",
+            "sim_time",
+            "wall_time",
+            *(spec.name for spec in self._codec(stream).fields),
+        )
+
+    def _fields(self, stream: str, fields) -> tuple[str, ...]:
+        known = self.step_fields(stream)
+        if fields is None:
+            return known
+        fields = tuple(fields)
+        for name in fields:
+            if name not in known:
+                raise StreamNotFoundError(self.path, f"field of step stream {stream!r}", name, known)
+        return fields
+
+    def iter_scalars(self, stream: str, fields=None) -> Iterator[dict[str, np.ndarray]]:
+        """A step stream chunk by chunk: for each chunk, ``fields`` (default all, see :meth:`scalars`)
+        of its records as arrays. Memory: one chunk (at most a few MB) besides what is kept."""
+        fields = self._fields(stream, fields)
+        for records in self._decoded_chunks(stream):
+            yield self._columns(stream, records, fields)
+
+    def scalars(self, stream: str, fields=None) -> dict[str, np.ndarray]:
+        """All records of a step stream as arrays: ``step``, ``episode``, ``sim_time``, ``wall_time``
+        and every field (shape (N,) or (N, n)), or only ``fields``. Bit-exact. The whole stream is
+        held: for long runs read only the fields needed, or use :meth:`iter_scalars` / :meth:`take`."""
+        fields = self._fields(stream, fields)
+        parts = list(self.iter_scalars(stream, fields))
+        if not parts:
+            empty = self._columns(stream, np.zeros(0, self._codec(stream).dtype), fields)
+            return empty
+        return {name: np.concatenate([p[name] for p in parts]) for name in fields}
+
+    def _indexed_count(self, topic: str) -> int | None:
+        """Messages on ``topic`` as the chunks' message indexes say (None where they are lost)."""
+        cid = self._topic_ids.get(topic)
+        if cid is None:
+            return 0
+        chunks = [c for c in self._layout.chunks if c.channels is None or cid in c.channels]
+        if self.salvaged or not all(cid in c.counts for c in chunks):
+            return None
+        return sum(c.counts[cid] for c in chunks)
+
+    def vector_count(self, name: str) -> int | None:
+        """Records of a vector stream as the file's indexes say, without reading them (None: a
+        salvaged file, whose indexes are lost)."""
+        self._vector_dim(name)
+        return self._indexed_count(vector_topic(name))
+
+    def num_records(self, stream: str) -> int:
+        """Records in a step stream: from the chunks' message indexes where they are complete (checked
+        against the records when they are read), else counted in one pass."""
+        key = ("count", stream)
+        if key not in self._cache:
+            self._codec(stream)
+            count = self._indexed_count(step_topic(stream))
+            self._cache[key] = sum(map(len, self._decoded_chunks(stream))) if count is None else count
+        return self._cache[key]
+
+    def take(self, stream: str, rows) -> dict[str, np.ndarray]:
+        """Every column of the step stream's records at ``rows`` (sorted indices from 0), in one
+        streaming pass. What was taken is kept (a few selections of a few thousand rows): rows that
+        an earlier selection holds are read from it, so that taking the union of what an analysis
+        will need first makes every later selection free."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.ndim != 1 or (len(rows) and (rows[0] < 0 or np.any(np.diff(rows) < 0))):
+            raise ValueError("rows must be sorted indices from 0")
+        kept = self._takes.setdefault(stream, [])
+        for held, columns in kept:
+            at = np.searchsorted(held, rows)
+            if (
+                len(held)
+                and np.all(at < len(held))
+                and np.array_equal(held[np.minimum(at, len(held) - 1)], rows)
+            ):
+                return {name: values[at] for name, values in columns.items()}
+        fields = self.step_fields(stream)
+        picked, offset = [], 0
+        for records in self._decoded_chunks(stream):
+            lo, hi = np.searchsorted(rows, [offset, offset + len(records)])
+            if hi > lo:
+                picked.append(self._columns(stream, records[rows[lo:hi] - offset], fields))
+            offset += len(records)
+            if hi == len(rows):
+                break
+        if len(rows) and rows[-1] >= offset:
+            raise CorruptRecordingError(
+                self.path, f"step stream {stream!r} holds {offset} records, row {rows[-1]} was asked"
+            )
+        empty = self._columns(stream, np.zeros(0, self._codec(stream).dtype), fields)
+        columns = {f: np.concatenate([empty[f], *(p[f] for p in picked)]) for f in fields}
+        kept.append((rows, columns))
+        del kept[:-_TAKE_CACHE]
+        return {name: values.copy() for name, values in columns.items()}
 
     def events(self) -> list[dict[str, Any]]:
         """Recorded events (e.g. ``diverged``), in order: dicts of ``step``, ``episode``,

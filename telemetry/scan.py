@@ -59,6 +59,12 @@ _HEADER, _FOOTER, _MESSAGE, _CHUNK, _MESSAGE_INDEX, _ATTACHMENT, _METADATA, _DAT
 )
 _SCHEMA_OR_CHANNEL = frozenset({int(Opcode.SCHEMA), int(Opcode.CHANNEL)})
 _PARSED = _SCHEMA_OR_CHANNEL | {_HEADER, _METADATA, _ATTACHMENT}  # top-level records walk() reads
+#: The largest header, metadata, schema, channel or attachment record read (a program with its
+#: buffers is at most 256 MiB of JSON).
+MAX_PARSED_RECORD = 512 * 2**20
+#: The most bytes a chunk may decompress to (ours hold a few MB; a single vector of a network of
+#: 250 million float32 weights fits).
+MAX_CHUNK_BYTES = 2**30
 #: What a malformed record raises while it is parsed.
 _MALFORMED = (struct.error, UnicodeDecodeError, ValueError, McapError)
 
@@ -89,6 +95,7 @@ class ChunkRef:
     start_time: int
     end_time: int
     channels: set[int] | None = None  # from the message indexes that follow; None if they were lost
+    counts: dict[int, int] = field(default_factory=dict)  # messages per channel, as the indexes say
 
 
 @dataclass
@@ -167,12 +174,18 @@ def _walk(f: BinaryIO, size: int) -> Layout:
             if last_chunk is not None:
                 (channel_id,) = MESSAGE_INDEX_CHANNEL.unpack_from(body)
                 last_chunk.channels = (last_chunk.channels or set()) | {channel_id}
+                # channel id (2 bytes), the entries' byte length (4), then 16 bytes per message
+                last_chunk.counts[channel_id] = max(0, length - 6) // 16
         elif opcode == _FOOTER:
             layout.complete = True
             f.seek(end)
             pos = end + len(MAGIC) if f.read(len(MAGIC)) == MAGIC else end  # the closing magic
             break
         elif opcode in _PARSED:
+            if length > MAX_PARSED_RECORD:
+                raise ValueError(
+                    f"a record of {length:,} bytes at byte {pos} (at most {MAX_PARSED_RECORD:,})"
+                )
             body = RecordBody(f, length)
             if opcode == _HEADER:
                 layout.header = Header.read(body)
@@ -200,6 +213,10 @@ def read_chunk(f: BinaryIO, chunk: ChunkRef, path: Path) -> bytes:
     try:
         record = Chunk.read(RecordBody(f, chunk.length))
         data = record.data
+        if record.uncompressed_size > MAX_CHUNK_BYTES:
+            raise ValueError(
+                f"it claims {record.uncompressed_size:,} bytes uncompressed (at most {MAX_CHUNK_BYTES:,})"
+            )
         if record.compression == "zstd":
             import zstandard
 

@@ -153,10 +153,14 @@ class StepCodec:
         if len(payload) != count * self.record_size:
             raise ValueError(f"stream {self.stream!r}: records are not {self.record_size} bytes each")
         records = np.frombuffer(payload, dtype=self.dtype, count=count)
+        self.check_tags(records)
+        return records
+
+    def check_tags(self, records: np.ndarray) -> None:
+        """Raise ValueError unless every record's field tags are the ones this codec writes."""
         for name, tag in self._tags.items():
             if not np.all(records[name] == (tag if len(tag) > 1 else tag[0])):
                 raise ValueError(f"stream {self.stream!r}: unexpected protobuf layout in field {name[5:]!r}")
-        return records
 
 
 VECTOR_MESSAGE = f"{PACKAGE}.VectorRecord"

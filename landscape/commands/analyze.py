@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from analysis.budgets import DEFAULT_FLOPS, parse_size
 from analysis.defaults import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, DEVICES, check_resolution
 from analysis.errors import AnalysisError
 from landscape.args import UsageError, grid_resolution, positive_int
@@ -127,8 +128,47 @@ def add_analyze(sub: argparse._SubParsersAction):
         default=None,
         help="with --ray: join this Ray cluster (auto or HOST:PORT); default: a local cluster for this run",
     )
+    add_budget_options(p)
     add_output_options(p)
     return run_analyze
+
+
+def add_budget_options(p: argparse.ArgumentParser) -> None:
+    """``--max-memory`` and ``--max-flops``: what evaluating the recorded networks may cost."""
+    p.add_argument(
+        "--max-memory",
+        type=memory_size,
+        default=None,
+        metavar="SIZE",
+        help="memory one evaluation of the networks may take (e.g. 512M, 4G; default a quarter of the "
+        "memory available): larger evaluations run in chunks of samples, a network that needs more "
+        "for one sample is refused",
+    )
+    p.add_argument(
+        "--max-flops",
+        type=positive_float,
+        default=DEFAULT_FLOPS,
+        metavar="N",
+        help=f"floating-point operations the analysis may take (default {DEFAULT_FLOPS:.1e}, some minutes "
+        "on two cores): an analysis estimated to need more is refused before any work",
+    )
+
+
+def memory_size(text: str) -> int:
+    try:
+        return parse_size(text)
+    except AnalysisError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
 
 
 def run_analyze(args: argparse.Namespace) -> int:
@@ -153,6 +193,8 @@ def run_analyze(args: argparse.Namespace) -> int:
         hessian=args.hessian,
         progress=not args.no_progress,
         checkpoints=args.checkpoints,
+        max_memory=args.max_memory,
+        max_flops=args.max_flops,
     )
     if args.address is not None and not args.ray:
         raise UsageError("--address joins a Ray cluster for --ray: add --ray")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from analysis.defaults import COMPARE_DIRECTIONS, DEFAULT_POINTS
 from landscape.args import grid_resolution, positive_int
-from landscape.commands.analyze import add_grid_options, add_output_options
+from landscape.commands.analyze import add_budget_options, add_grid_options, add_output_options
 
 
 def add_compare(sub: argparse._SubParsersAction):
@@ -36,6 +36,7 @@ def add_compare(sub: argparse._SubParsersAction):
         default=DEFAULT_POINTS,
         help=f"values of t in [-0.25, 1.25] per interpolation (default {DEFAULT_POINTS})",
     )
+    add_budget_options(p)
     add_output_options(p)
     return run_compare
 
@@ -57,6 +58,8 @@ def run_compare(args: argparse.Namespace) -> int:
         points=args.points,
         device=args.device,
         progress=not args.no_progress,
+        max_memory=args.max_memory,
+        max_flops=args.max_flops,
     )
     t0 = time.perf_counter()
     result, out = compare_files(args.runs, args.output, options, force=args.force)

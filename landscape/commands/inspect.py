@@ -35,16 +35,15 @@ def run_inspect(args: argparse.Namespace) -> int:
         for topic, info in sorted(rec.topics.items()):
             print(f"  {topic:<28} {counts.get(topic, 0):>9} msgs  {info['schema']}")
         for stream in rec.step_streams:
-            s = rec.scalars(stream)
-            if len(s["step"]) == 0:
+            s = _stream_summary(rec, stream)
+            if s is None:
                 print(f"stream {stream}: empty")
                 continue
             fields = ", ".join(f.name + (f"[{f.width}]" if f.shape else "") for f in rec.step_streams[stream])
             print(
-                f"stream {stream}: steps {s['step'].min()}..{s['step'].max()}, "
-                f"episodes {s['episode'].min()}..{s['episode'].max()} "
-                f"({len(np.unique(s['episode']))} seen), "
-                f"wall time {s['wall_time'].max() - s['wall_time'].min():.1f} s"
+                f"stream {stream}: steps {s['step'][0]}..{s['step'][1]}, "
+                f"episodes {s['episode'][0]}..{s['episode'][1]} ({s['episodes']} seen), "
+                f"wall time {s['wall_time'][1] - s['wall_time'][0]:.1f} s"
             )
             print(f"  fields: {fields}")
         for name, dim in rec.vector_streams.items():
@@ -63,6 +62,21 @@ def run_inspect(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     return 2 if caught else 0
+
+
+def _stream_summary(rec, stream: str) -> dict | None:
+    """The (min, max) of a step stream's step, episode and wall time and its number of distinct
+    episodes, read chunk by chunk (None: no records)."""
+    bounds: dict = {}
+    episodes: set[int] = set()
+    for chunk in rec.iter_scalars(stream, ("step", "episode", "wall_time")):
+        if not len(chunk["step"]):
+            continue
+        for name, values in chunk.items():
+            low, high = bounds.get(name, (values.min(), values.max()))
+            bounds[name] = (min(low, values.min()), max(high, values.max()))
+        episodes.update(np.unique(chunk["episode"]).tolist())
+    return {**bounds, "episodes": len(episodes)} if bounds else None
 
 
 def add_recover(sub: argparse._SubParsersAction):
