@@ -31,8 +31,9 @@ from analysis.errors import AnalysisError
 MEMORY_SHARE = 0.25
 #: Bounds of the default memory budget, whatever the machine reports.
 MIN_MEMORY, MAX_MEMORY = 256 * 2**20, 16 * 2**30
-#: The default bound on one analysis's floating-point operations: about ten minutes at the 20 to 30
-#: GFLOP/s that two cores give the grids' float32 products.
+#: The default bound on one analysis's floating-point operations: three to five minutes at the 50 to
+#: 95 GFLOP/s (of this estimate) that two cores give a CleanRL-sized critic's grids; a default analysis
+#: of that critic takes 6 % of it, one with ``--timeline 10`` about 70 %.
 DEFAULT_FLOPS = 1.5e13
 
 

@@ -308,3 +308,16 @@ def test_a_large_honest_critic_just_under_the_compute_budget_is_analysed(tmp_pat
     done, _ = _analyse(path, "--max-flops", f"{work * 1.01:.6e}", process=False)
     assert done.returncode == 0, done.stderr
     _refused(path, "--max-flops raises it", "--max-flops", f"{work * 0.99:.6e}", "--force", process=False)
+
+
+def test_compare_refuses_work_above_its_compute_budget_in_one_line(tmp_path, cli):
+    first = _recording(tmp_path / "a.mcap", Deep(8, 64))
+    second = _recording(tmp_path / "b.mcap", Deep(8, 64))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    done = cli("compare", first, second, "-o", tmp_path / "both.rrd", *SMALL, "--max-flops", "1e6")
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert str(first) in line and "--max-flops raises it" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    done = cli("compare", first, second, "-o", tmp_path / "both.rrd", *SMALL)
+    assert done.returncode == 0, done.stderr

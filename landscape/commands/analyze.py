@@ -149,7 +149,7 @@ def add_budget_options(p: argparse.ArgumentParser) -> None:
         type=positive_float,
         default=DEFAULT_FLOPS,
         metavar="N",
-        help=f"floating-point operations the analysis may take (default {DEFAULT_FLOPS:.1e}, some minutes "
+        help=f"floating-point operations the analysis may take (default {DEFAULT_FLOPS:.1e}, a few minutes "
         "on two cores): an analysis estimated to need more is refused before any work",
     )
 
