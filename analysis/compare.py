@@ -280,9 +280,8 @@ def compare_work(recordings: Sequence[Recording], options: CompareOptions) -> fl
 def check_compare_budget(recordings: Sequence[Recording], options: CompareOptions) -> None:
     """Refuse, before any work, a comparison above the compute or memory budget."""
     for rec in recordings:
-        for network in NETWORKS:
-            if network not in rec.vector_streams:
-                return  # the losses refuse it, naming the streams there are
+        if any(network not in rec.vector_streams for network in NETWORKS):
+            return  # the losses refuse it, naming the streams there are
         check_networks(rec, "critic", 0, max(options.samples, options.probes))
     budgets.check_work(compare_work(recordings, options), ", ".join(str(r.path) for r in recordings))
 

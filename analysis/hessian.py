@@ -25,7 +25,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import contextlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,7 @@ from analysis.mlp_hessian import MLPResidualHessian, supports
 from analysis.planes import Plane, _project
 from analysis.recorded import Checkpoints, TrainRows, checkpoints, objective, spread, train_steps
 from telemetry import Recording
+from telemetry.errors import first_line
 
 #: The networks whose Hessian :func:`hessian_spectrum` computes.
 NETWORKS = ("critic", "actor")
@@ -74,7 +76,10 @@ class HessianOperator(LinearOperator):
                 raise AnalysisError("the loss must return one number (a scalar tensor)")
             if not value.requires_grad:
                 raise AnalysisError("the loss does not depend differentiably on the weights")
-            (grad,) = torch.autograd.grad(value.reshape(()), w, create_graph=True)
+            try:
+                (grad,) = torch.autograd.grad(value.reshape(()), w, create_graph=True)
+            except RuntimeError as exc:
+                raise _not_differentiable(exc) from None
         super().__init__(np.float64, (w.numel(), w.numel()))
         self.value = float(value.detach())
         self.gradient = grad.detach().numpy().copy()
@@ -88,9 +93,12 @@ class HessianOperator(LinearOperator):
         if not self._grad.requires_grad:  # f is at most linear in w: H = 0
             return np.zeros(self.shape[0])
         v = torch.as_tensor(np.ascontiguousarray(v, dtype=np.float64).reshape(-1))
-        (hv,) = torch.autograd.grad(
-            self._grad, self._w, v, retain_graph=True, allow_unused=True, materialize_grads=True
-        )
+        try:
+            (hv,) = torch.autograd.grad(
+                self._grad, self._w, v, retain_graph=True, allow_unused=True, materialize_grads=True
+            )
+        except RuntimeError as exc:
+            raise _not_differentiable(exc) from None
         return hv.numpy().copy()
 
     def _rmatvec(self, v: np.ndarray) -> np.ndarray:
@@ -100,6 +108,26 @@ class HessianOperator(LinearOperator):
         """H V for directions V (B, D) float64, one backward pass each (batching the double backward
         does not make a direction cheaper on the CPU: docs/benchmarks.md)."""
         return torch.stack([torch.from_numpy(self._matvec(row.numpy())) for row in v.to(torch.float64)])
+
+
+@contextlib.contextmanager
+def naming(path) -> Iterator[None]:
+    """An :class:`AnalysisError` of the block with the recording's ``path`` in front, where it does
+    not name it yet."""
+    try:
+        yield
+    except AnalysisError as exc:
+        if str(path) in str(exc):
+            raise
+        raise AnalysisError(f"{path}: {exc}") from None
+
+
+def _not_differentiable(exc: RuntimeError) -> AnalysisError:
+    """A network whose operations torch cannot differentiate twice (e.g. a recorded program's
+    ``hardsigmoid``): no Hessian, in one line."""
+    return AnalysisError(
+        f"the loss cannot be differentiated twice, so it has no Hessian here ({first_line(exc)})"
+    )
 
 
 class BlockOperator(LinearOperator):
@@ -537,8 +565,9 @@ def hessian_spectrum(
         sample_rows=sample_rows,
     )
     weights, run = point.ckpt.weights[point.index], executor or INLINE
-    pending = run.submit(curvature, point.f, weights, k, trace_probes=trace_probes, seed=seed, tol=tol)
-    result = pending.result()
+    with naming(recording.path):  # the inline executor computes it at once
+        pending = run.submit(curvature, point.f, weights, k, trace_probes=trace_probes, seed=seed, tol=tol)
+        result = pending.result()
     top = float(result.eigenvalues[0])
     return HessianSpectrum(
         network=network,
@@ -599,7 +628,8 @@ def hessian_plane(
         sample_rows=sample_rows,
     )
     origin = point.ckpt.weights[point.index].astype(np.float64)
-    _, vectors = (executor or INLINE).submit(_top_eigenpairs, point.f, origin, 2, tol, seed).result()
+    with naming(recording.path):
+        _, vectors = (executor or INLINE).submit(_top_eigenpairs, point.f, origin, 2, tol, seed).result()
     # orthonormal to round-off already; made exact so that coordinates are plain dot products
     q, r = np.linalg.qr(vectors.T)
     directions = _sign_fixed((q * np.sign(np.diag(r))).T)

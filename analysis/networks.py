@@ -235,7 +235,7 @@ class ProgramNetwork:
         chunk = budgets.sample_chunk(len(flat), pair, len(inputs), what)
         outs = [
             self.program.forward(flat, *(p[a : a + chunk] for p in parts), output=self.output)
-            for a in range(0, len(inputs), chunk)
+            for a in range(0, max(1, len(inputs)), chunk)
         ]
         out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=1)
         return out.reshape(len(flat), len(inputs), -1)

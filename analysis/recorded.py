@@ -106,12 +106,21 @@ def checkpoints(recording: Recording, network: str, output: int = 0) -> Checkpoi
             f"{recording.path}: the recording has no {network!r} weight vectors "
             f"(vector streams: {sorted(recording.vector_streams) or 'none'})"
         )
+    dim, where = recording.vector_streams[network], f"{recording.path}: the {network!r} checkpoints"
     count = recording.vector_count(network)
     if count is not None:  # before reading them: the matrix is held whole
-        dim = recording.vector_streams[network]
-        budgets.check_memory(4 * count * dim, f"{recording.path}: the {network!r} checkpoints",
-                             f"{count:,} checkpoints of {dim:,} weights")  # fmt: skip
-    steps, weights = recording.vectors(network)
+        budgets.check_memory(4 * count * dim, where, f"{count:,} checkpoints of {dim:,} weights")
+        steps, weights = recording.vectors(network)
+    else:  # a salvaged file: its indexes are lost, so the budget is kept while reading
+        parts, held = [], 0
+        for batch in recording.iter_vectors(network):
+            held += len(batch[0])
+            budgets.check_memory(
+                4 * held * dim, where, f"more than {held - len(batch[0]):,} checkpoints of {dim:,} weights"
+            )
+            parts.append(batch)
+        steps = np.concatenate([np.zeros(0, np.int64), *(p[0] for p in parts)])
+        weights = np.concatenate([np.zeros((0, dim), np.float32), *(p[1] for p in parts)])
     if len(steps) < MIN_CHECKPOINTS:
         raise AnalysisError(
             f"{recording.path}: only {len(steps)} {network!r} checkpoints; need at least {MIN_CHECKPOINTS}"
@@ -255,8 +264,9 @@ class TrainRows:
         return field in self.fields
 
     def at(self, field: str, rows: np.ndarray) -> np.ndarray:
-        """``field`` at the (sorted) ``rows``."""
-        return self.recording.take(TRAIN_STREAM, rows)[field]
+        """``field`` at ``rows`` (indices from 0, in any order)."""
+        unique, back = np.unique(np.asarray(rows, dtype=np.int64), return_inverse=True)
+        return self.recording.take(TRAIN_STREAM, unique)[field][back.reshape(-1)]
 
     def columns(self, *fields: str) -> dict[str, np.ndarray]:
         """``fields`` of every record (e.g. ``step``: 8 bytes a record)."""

@@ -288,12 +288,20 @@ def analysis_work(recording: Recording, options: AnalysisOptions) -> float:
     actor = network_of(recording, "actor") if "actor" in recording.vector_streams else critic
     resolution = options.resolution
     rows, cols = (resolution, resolution) if isinstance(resolution, int) else resolution
-    points = (1 + options.trained_loss + options.timeline) * rows * cols + len(interpolation_t())
+    surfaces = 1 + options.trained_loss + options.timeline
+    # every surface also evaluates the loss at each checkpoint and at its projection on the plane
+    recorded = max(
+        recording.vector_count(n) or 0
+        for n in dict.fromkeys((options.critic, "actor"))
+        if n in recording.vector_streams
+    )
+    points = surfaces * (rows * cols + 2 * recorded) + len(interpolation_t())
     hessians = int(options.hessian or options.directions == "hessian") + options.hessian * options.timeline
+    entropy = policy_distribution(recording).program.flops if options.entropy else 0
     work = 0.0
     for net, samples, per_sample in (
         (critic, options.samples, critic.flops_per_sample),
-        (actor, options.probes, actor.flops_per_sample + critic.flops_per_sample),
+        (actor, options.probes, actor.flops_per_sample + critic.flops_per_sample + entropy),
     ):
         products = min(net.num_params, LANCZOS_BASIS) + HESSIAN_TRACE_PROBES
         work += points * samples * per_sample + hessians * products * 4 * HESSIAN_SAMPLES * per_sample
@@ -306,6 +314,10 @@ def check_budget(recording: Recording, options: AnalysisOptions) -> None:
     if options.critic not in recording.vector_streams:
         return  # the landscapes refuse it, naming the streams there are
     check_networks(recording, options.critic, options.critic_output, max(options.samples, options.probes))
+    if options.entropy:  # the distribution program is evaluated on all the probes at once
+        nbytes = 4 * policy_distribution(recording).program.activations * options.probes
+        where = f"{recording.path}: the actor's distribution"
+        budgets.check_memory(nbytes, where, "all probes' intermediate values")
     budgets.check_work(analysis_work(recording, options), str(recording.path))
 
 

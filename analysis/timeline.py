@@ -33,7 +33,7 @@ from analysis.grids import (
     critic_weight_loss,
     landscape_on_plane,
 )
-from analysis.hessian import OneRow, curvature
+from analysis.hessian import OneRow, curvature, naming
 from analysis.indices import landscape_indices
 from analysis.losses import WeightLoss
 from analysis.planes import Plane
@@ -163,8 +163,9 @@ def timeline(
             judged.append(int(judge.steps[j]))
             weight_loss = actor_weight_loss(window_data, judge, j)
         if hessian:
-            spectra.append(_curvature(replace(data, rows=_window_rows(train, wins[k], HESSIAN_SAMPLES)), row,
-                                      judge, j, seed=grid.seed, executor=executor or INLINE))  # fmt: skip
+            window = replace(data, rows=_window_rows(train, wins[k], HESSIAN_SAMPLES))
+            with naming(recording.path):  # the inline executor computes it at once
+                spectra.append(_curvature(window, row, judge, j, seed=grid.seed, executor=executor or INLINE))
         at = np.array([row])
         land = landscape_on_plane(
             window_data, weight_loss, role=network, grid=grid, plane=plane, at=at, executor=executor
@@ -176,7 +177,8 @@ def timeline(
         indices.append(landscape_indices(land))
         if progress is not None:
             progress()
-    spectra = [pending.result() for pending in spectra]
+    with naming(recording.path):
+        spectra = [pending.result() for pending in spectra]
     series = {}
     if spectra:
         series = {name: np.array([sp[name] for sp in spectra], dtype=np.float64) for name in spectra[0]}

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from analysis import budgets
 from analysis.errors import AnalysisError
 from analysis.planes import pca_plane
 from analysis.recorded import (
@@ -31,6 +32,11 @@ from telemetry import Recording
 
 #: State–TD points returned at most (evenly thinned; the PCA sees every state).
 STATE_TD_MAX_POINTS = 20_000
+#: States wider than this have their PCA fitted on the thinned points (a scatter matrix of every
+#: state would cost width² per state).
+MAX_MOMENT_WIDTH = 256
+#: The most records of the last episode returned (an episode that never ends: its latest ones).
+MAX_LAST_EPISODE = 200_000
 #: A state PCA needs at least this many finite states.
 _MIN_STATES = 3
 #: Fields of the trainer's per-episode summaries that :func:`td_by_episode` returns (under their
@@ -104,19 +110,32 @@ def state_td(
     at most ``max_points``."""
     train = train_steps(recording)
     moments = (sums or train_sums(recording)).states
-    if moments.n < _MIN_STATES:
-        raise AnalysisError(f"{recording.path}: fewer than {_MIN_STATES} finite states")
-    values, vectors = np.linalg.eigh(moments.scatter / (moments.n - 1))
-    component = vectors[:, -1]
-    component = component * np.sign(component[np.argmax(np.abs(component))])  # sklearn's sign (svd_flip)
     idx = spread(len(train), max_points)
+    if moments.wide:  # fitted on the thinned points, within the memory budget
+        nbytes = 3 * 8 * len(idx) * moments.width
+        budgets.check_memory(nbytes, f"{recording.path}: the state PCA", f"{len(idx):,} states")
     states = train.at("state", idx).reshape(len(idx), -1)
     ok = np.isfinite(states).all(axis=1)
+    if moments.wide:
+        from sklearn.decomposition import PCA  # imported where used: it takes seconds
+
+        if ok.sum() < _MIN_STATES:
+            raise AnalysisError(f"{recording.path}: fewer than {_MIN_STATES} finite states")
+        pca = PCA(n_components=1).fit(states[ok])
+        mean, component, explained = pca.mean_, pca.components_[0], float(pca.explained_variance_ratio_[0])
+    else:
+        if moments.n < _MIN_STATES:
+            raise AnalysisError(f"{recording.path}: fewer than {_MIN_STATES} finite states")
+        values, vectors = np.linalg.eigh(moments.scatter / (moments.n - 1))
+        component = vectors[:, -1]
+        component = component * np.sign(component[np.argmax(np.abs(component))])  # sklearn's sign
+        mean = moments.mean
+        explained = float(values[-1] / values.sum()) if values.sum() > 0 else float("nan")
     return StateTD(
         steps=train.at("step", idx)[ok],
-        pc1=(states[ok] - moments.mean) @ component,
+        pc1=(states[ok] - mean) @ component,
         td_error=train.at("td_error", idx)[ok],
-        explained_variance=float(values[-1] / values.sum()) if values.sum() > 0 else float("nan"),
+        explained_variance=explained,
     )
 
 
@@ -232,14 +251,18 @@ class _TDWindows:
 
 
 class _StateMoments:
-    """Count, mean and scatter matrix of the finite states, merged chunk by chunk (Chan et al.)."""
+    """Count, mean and scatter matrix of the finite states, merged chunk by chunk (Chan et al.); for
+    states wider than :data:`MAX_MOMENT_WIDTH` (an image, say) nothing: their PCA is fitted on the
+    thinned points instead (:func:`state_td`)."""
 
-    fields = ("state",)
-
-    def __init__(self) -> None:
+    def __init__(self, width: int) -> None:
+        self.width, self.wide = width, width > MAX_MOMENT_WIDTH
+        self.fields = () if self.wide else ("state",)
         self.n, self.mean, self.scatter = 0, None, None
 
     def update(self, chunk: dict[str, np.ndarray]) -> None:
+        if self.wide or not len(chunk["state"]):
+            return
         x = chunk["state"].reshape(len(chunk["state"]), -1).astype(np.float64)
         x = x[np.isfinite(x).all(axis=1)]
         if not len(x):
@@ -274,9 +297,11 @@ class _LatestEpisode:
         if latest == self.episode:
             take = rows & (chunk["episode"] == latest)
             self.kept.append({f: chunk[f][take] for f in self.fields})
+            while sum(len(k["step"]) for k in self.kept[1:]) >= MAX_LAST_EPISODE:
+                self.kept.pop(0)  # an episode that never ends: its latest records
 
     def records(self) -> dict[str, np.ndarray]:
-        return {f: np.concatenate([k[f] for k in self.kept]) for f in self.fields}
+        return {f: np.concatenate([k[f] for k in self.kept])[-MAX_LAST_EPISODE:] for f in self.fields}
 
 
 @dataclass
@@ -298,7 +323,9 @@ def train_sums(recording: Recording, actor_steps: np.ndarray | None = None) -> T
         actor_steps = (
             recording.vector_timelines("actor")["step"] if "actor" in recording.vector_streams else []
         )
-    sums = TrainSums(_TDWindows(actor_steps), _StateMoments(), _LatestEpisode(train.fields))
+    state = next((f for f in recording.step_streams[TRAIN_STREAM] if f.name == "state"), None)
+    width = int(np.prod(state.shape)) if state is not None else 0
+    sums = TrainSums(_TDWindows(actor_steps), _StateMoments(width), _LatestEpisode(train.fields))
     parts = (sums.td_windows, sums.states, sums.last_episode)
     fields = tuple(dict.fromkeys(f for part in parts for f in part.fields))
     for chunk in train.chunks(*fields):

@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from analysis import budgets
 from analysis.errors import AnalysisError
 from analysis.executor import hold_threads
 from landscape.ray_cluster import import_ray, install_hint, start_ray, stop_ray
@@ -63,10 +64,11 @@ def _aten_op(name: str) -> torch._ops.OpOverload:
     return getattr(getattr(getattr(torch.ops, namespace), packet), overload)
 
 
-def _one_thread(fn: Callable, *args, **kwargs) -> Any:
-    """``fn(*args, **kwargs)`` on one thread (what a task declares)."""
+def _one_thread(budget: budgets.Budget, fn: Callable, *args, **kwargs) -> Any:
+    """``fn(*args, **kwargs)`` on one thread (what a task declares), under the driver's budget."""
     hold_threads(1)
-    return fn(*args, **kwargs)
+    with budgets.applied(budget):
+        return fn(*args, **kwargs)
 
 
 class RayExecutor:
@@ -82,10 +84,11 @@ class RayExecutor:
 
     def map(self, fn: Callable, shared: tuple, items: Sequence[tuple]) -> list:
         refs = [self._ray.put(x) for x in shared]
-        return self.get([self._remote.remote(fn, *refs, *item) for item in items])
+        budget = budgets.current()
+        return self.get([self._remote.remote(budget, fn, *refs, *item) for item in items])
 
     def submit(self, fn: Callable, *args, **kwargs) -> _Task:
-        return _Task(self, self._remote.remote(fn, *args, **kwargs))
+        return _Task(self, self._remote.remote(budgets.current(), fn, *args, **kwargs))
 
     def get(self, refs):
         """``ray.get(refs)``; a task's :class:`AnalysisError` raised as itself (one line, exit 2)."""

@@ -683,7 +683,7 @@ class Program:
             env[node] = row[offset : offset + size].view(shape)
         for (node, _), shape, dtype in zip(self._inputs, self.input_shapes, self.input_dtypes):
             env[node] = torch.empty((1, *shape), dtype=dtype, device=meta)
-        total, ops = 0, dict(self._ops)
+        total, reads, ops = 0, 0, dict(self._ops)
         with FlopCounterMode(display=False) as products:  # counts the matrix products on meta tensors
             for name, fn, args, kwargs in self._nodes:
                 if fn is None:
@@ -695,6 +695,8 @@ class Program:
                             not isinstance(v, torch.Tensor) or v.dtype.is_floating_point,
                             f"node {name} ({ops[name]}) multiplies {getattr(v, 'dtype', '')} matrices",
                         )
+                # a node reads each tensor it is given at least once (e.g. a sum over a weight tensor)
+                reads += sum(v.numel() for v in values if isinstance(v, torch.Tensor))
                 out = fn(*values, **dict(zip(kwargs, _values(list(kwargs.values()), env, meta))))
                 env[name] = out
                 for v in out if isinstance(out, tuple | list) else [out]:
@@ -709,8 +711,8 @@ class Program:
             )
         self.output_shapes = [tuple(env[o].shape[1:]) for o in self._outputs]
         self.activations = total
-        # every intermediate element costs at least one operation; matrix products cost 2·m·n·k
-        self.flops = total + products.get_total_flops()
+        # every element written or read costs at least one operation; matrix products cost 2·m·n·k
+        self.flops = total + reads + products.get_total_flops()
 
     def evaluate(self, row: torch.Tensor, *inputs: torch.Tensor) -> list[torch.Tensor]:
         """Every output of the network given by the weight row ``row`` (D,) on the S samples of

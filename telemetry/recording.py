@@ -288,7 +288,8 @@ class Recording:
                     payload = codec.decode(b"".join(parts), len(parts))
             except ValueError as exc:
                 raise CorruptRecordingError(self.path, str(exc)) from None
-            yield payload
+            if len(payload):  # a chunk of other channels, where the indexes do not say whose it is
+                yield payload
 
     def _columns(self, stream: str, records: np.ndarray, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
         """Copies of ``fields`` of decoded ``records`` as :meth:`scalars` gives them."""
@@ -359,8 +360,8 @@ class Recording:
         return self._indexed_count(vector_topic(name))
 
     def num_records(self, stream: str) -> int:
-        """Records in a step stream: from the chunks' message indexes where they are complete (checked
-        against the records when they are read), else counted in one pass."""
+        """Records in a step stream: from the chunks' message indexes where they are complete (a count
+        beyond the records makes :meth:`take` refuse the file), else counted in one pass."""
         key = ("count", stream)
         if key not in self._cache:
             self._codec(stream)
@@ -400,7 +401,7 @@ class Recording:
             )
         empty = self._columns(stream, np.zeros(0, self._codec(stream).dtype), fields)
         columns = {f: np.concatenate([empty[f], *(p[f] for p in picked)]) for f in fields}
-        kept.append((rows, columns))
+        kept.append((rows.copy(), columns))
         del kept[:-_TAKE_CACHE]
         return {name: values.copy() for name, values in columns.items()}
 
@@ -447,7 +448,7 @@ class Recording:
             kept += 1
             if (kept - 1) % stride:
                 continue
-            rows.append(np.frombuffer(payload, dtype=np.float32, count=dim, offset=offset))
+            rows.append(np.frombuffer(payload, dtype=np.float32, count=dim, offset=offset).copy())
             row_steps.append(step)
             if len(rows) == batch_size:
                 yield np.array(row_steps, dtype=np.int64), np.stack(rows)  # stack copies out of the chunk
@@ -471,8 +472,12 @@ class Recording:
 
     def vector_timelines(self, name: str) -> dict[str, np.ndarray]:
         """``step``, ``episode``, ``sim_time``, ``wall_time`` of every record of a vector stream."""
-        self._vector_dim(name)
-        heads = [decode_vector_head(payload) for _, payload in self._iter_payloads(vector_topic(name))]
+        expected = vector_payload_offset(self._vector_dim(name)) + 4 * self._vector_dim(name)
+        heads = []
+        for _, payload in self._iter_payloads(vector_topic(name)):
+            if len(payload) != expected:
+                raise CorruptRecordingError(self.path, f"vector {name!r}: record of {len(payload)} bytes")
+            heads.append(decode_vector_head(payload))
         cols = np.array(heads, dtype=np.float64).reshape(-1, 4)
         return {
             "step": cols[:, 0].astype(np.int64),

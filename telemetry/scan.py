@@ -220,13 +220,26 @@ def read_chunk(f: BinaryIO, chunk: ChunkRef, path: Path) -> bytes:
         if record.compression == "zstd":
             import zstandard
 
+            # the frame's own content size is what the decompressor allocates: it must be the chunk's
+            declared = zstandard.frame_content_size(data)
+            if declared not in (-1, record.uncompressed_size):
+                raise ValueError(
+                    f"its zstd frame holds {declared:,} bytes, the chunk says {record.uncompressed_size:,}"
+                )
             data = zstandard.ZstdDecompressor().decompress(data, max_output_size=record.uncompressed_size)
         elif record.compression == "lz4":
             import lz4.frame
 
-            data = lz4.frame.decompress(data)
+            declared = lz4.frame.get_frame_info(data).get("content_size", 0)
+            if declared not in (0, record.uncompressed_size):
+                raise ValueError(
+                    f"its lz4 frame holds {declared:,} bytes, the chunk says {record.uncompressed_size:,}"
+                )
+            data = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=record.uncompressed_size)
         elif record.compression:
             raise ValueError(f"unsupported chunk compression {record.compression!r}")
+        if record.compression and len(data) != record.uncompressed_size:
+            raise ValueError(f"it holds {len(data):,} bytes, the chunk says {record.uncompressed_size:,}")
     except Exception as exc:
         raise CorruptRecordingError(
             path, f"chunk at byte {chunk.offset} is damaged: it cannot be decompressed ({exc})"

@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 import landscape.cli
 from agents.config import VARIANTS
 from agents.train import output_paths, train_agents
-from analysis import AnalysisError, GridOptions, actor_landscape, check_resolution, critic_landscape
+from analysis import AnalysisError, GridOptions, actor_landscape, budgets, check_resolution, critic_landscape
 from analysis.executor import hold_threads
 from analysis.grids import grid_spans
 from analysis.run import AnalysisOptions
@@ -258,6 +258,6 @@ def test_a_task_holds_torch_blas_and_numbas_pools_to_one_thread():
 
     before = (torch.get_num_threads(), numba.get_num_threads())
     try:
-        assert _one_thread(pools) == (1, 1, {1})
+        assert _one_thread(budgets.current(), pools) == (1, 1, {1})
     finally:
         hold_threads(max(before))

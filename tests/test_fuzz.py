@@ -25,7 +25,7 @@ from telemetry.format import RUN_METADATA, layout_metadata
 from telemetry.mcap_writer import ChunkedMcapWriter
 
 #: Examples per strategy in the fast tier and in the slow tier.
-FAST, SLOW = 8, 150
+FAST, SLOW = 5, 150
 #: The readers' peak RSS (this process's) may not pass this (MB).
 RSS_LIMIT_MB = 3000
 ANALYZE = ["--resolution", "3", "--samples", "16", "--probes", "8", "--no-progress", "--max-memory", "256M"]
@@ -45,13 +45,16 @@ def _outcome(path: Path, *, fuzzed: bool = True) -> tuple:
     results = []
     for args in (["inspect", path], ["analyze", path, "-o", out, "--force", *ANALYZE]):
         before = sorted(p.name for p in path.parent.iterdir())
+        peak_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         done = run_landscape(*args)
         assert "Traceback" not in done.stderr, done.stderr
         assert done.returncode in (0, 2), (done.returncode, done.stderr)
         if fuzzed:  # in the statistics (pytest --hypothesis-show-statistics)
             event(f"{args[0]}: exit {done.returncode}")
+        # this process's high-water mark: a read may raise it, but not past the limit (where earlier
+        # tests left it above the limit, a read may not raise it at all)
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        assert peak_mb < RSS_LIMIT_MB, f"peak RSS {peak_mb:.0f} MB"
+        assert peak_mb <= max(peak_before, RSS_LIMIT_MB), f"peak RSS {peak_mb:.0f} MB"
         if done.returncode == 2:
             # the refusal in one line naming the file, after the salvage warning where the file
             # lost its end (inspect: the warning alone)

@@ -164,16 +164,16 @@ def test_a_forged_mlp_layout_is_refused_by_the_cli_in_one_line(case, tmp_path, m
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
 
 
-def test_the_cli_refuses_a_hostile_run_record_in_one_line(tmp_path, monkeypatch):
-    """As a real process: the console script's own error handling, no traceback."""
+def test_the_cli_refuses_a_hostile_run_record_in_one_line(tmp_path, monkeypatch, cli):
+    """``inspect`` as a real process (the console script's own error handling), ``analyze`` in this
+    process: no traceback, one line."""
     path = _recording(tmp_path / "run.mcap", monkeypatch, _set("config", _deep(100_000)))
-    for command in (["inspect", str(path)], ["analyze", str(path), "--no-progress"]):
-        proc = subprocess.run(
-            [sys.executable, "-m", "landscape.cli", *command], capture_output=True, text=True, timeout=120
-        )
+    command = [sys.executable, "-m", "landscape.cli", "inspect", str(path)]
+    for proc in (subprocess.run(command, capture_output=True, text=True, timeout=120),
+                 cli("analyze", path, "--no-progress")):  # fmt: skip
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
         lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1, (command, proc.stderr)
+        assert len(lines) == 1, (proc.args, proc.stderr)
         (line,) = lines
         assert str(path) in line and "nested deeper than" in line
 
@@ -193,3 +193,44 @@ def test_an_honest_recording_still_opens(tmp_path, monkeypatch):
     with open_recording(path) as rec:
         assert rec.seed == 3 and rec.vector_streams == {"critic": DIM} and rec.layouts["critic"]["dim"] == DIM
         assert len(rec.scalars("train")["step"]) == 20
+
+
+def _with_first_chunk(path: Path, chunk) -> Path:
+    """``path`` with its first Chunk record replaced by ``chunk`` (an ``mcap.records.Chunk``)."""
+    from mcap.data_stream import RecordBuilder
+
+    from telemetry.scan import walk
+
+    raw = path.read_bytes()
+    with open(path, "rb") as f:
+        first = walk(f, path).chunks[0]
+    builder = RecordBuilder()
+    chunk.write(builder)
+    end = first.offset + 9 + first.length
+    forged = path.with_name("forged.mcap")
+    forged.write_bytes(raw[: first.offset] + builder.end() + raw[end:])
+    return forged
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_a_compression_bomb_is_refused_before_it_is_inflated(compression, tmp_path, monkeypatch, cli):
+    """A chunk that says 100 bytes but whose frame inflates to 1 GiB: refused in one line, and the
+    gigabyte is never allocated (the decompressor is held to the chunk's stated size)."""
+    import resource
+
+    import lz4.frame
+    import zstandard
+    from mcap.records import Chunk
+
+    path = _recording(tmp_path / "run.mcap", monkeypatch)
+    zeros = b"\0" * 2**30
+    data = zstandard.ZstdCompressor().compress(zeros) if compression == "zstd" else lz4.frame.compress(zeros)
+    del zeros
+    forged = _with_first_chunk(path, Chunk(compression, data, 0, 0, 0, 100))
+    peak_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    done = cli("inspect", forged)
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert str(forged) in line and "the chunk says 100" in line
+    grew_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_before) / 1024
+    assert grew_mb < 500, f"{grew_mb:.0f} MB"

@@ -81,6 +81,13 @@ class Deep(nn.Module):
         return self.out(h)
 
 
+class HardSigmoid(Critic):
+    """A critic through ``hardsigmoid``, which torch cannot differentiate twice: no Hessian."""
+
+    def forward(self, x, a):
+        return self.out(nn.functional.hardsigmoid(self.inp(torch.cat([x, a], dim=-1))))
+
+
 class Divides(nn.Module):
     """A critic with an integer division by a buffer (1 when exported; a forged file makes it 0)."""
 
@@ -245,6 +252,12 @@ HOSTILE = {
         _node("aten.linear.default", _to_bool_before_a_product),
         [],
         "multiplies torch.bool",
+    ),
+    "a Hessian of a network torch cannot differentiate twice": (
+        HardSigmoid(),
+        None,
+        ["--hessian"],
+        "cannot be differentiated twice",
     ),
     "a critic with three outputs per sample": (
         Critic(out=3),

@@ -129,3 +129,40 @@ def test_analyze_peak_memory_does_not_grow_with_the_steps(tmp_path):
         peaks.append(_peak_rss_mb("analyze", str(path), "--resolution", "11", "--no-progress"))
         path.unlink()
     assert peaks[1] < peaks[0] + 60, peaks
+
+
+def test_rows_in_any_order_and_a_reused_row_array_read_the_rows_asked(long_run):
+    from analysis.recorded import TrainRows
+
+    with open_recording(long_run) as rec:
+        whole = rec.scalars("train", ("td_error",))["td_error"]
+        rows = np.array([40_000, 3, 3, 17_000, 0])
+        np.testing.assert_array_equal(TrainRows(rec).at("td_error", rows), whole[rows])
+        asked = np.array([1, 2, 3])
+        first = rec.take("train", asked)["td_error"]
+        asked += 10  # the caller's array changes: the next take reads the new rows
+        np.testing.assert_array_equal(first, whole[[1, 2, 3]])
+        np.testing.assert_array_equal(rec.take("train", asked)["td_error"], whole[[11, 12, 13]])
+
+
+def test_the_state_pca_of_wide_states_is_fitted_on_the_thinned_points(tmp_path):
+    """States of 300 values (wider than a scatter matrix is kept for): scikit-learn's PCA of the
+    thinned points, here every point."""
+    from sklearn.decomposition import PCA
+
+    from telemetry import FieldSpec, Recorder
+
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(400, 300)) * np.linspace(3, 0.1, 300)
+    path = tmp_path / "wide.mcap"
+    rec = Recorder(path, config={"task": {"dt": 1.0}})
+    rec.add_step_stream("train", [FieldSpec("state", (300,)), FieldSpec("td_error")])
+    rec.start()
+    for s, x in enumerate(states):
+        rec.record_step("train", s, 0, float(s), state=x, td_error=float(x[0]))
+    rec.close()
+    with open_recording(path) as r:
+        got = trajectories.state_td(r)
+    pca = PCA(n_components=1).fit(states)
+    assert got.explained_variance == pytest.approx(pca.explained_variance_ratio_[0], rel=1e-9)
+    np.testing.assert_allclose(got.pc1, pca.transform(states)[:, 0], rtol=1e-7, atol=1e-9)
