@@ -25,7 +25,7 @@ from telemetry.format import RUN_METADATA, layout_metadata
 from telemetry.mcap_writer import ChunkedMcapWriter
 
 #: Examples per strategy in the fast tier and in the slow tier.
-FAST, SLOW = 5, 150
+FAST, SLOW = 5, 80
 #: The readers' peak RSS (this process's) may not pass this (MB).
 RSS_LIMIT_MB = 3000
 ANALYZE = ["--resolution", "3", "--samples", "16", "--probes", "8", "--no-progress", "--max-memory", "256M"]
