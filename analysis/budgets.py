@@ -78,6 +78,11 @@ class Budget:
                 f"the compute budget must be a positive number of operations, got {self.flops}"
             )
 
+    @classmethod
+    def of(cls, max_memory: int | None, max_flops: float) -> Budget:
+        """The budget of the options ``--max-memory`` (None: :func:`default_memory`) and ``--max-flops``."""
+        return cls(memory=default_memory() if max_memory is None else max_memory, flops=max_flops)
+
 
 _CURRENT: contextvars.ContextVar[Budget | None] = contextvars.ContextVar("budget", default=None)
 

@@ -63,8 +63,7 @@ from analysis.interpolation import (
 )
 from analysis.networks import check_device
 from analysis.planes import Plane
-from analysis.recorded import network_of
-from analysis.run import check_networks, run_label
+from analysis.run import check_networks, recorded_networks, run_label
 from telemetry import Recording
 
 #: How the shared plane's directions are chosen.
@@ -109,8 +108,7 @@ class CompareOptions:
 
     @property
     def budget(self) -> budgets.Budget:
-        memory = budgets.default_memory() if self.max_memory is None else self.max_memory
-        return budgets.Budget(memory=memory, flops=self.max_flops)
+        return budgets.Budget.of(self.max_memory, self.max_flops)
 
 
 @dataclass
@@ -253,7 +251,6 @@ def check_runs(recordings: Sequence[Recording]) -> None:
 
 def compare(recordings: Sequence[Recording], options: CompareOptions | None = None) -> Comparison:
     """Everything ``landscape compare`` shows, for open ``recordings`` (no files written)."""
-
     options = options or CompareOptions()
     check_runs(recordings)
     with budgets.applied(options.budget):
@@ -261,15 +258,15 @@ def compare(recordings: Sequence[Recording], options: CompareOptions | None = No
         return _compare(recordings, options)
 
 
-def compare_work(recordings: Sequence[Recording], options: CompareOptions) -> float:
+def compare_work(recordings: Sequence[Recording], options: CompareOptions, networks: Sequence[dict]) -> float:
     """The floating-point operations of :func:`compare`, estimated as :func:`analysis.run.analysis_work`
     estimates an analysis's: every run's loss on the grid, at every run's checkpoints and along the
-    interpolations, on its samples."""
-    rows, cols = (options.resolution,) * 2 if isinstance(options.resolution, int) else options.resolution
+    interpolations, on its samples (``networks``: each run's :func:`analysis.run.recorded_networks`)."""
+    rows, cols = check_resolution(options.resolution)
     pairs = len(recordings) - 1
     work = 0.0
-    for rec in recordings:
-        critic, actor = network_of(rec, "critic"), network_of(rec, "actor")
+    for rec, nets in zip(recordings, networks):
+        critic, actor = nets["critic"], nets["actor"]
         checkpoints = sum(rec.vector_count(n) or 0 for n in NETWORKS) * len(recordings)
         points = rows * cols + options.points * pairs + checkpoints
         work += points * (options.samples * critic.flops_per_sample
@@ -279,11 +276,14 @@ def compare_work(recordings: Sequence[Recording], options: CompareOptions) -> fl
 
 def check_compare_budget(recordings: Sequence[Recording], options: CompareOptions) -> None:
     """Refuse, before any work, a comparison above the compute or memory budget."""
+    networks = []
     for rec in recordings:
         if any(network not in rec.vector_streams for network in NETWORKS):
             return  # the losses refuse it, naming the streams there are
-        check_networks(rec, "critic", 0, max(options.samples, options.probes))
-    budgets.check_work(compare_work(recordings, options), ", ".join(str(r.path) for r in recordings))
+        networks.append(recorded_networks(rec, "critic", 0))
+        check_networks(rec, networks[-1], "critic", max(options.samples, options.probes))
+    work = compare_work(recordings, options, networks)
+    budgets.check_work(work, ", ".join(str(r.path) for r in recordings))
 
 
 def _compare(recordings: Sequence[Recording], options: CompareOptions) -> Comparison:

@@ -122,10 +122,7 @@ class AnalysisOptions:
 
     @property
     def budget(self) -> budgets.Budget:
-        return budgets.Budget(
-            memory=budgets.default_memory() if self.max_memory is None else self.max_memory,
-            flops=self.max_flops,
-        )
+        return budgets.Budget.of(self.max_memory, self.max_flops)
 
     @property
     def grid(self) -> GridOptions:
@@ -284,20 +281,23 @@ def analysis_work(recording: Recording, options: AnalysisOptions) -> float:
     """The floating-point operations of :func:`analyse` with ``options``, estimated from the
     networks' per-sample work before anything is evaluated: every grid point and interpolation
     point on every sample it uses, and every Hessian-vector product (four evaluations) on its."""
-    critic = network_of(recording, options.critic, options.critic_output)
-    actor = network_of(recording, "actor") if "actor" in recording.vector_streams else critic
-    resolution = options.resolution
-    rows, cols = (resolution, resolution) if isinstance(resolution, int) else resolution
+    networks = recorded_networks(recording, options.critic, options.critic_output)
+    distribution = policy_distribution(recording).program if options.entropy else None
+    return _work(recording, options, networks, distribution)
+
+
+def _work(recording: Recording, options: AnalysisOptions, networks: dict, distribution) -> float:
+    """:func:`analysis_work` of the networks already read (``distribution``: the actor's program
+    of ``--entropy``, or None)."""
+    critic = networks[options.critic]
+    actor = networks.get("actor", critic)
+    rows, cols = check_resolution(options.resolution)
     surfaces = 1 + options.trained_loss + options.timeline
     # every surface also evaluates the loss at each checkpoint and at its projection on the plane
-    recorded = max(
-        recording.vector_count(n) or 0
-        for n in dict.fromkeys((options.critic, "actor"))
-        if n in recording.vector_streams
-    )
+    recorded = max(recording.vector_count(n) or 0 for n in networks)
     points = surfaces * (rows * cols + 2 * recorded) + len(interpolation_t())
     hessians = int(options.hessian or options.directions == "hessian") + options.hessian * options.timeline
-    entropy = policy_distribution(recording).program.flops if options.entropy else 0
+    entropy = distribution.flops if distribution is not None else 0
     work = 0.0
     for net, samples, per_sample in (
         (critic, options.samples, critic.flops_per_sample),
@@ -313,22 +313,33 @@ def check_budget(recording: Recording, options: AnalysisOptions) -> None:
     compute budget or whose networks do not fit the memory budget (:func:`check_networks`)."""
     if options.critic not in recording.vector_streams:
         return  # the landscapes refuse it, naming the streams there are
-    check_networks(recording, options.critic, options.critic_output, max(options.samples, options.probes))
+    networks = recorded_networks(recording, options.critic, options.critic_output)
+    check_networks(recording, networks, options.critic, max(options.samples, options.probes))
+    distribution = None
     if options.entropy:  # the distribution program is evaluated on all the probes at once
-        nbytes = 4 * policy_distribution(recording).program.activations * options.probes
+        distribution = policy_distribution(recording).program
         where = f"{recording.path}: the actor's distribution"
-        budgets.check_memory(nbytes, where, "all probes' intermediate values")
-    budgets.check_work(analysis_work(recording, options), str(recording.path))
+        budgets.check_memory(
+            4 * distribution.activations * options.probes, where, "all probes' intermediate values"
+        )
+    budgets.check_work(_work(recording, options, networks, distribution), str(recording.path))
 
 
-def check_networks(recording: Recording, critic: str, critic_output: int, samples: int) -> None:
-    """Refuse a critic that does not give one value per sample, and a network whose evaluation does
-    not fit the memory budget: a plain MLP is evaluated on all ``samples`` at once, a program in
-    chunks of samples (one sample must fit)."""
-    for network in dict.fromkeys((critic, "actor")):
-        if network not in recording.vector_streams:
-            continue
-        net = network_of(recording, network, critic_output if network == critic else 0)
+def recorded_networks(recording: Recording, critic: str, critic_output: int) -> dict:
+    """The evaluators (:func:`analysis.recorded.network_of`) of the critic ``critic`` (its output
+    ``critic_output``) and of the actor, those the recording holds, read once."""
+    return {
+        network: network_of(recording, network, critic_output if network == critic else 0)
+        for network in dict.fromkeys((critic, "actor"))
+        if network in recording.vector_streams
+    }
+
+
+def check_networks(recording: Recording, networks: dict, critic: str, samples: int) -> None:
+    """Refuse a critic that does not give one value per sample, and a network (of
+    :func:`recorded_networks`) whose evaluation does not fit the memory budget: a plain MLP is
+    evaluated on all ``samples`` at once, a program in chunks of samples (one sample must fit)."""
+    for network, net in networks.items():
         where = f"{recording.path}: the {network!r} network"
         if network == critic:
             one_value_per_sample(net, where)

@@ -33,7 +33,16 @@ from telemetry.format import (
     step_topic,
     vector_topic,
 )
-from telemetry.scan import ChunkRef, check_file, iter_messages, message_runs, read_chunk, visit_chunks, walk
+from telemetry.scan import (
+    ChunkRef,
+    check_file,
+    iter_messages,
+    message_runs,
+    read_chunk,
+    single_run,
+    visit_chunks,
+    walk,
+)
 from telemetry.wire import FieldSpec, StepCodec, decode_event, decode_vector_head, vector_payload_offset
 
 #: A file with another profile and no run metadata is called foreign (not ours) once this many bytes
@@ -44,8 +53,6 @@ _EVENT_KEYS = ("step", "episode", "sim_time", "wall_time", "kind", "message")  #
 _ONE_BATCH = 2**62
 #: How many row selections :meth:`Recording.take` keeps (each a few thousand rows).
 _TAKE_CACHE = 16
-#: The Message record's opcode (MCAP).
-_MESSAGE_OPCODE = 5
 
 
 class RecordingWarning(UserWarning):
@@ -264,24 +271,14 @@ class Recording:
         if topic not in self._topic_ids and self.salvaged:
             return
         cid = self._channel_id(topic)
-        head = [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
-                ("log_time", "<u8"), ("publish_time", "<u8")]  # fmt: skip
-        framed = np.dtype([*head, ("payload", codec.dtype)])
         for chunk in self._layout.chunks:
             if chunk.channels is not None and cid not in chunk.channels:
                 continue
             data = read_chunk(self._file, chunk, self.path)
-            whole = len(data) % framed.itemsize == 0 and len(data) > 0
-            if whole:
-                frames = np.frombuffer(data, dtype=framed)
-                whole = bool(
-                    np.all(frames["opcode"] == _MESSAGE_OPCODE)
-                    & np.all(frames["length"] == framed.itemsize - 9)
-                    & np.all(frames["channel"] == cid)
-                )
+            run = single_run(data, cid, codec.dtype)
             try:
-                if whole:
-                    payload = frames["payload"]
+                if run is not None:
+                    payload = run
                     codec.check_tags(payload)
                 else:  # several channels or record sizes in one chunk: message by message
                     parts = [bytes(p) for _, _, p in iter_messages(data, {cid})]
@@ -337,11 +334,13 @@ class Recording:
         and every field (shape (N,) or (N, n)), or only ``fields``. Bit-exact. The whole stream is
         held: for long runs read only the fields needed, or use :meth:`iter_scalars` / :meth:`take`."""
         fields = self._fields(stream, fields)
-        parts = list(self.iter_scalars(stream, fields))
-        if not parts:
-            empty = self._columns(stream, np.zeros(0, self._codec(stream).dtype), fields)
-            return empty
-        return {name: np.concatenate([p[name] for p in parts]) for name in fields}
+        return self._stacked(stream, list(self.iter_scalars(stream, fields)), fields)
+
+    def _stacked(self, stream: str, parts: list[dict[str, np.ndarray]], fields) -> dict[str, np.ndarray]:
+        """The columns of ``parts`` (of :meth:`_columns`) end to end; empty columns of the right
+        dtypes and shapes for no parts."""
+        empty = self._columns(stream, np.zeros(0, self._codec(stream).dtype), fields)
+        return {name: np.concatenate([empty[name], *(p[name] for p in parts)]) for name in fields}
 
     def _indexed_count(self, topic: str) -> int | None:
         """Messages on ``topic`` as the chunks' message indexes say (None where they are lost)."""
@@ -380,11 +379,7 @@ class Recording:
         kept = self._takes.setdefault(stream, [])
         for held, columns in kept:
             at = np.searchsorted(held, rows)
-            if (
-                len(held)
-                and np.all(at < len(held))
-                and np.array_equal(held[np.minimum(at, len(held) - 1)], rows)
-            ):
+            if np.all(at < len(held)) and np.array_equal(held[at], rows):
                 return {name: values[at] for name, values in columns.items()}
         fields = self.step_fields(stream)
         picked, offset = [], 0
@@ -399,8 +394,7 @@ class Recording:
             raise CorruptRecordingError(
                 self.path, f"step stream {stream!r} holds {offset} records, row {rows[-1]} was asked"
             )
-        empty = self._columns(stream, np.zeros(0, self._codec(stream).dtype), fields)
-        columns = {f: np.concatenate([empty[f], *(p[f] for p in picked)]) for f in fields}
+        columns = self._stacked(stream, picked, fields)
         kept.append((rows.copy(), columns))
         del kept[:-_TAKE_CACHE]
         return {name: values.copy() for name, values in columns.items()}
@@ -448,7 +442,7 @@ class Recording:
             kept += 1
             if (kept - 1) % stride:
                 continue
-            rows.append(np.frombuffer(payload, dtype=np.float32, count=dim, offset=offset).copy())
+            rows.append(np.frombuffer(payload, dtype=np.float32, count=dim, offset=offset))
             row_steps.append(step)
             if len(rows) == batch_size:
                 yield np.array(row_steps, dtype=np.int64), np.stack(rows)  # stack copies out of the chunk
@@ -472,7 +466,8 @@ class Recording:
 
     def vector_timelines(self, name: str) -> dict[str, np.ndarray]:
         """``step``, ``episode``, ``sim_time``, ``wall_time`` of every record of a vector stream."""
-        expected = vector_payload_offset(self._vector_dim(name)) + 4 * self._vector_dim(name)
+        dim = self._vector_dim(name)
+        expected = vector_payload_offset(dim) + 4 * dim
         heads = []
         for _, payload in self._iter_payloads(vector_topic(name)):
             if len(payload) != expected:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
+import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -282,6 +283,26 @@ def iter_messages(data: bytes, wanted: set[int] | None) -> Iterator[tuple[int, i
         pos += head_size + length
 
 
+def single_run(data: bytes, channel_id: int, payload: np.dtype) -> np.ndarray | None:
+    """The payloads of a chunk's records as one structured array (a view into ``data``) where the
+    chunk is our writer's single run of Message records of ``channel_id`` with fixed-size payloads of
+    ``payload``'s layout; None where it is anything else (read it with :func:`iter_messages`)."""
+    head = [("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+            ("log_time", "<u8"), ("publish_time", "<u8")]  # RECORD_HEAD, then MESSAGE_HEAD  # fmt: skip
+    framed = np.dtype([*head, ("payload", payload)])
+    if not data or len(data) % framed.itemsize:
+        return None
+    frames = np.frombuffer(data, dtype=framed)
+    body = framed.itemsize - RECORD_HEAD.size
+    if (
+        (frames["opcode"] == _MESSAGE).all()
+        and (frames["length"] == body).all()
+        and (frames["channel"] == channel_id).all()
+    ):
+        return frames["payload"]
+    return None
+
+
 @dataclass
 class MessageRun:
     """Adjacent Message records of one channel and one record size inside a chunk's records."""
@@ -332,6 +353,7 @@ __all__ = [
     "iter_messages",
     "message_runs",
     "read_chunk",
+    "single_run",
     "visit_chunks",
     "walk",
 ]

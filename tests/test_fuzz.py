@@ -19,10 +19,8 @@ import pytest
 from conftest import run_landscape
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from test_hostile_metadata import tampered_writes
 from test_hostile_programs import Critic, _recording
-
-from telemetry.format import RUN_METADATA, layout_metadata
-from telemetry.mcap_writer import ChunkedMcapWriter
 
 #: Examples per strategy in the fast tier and in the slow tier.
 FAST, SLOW = 5, 80
@@ -80,26 +78,10 @@ def original(tmp_path_factory) -> tuple[Path, bytes, tuple]:
 
 def _rewritten(tmp: Path, *, program=None, run=None, layout=None) -> Path:
     """The original recording written again with the critic's program, the run record or the
-    critic's layout record passed through the given changes."""
-    add_metadata, add_attachment = ChunkedMcapWriter.add_metadata, ChunkedMcapWriter.add_attachment
-
-    def metadata(self, name, data):
-        if name == RUN_METADATA and run is not None:
-            data = run(dict(data))
-        if name == layout_metadata("critic") and layout is not None:
-            data = layout(dict(data))
-        return add_metadata(self, name, data)
-
-    def attachment(self, create_time, log_time, name, media_type, data):
-        if name == "program/critic.json" and program is not None:
-            data = program(data)
-        return add_attachment(self, create_time, log_time, name, media_type, data)
-
+    critic's layout record passed through the given changes (:func:`tampered_writes`)."""
     path = tmp / "mutated.mcap"
     path.unlink(missing_ok=True)
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(ChunkedMcapWriter, "add_metadata", metadata)
-        patch.setattr(ChunkedMcapWriter, "add_attachment", attachment)
+    with tampered_writes(run=run, layout=layout, program=program):
         _recording(path, Critic())
     return path
 

@@ -6,9 +6,11 @@ writer stores it (the rest of the file is what the Recorder wrote)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,20 +25,35 @@ from telemetry.metadata import MAX_DEPTH, MAX_INT_DIGITS, MetadataError, parse_j
 DIM = mlp_layout("critic", 4, 0.5)["dim"]
 
 
-def _recording(path: Path, monkeypatch, change=None, layout_change=None) -> Path:
+@contextlib.contextmanager
+def tampered_writes(*, run=None, layout=None, program=None) -> Iterator[None]:
+    """In the block, what the Recorder writes passed through changes as the writer stores it: the
+    run record through ``run`` and the critic's layout record through ``layout`` (dict of strings →
+    dict of strings), the critic's program attachment through ``program`` (bytes → bytes)."""
+    add_metadata, add_attachment = ChunkedMcapWriter.add_metadata, ChunkedMcapWriter.add_attachment
+
+    def metadata(self, name, data):
+        if name == RUN_METADATA and run is not None:
+            data = run(dict(data))
+        if name == layout_metadata("critic") and layout is not None:
+            data = layout(dict(data))
+        return add_metadata(self, name, data)
+
+    def attachment(self, create_time, log_time, name, media_type, data):
+        if name == "program/critic.json" and program is not None:
+            data = program(data)
+        return add_attachment(self, create_time, log_time, name, media_type, data)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(ChunkedMcapWriter, "add_metadata", metadata)
+        patch.setattr(ChunkedMcapWriter, "add_attachment", attachment)
+        yield
+
+
+def _recording(path: Path, change=None, layout_change=None) -> Path:
     """A small real recording, its run record passed through ``change`` and the critic's layout
-    record through ``layout_change`` (dict of strings → dict of strings) as they are written."""
-    add = ChunkedMcapWriter.add_metadata
-
-    def tampered(self, name, data):
-        if name == RUN_METADATA and change is not None:
-            data = change(dict(data))
-        if name == layout_metadata("critic") and layout_change is not None:
-            data = layout_change(dict(data))
-        return add(self, name, data)
-
-    with monkeypatch.context() as patched:
-        patched.setattr(ChunkedMcapWriter, "add_metadata", tampered)
+    record through ``layout_change`` (:func:`tampered_writes`)."""
+    with tampered_writes(run=change, layout=layout_change):
         rec = Recorder(path, config={"task": {"dt": 0.01}}, seed=3)
         rec.add_step_stream("train", [FieldSpec("state", (7,)), FieldSpec("td_error")])
         rec.add_vector_stream("critic", DIM, mlp_layout("critic", 4, 0.5))
@@ -103,9 +120,9 @@ CASES = {
 
 
 @pytest.mark.parametrize("case", CASES, ids=list(CASES))
-def test_a_hostile_run_record_is_refused_in_one_line(case, tmp_path, monkeypatch):
+def test_a_hostile_run_record_is_refused_in_one_line(case, tmp_path):
     change, message = CASES[case]
-    path = _recording(tmp_path / "run.mcap", monkeypatch, change)
+    path = _recording(tmp_path / "run.mcap", change)
     with pytest.raises(CorruptRecordingError, match="run metadata is malformed") as err:
         open_recording(path)
     text = str(err.value)
@@ -125,9 +142,9 @@ LAYOUTS = {
 
 
 @pytest.mark.parametrize("case", LAYOUTS, ids=list(LAYOUTS))
-def test_a_hostile_layout_is_refused_in_one_line(case, tmp_path, monkeypatch):
+def test_a_hostile_layout_is_refused_in_one_line(case, tmp_path):
     change, message = LAYOUTS[case]
-    path = _recording(tmp_path / "run.mcap", monkeypatch, layout_change=change)
+    path = _recording(tmp_path / "run.mcap", layout_change=change)
     with pytest.raises(CorruptRecordingError) as err:
         open_recording(path)
     assert message in str(err.value) and str(path) in str(err.value) and "\n" not in str(err.value)
@@ -152,10 +169,10 @@ MLPS = {
 
 
 @pytest.mark.parametrize("case", MLPS, ids=list(MLPS))
-def test_a_forged_mlp_layout_is_refused_by_the_cli_in_one_line(case, tmp_path, monkeypatch, cli):
+def test_a_forged_mlp_layout_is_refused_by_the_cli_in_one_line(case, tmp_path, cli):
     """`landscape analyze` of a forged layout: exit 2, one line naming the problem, nothing written."""
     change, message = MLPS[case]
-    path = _recording(tmp_path / "run.mcap", monkeypatch, layout_change=change)
+    path = _recording(tmp_path / "run.mcap", layout_change=change)
     before = sorted(p.name for p in tmp_path.iterdir())
     proc = cli("analyze", path, "-o", tmp_path / "out.rrd", "--no-progress")
     assert proc.returncode == 2, proc.stderr
@@ -164,10 +181,10 @@ def test_a_forged_mlp_layout_is_refused_by_the_cli_in_one_line(case, tmp_path, m
     assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
 
 
-def test_the_cli_refuses_a_hostile_run_record_in_one_line(tmp_path, monkeypatch, cli):
+def test_the_cli_refuses_a_hostile_run_record_in_one_line(tmp_path, cli):
     """``inspect`` as a real process (the console script's own error handling), ``analyze`` in this
     process: no traceback, one line."""
-    path = _recording(tmp_path / "run.mcap", monkeypatch, _set("config", _deep(100_000)))
+    path = _recording(tmp_path / "run.mcap", _set("config", _deep(100_000)))
     command = [sys.executable, "-m", "landscape.cli", "inspect", str(path)]
     for proc in (subprocess.run(command, capture_output=True, text=True, timeout=120),
                  cli("analyze", path, "--no-progress")):  # fmt: skip
@@ -188,8 +205,8 @@ def test_parse_json_limits():
         parse_json('{"a": "bc"}', "doc", max_bytes=10)
 
 
-def test_an_honest_recording_still_opens(tmp_path, monkeypatch):
-    path = _recording(tmp_path / "run.mcap", monkeypatch)
+def test_an_honest_recording_still_opens(tmp_path):
+    path = _recording(tmp_path / "run.mcap")
     with open_recording(path) as rec:
         assert rec.seed == 3 and rec.vector_streams == {"critic": DIM} and rec.layouts["critic"]["dim"] == DIM
         assert len(rec.scalars("train")["step"]) == 20
@@ -213,7 +230,7 @@ def _with_first_chunk(path: Path, chunk) -> Path:
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4"])
-def test_a_compression_bomb_is_refused_before_it_is_inflated(compression, tmp_path, monkeypatch, cli):
+def test_a_compression_bomb_is_refused_before_it_is_inflated(compression, tmp_path, cli):
     """A chunk that says 100 bytes but whose frame inflates to 1 GiB: refused in one line, and the
     gigabyte is never allocated (the decompressor is held to the chunk's stated size)."""
     import resource
@@ -222,7 +239,7 @@ def test_a_compression_bomb_is_refused_before_it_is_inflated(compression, tmp_pa
     import zstandard
     from mcap.records import Chunk
 
-    path = _recording(tmp_path / "run.mcap", monkeypatch)
+    path = _recording(tmp_path / "run.mcap")
     zeros = b"\0" * 2**30
     data = zstandard.ZstdCompressor().compress(zeros) if compression == "zstd" else lz4.frame.compress(zeros)
     del zeros
