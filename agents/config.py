@@ -94,6 +94,15 @@ class ADHDPConfig:
     #: Per-feature scale of the state [q0, q1, q2, q3, ω1, ω2, ω3] before the actor sees it (with the
     #: quadratic critic only; 0 hides a feature); None: unscaled.
     state_scale: tuple[float, ...] | None = None
+    #: Where each training episode starts. "paper": the paper's start (20° about [1, −0.5, 0.2], at
+    #: rest), every episode. "random" (beyond the paper's protocol): a new start each episode from
+    #: :func:`dynamics.random_starts`, a uniformly random axis and an angle up to
+    #: ``start_max_angle_deg``, body rates up to ``start_max_rate``, drawn from the agent's seed.
+    start_states: Literal["paper", "random"] = "paper"
+    #: The largest start angle (degrees) of ``start_states="random"``.
+    start_max_angle_deg: float = 60.0
+    #: The largest initial body rate (rad/s) of ``start_states="random"``.
+    start_max_rate: float = 0.05
     # --- the quadratic critic (critic_form "quadratic"; agents.quadratic) ----------------------
     #: RLS forgetting factor λ_f: each step the evidence so far is weighted by λ_f, so the critic
     #: remembers ~1 / (1 − λ_f) steps (10,000 = 2 episodes at 0.9999) and follows the changing actor.
@@ -167,6 +176,10 @@ class ADHDPConfig:
             raise ValueError("tau must be in (0, 1]")
         if self.actor_every < 1 or self.actor_freeze_steps < 0 or self.hidden < 1:
             raise ValueError("actor_every and hidden must be >= 1, actor_freeze_steps >= 0")
+        if self.start_states not in ("paper", "random"):
+            raise ValueError(f"start_states must be 'paper' or 'random', got {self.start_states!r}")
+        if not (0 <= self.start_max_angle_deg <= 180 and 0 <= self.start_max_rate < math.inf):
+            raise ValueError("start_max_angle_deg must be in [0, 180], start_max_rate finite and >= 0")
         if self.critic_form not in ("q", "quadratic"):
             raise ValueError(f"critic_form must be 'q' or 'quadratic', got {self.critic_form!r}")
         if not (0 < self.critic_forgetting <= 1 and 0 < self.critic_prior < math.inf):
@@ -225,6 +238,12 @@ _REMEDY = dict(
     grad_clip=1e6,
 )
 
+#: ``remedy-random``: ``remedy`` trained from random start states (beyond the paper's protocol, which
+#: starts every episode at 20° about [1, −0.5, 0.2]): each episode starts at a uniformly random axis
+#: and angle up to 60°, with body rates up to 0.02 rad/s (the evaluation's go to 0.05). Chosen on
+#: seeds 20-43 and checked on unseen seeds (docs/fidelity.md, "Controllers that generalise").
+_REMEDY_RANDOM = dict(_REMEDY, start_states="random", start_max_angle_deg=60.0, start_max_rate=0.02)
+
 #: The paper's Table 2. ``basic``: ADHDP as in Si & Wang (online critic bootstraps itself; actor every
 #: step; policy noise 0.02 → 0.005 over 50k steps). ``target``: + target critic (τ = 0.005), delayed
 #: and frozen actor, actor L2 0.1, exploration 0.05 → 0.02. ``stabilized-tps``: + cost scaling (10),
@@ -238,8 +257,16 @@ VARIANTS: dict[str, ADHDPConfig] = {
     ),
     "stabilized": ADHDPConfig(name="stabilized", cost_scale=10.0, critic_loss="huber", **_STABLE),
     "remedy": ADHDPConfig(name="remedy", **_REMEDY),
+    "remedy-random": ADHDPConfig(name="remedy-random", **_REMEDY_RANDOM),
 }
 
-#: What ``all`` trains (``landscape train --variant all``, ``landscape study``): the paper's four and
-#: ``remedy``.
-DEFAULT_VARIANTS: tuple[str, ...] = ("basic", "target", "stabilized-tps", "stabilized", "remedy")
+#: What ``all`` trains (``landscape train --variant all``, ``landscape study``): the paper's four,
+#: ``remedy`` and ``remedy-random``.
+DEFAULT_VARIANTS: tuple[str, ...] = (
+    "basic",
+    "target",
+    "stabilized-tps",
+    "stabilized",
+    "remedy",
+    "remedy-random",
+)

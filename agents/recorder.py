@@ -147,6 +147,33 @@ def weight_vector(module: torch.nn.Module) -> np.ndarray:
         return flat.detach().to("cpu", torch.float32).numpy().copy()
 
 
+def _env_record(env_id, kwargs, scale, bias, act_dim: int) -> dict | None:
+    """The recorded environment (config ``env``): its registered id, kwargs and action map."""
+    if env_id is None:
+        if kwargs is not None:
+            raise RecorderInputError("env_kwargs needs env_id")
+        return None
+    import gymnasium as gym
+
+    if not isinstance(env_id, str) or env_id not in gym.registry:
+        raise RecorderInputError(
+            f"env_id {env_id!r} is not registered with gymnasium (gymnasium.register it first, so that "
+            "an analysis can make the environment by its id)"
+        )
+    kwargs = dict(kwargs or {})
+    try:
+        json.dumps(kwargs, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise RecorderInputError(f"env_kwargs must be JSON values: {exc}") from None
+    maps = {}
+    for what, value in (("env_action_scale", scale), ("env_action_bias", bias)):
+        arr = np.broadcast_to(np.asarray(value, dtype=np.float64), (act_dim,))
+        if not np.isfinite(arr).all():
+            raise RecorderInputError(f"{what} must be finite")
+        maps[what.removeprefix("env_")] = arr.tolist()
+    return {"id": env_id, "kwargs": kwargs, **maps}
+
+
 class ActorCriticRecorder:
     """Records an actor-critic training loop, transition by transition, to MCAP (+ Rerun).
 
@@ -183,6 +210,12 @@ class ActorCriticRecorder:
             :meth:`record` call needs ``entropy_coef``.
         action_scale, action_bias: the squashed action is tanh(u)·scale + bias (scalars or
             (act_dim,); CleanRL's SAC buffers of the same names; SB3: 1 and 0).
+        env_id: the Gymnasium id of the environment the agent trains on (a registered one, e.g.
+            ``"Pendulum-v1"``), and ``env_kwargs`` the keyword arguments it was made with (JSON
+            values): recorded so that ``landscape analyze --truth`` can fly the recorded policies in
+            it. An id that is not registered is refused here.
+        env_action_scale, env_action_bias: how the actor's action becomes the environment's,
+            ``a_env = a · scale + bias`` (scalars or (act_dim,); SB3's actors act in [-1, 1]).
 
     Every network is exported here (:func:`telemetry.programs.export_program`, at batch size 1),
     before any file is created: a module that cannot be exported raises
@@ -225,6 +258,10 @@ class ActorCriticRecorder:
         policy_distribution: torch.nn.Module | None = None,
         action_scale: Any = 1.0,
         action_bias: Any = 0.0,
+        env_id: str | None = None,
+        env_kwargs: Mapping[str, Any] | None = None,
+        env_action_scale: Any = 1.0,
+        env_action_bias: Any = 0.0,
     ) -> None:
         if objective not in OBJECTIVES:
             raise RecorderInputError(f"objective must be 'reward' or 'cost', got {objective!r}")
@@ -238,6 +275,7 @@ class ActorCriticRecorder:
             raise RecorderInputError(f"dt must be a positive number, got {dt!r}")
         self.obs_shape, self.obs_dim = _space_dims("observation_space", observation_space)
         self.act_shape, self.act_dim = _space_dims("action_space", action_space)
+        self.env = _env_record(env_id, env_kwargs, env_action_scale, env_action_bias, self.act_dim)
         self._spaces = (observation_space, action_space)
         given = dict(
             actor=actor,
@@ -429,6 +467,7 @@ class ActorCriticRecorder:
             "networks": networks,
             "weights_every": self.weights_every,
             "td_target": self.td_rule,
+            **({"env": self.env} if self.env is not None else {}),
         }
 
     # --- recording ----------------------------------------------------------------------------

@@ -120,6 +120,7 @@ class LandscapeCallback(BaseCallback):
             "recorded as the networks see them, by the running statistics of each step"
         )  # fmt: skip
         shape = model.action_space.shape
+        low, high = np.asarray(model.action_space.low, float), np.asarray(model.action_space.high, float)
         self.recorder = ActorCriticRecorder(
             self.path,
             actor=actor,
@@ -142,6 +143,9 @@ class LandscapeCallback(BaseCallback):
             weights_every=self.weights_every,
             rrd=self.rrd,
             overwrite=self.overwrite,
+            **_env_of(model, normalizer),
+            env_action_scale=((high - low) / 2).ravel(),
+            env_action_bias=((high + low) / 2).ravel(),
             **targets,
         )
 
@@ -201,3 +205,20 @@ class LandscapeCallback(BaseCallback):
         if getattr(model, "log_ent_coef", None) is not None:
             return float(torch.exp(model.log_ent_coef.detach()).item())
         return float(model.ent_coef_tensor.item())
+
+
+def _env_of(model, normalizer) -> dict:
+    """``env_id`` and ``env_kwargs`` of the model's (first) environment where a flight of its recorded
+    policies in a new one would see what the policy saw: a registered id with JSON kwargs, and no
+    VecNormalize (whose running statistics the recording does not hold). Else nothing."""
+    import json
+
+    specs = model.get_env().get_attr("spec") if normalizer is None else []
+    spec = specs[0] if specs else None
+    if spec is None or spec.id not in gym.registry:
+        return {}
+    try:
+        json.dumps(spec.kwargs, allow_nan=False)
+    except (TypeError, ValueError):
+        return {}
+    return {"env_id": spec.id, "env_kwargs": dict(spec.kwargs)}

@@ -37,7 +37,7 @@ from agents.config import ADHDPConfig
 from agents.learners import Learner, learner_kind
 from agents.networks import layout
 from agents.views import adhdp_views
-from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch
+from dynamics import ACTION_DIM, STATE_DIM, AttitudeTask, SpacecraftBatch, default_start, random_starts
 from telemetry import DEFAULT_WEIGHTS_EVERY, FieldSpec, Recorder, RecorderGroup
 from telemetry.files import refuse_existing
 
@@ -452,6 +452,7 @@ class Population:
         stats: EpisodeStats | None = None,
         episode: np.ndarray | None = None,
         group: RecorderGroup | None = None,
+        starts: list | None = None,
     ) -> None:
         self.agents, self.summaries, self.recorders = list(agents), list(summaries), list(recorders)
         self.learner, self.env = learner, env
@@ -459,6 +460,23 @@ class Population:
         self.stats = stats if stats is not None else EpisodeStats(self.k)
         self.episode = episode if episode is not None else np.zeros(self.k, np.int64)
         self.group = group if group is not None else RecorderGroup(self.recorders, "train")
+        self.starts = starts if starts is not None else [None] * self.k  # per row: (q, ω) per episode
+
+    def draw_starts(self, episodes: int) -> None:
+        """Each agent's start states of all its episodes (None: the paper's start, every episode)."""
+        self.starts = [training_starts(a.config, a.seed, episodes) for a in self.agents]
+
+    def reset(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """Start the next episode of the spacecraft ``mask`` (default all), each from its start state."""
+        if all(s is None for s in self.starts):
+            return self.env.reset(mask=mask)
+        q, omega = default_start()
+        attitude, rates = np.tile(q, (self.k, 1)), np.tile(omega, (self.k, 1))
+        for row, starts in enumerate(self.starts):
+            if starts is not None:
+                episode = min(int(self.episode[row]), len(starts[0]) - 1)
+                attitude[row], rates[row] = starts[0][episode], starts[1][episode]
+        return self.env.reset(attitude, rates, mask=mask)
 
     def select(self, rows: list[int]) -> Population:
         """The agents ``rows`` only, each part as it is (the group flushes what it holds first)."""
@@ -472,6 +490,7 @@ class Population:
             self.stats.select(rows),
             self.episode[rows],
             self.group,
+            [self.starts[r] for r in rows],
         )
 
     def record_step(self, step: int, sim_time, x, noise, cost, terminated, info: dict, out: dict) -> None:
@@ -521,6 +540,20 @@ class Population:
         self.episode[row] += 1
 
 
+#: The stream of an agent's seed its random training starts are drawn from (apart from its networks').
+START_STREAM = 7
+
+
+def training_starts(config: ADHDPConfig, seed: int, episodes: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The start states (q (E, 4), ω (E, 3)) of an agent's ``episodes`` episodes, or None for the
+    paper's start (``config.start_states``)."""
+    if config.start_states == "paper":
+        return None
+    rng = np.random.default_rng([seed, START_STREAM])
+    q, omega, _ = random_starts(rng, episodes, np.deg2rad(config.start_max_angle_deg), config.start_max_rate)
+    return q, omega
+
+
 @dataclass
 class StepOutcome:
     """What the loop decides on after a step: per agent (K,), its TD error and attitude error, whether
@@ -556,7 +589,8 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
     trained: dict[int, tuple[int, np.ndarray]] = {}
     index = {id(a): i for i, a in enumerate(pop.agents)}
     sim = block.task_constants(task, SATURATION_THRESHOLD)
-    x = pop.env.reset()
+    pop.draw_starts(options.episodes)
+    x = pop.reset()
     try:
         while options.step_limit is None or step < options.step_limit:
             # 1-4. Act, step every spacecraft, learn from the transition, record it: up to the next step
@@ -607,7 +641,7 @@ def _loop(pop: Population, options: TrainOptions) -> dict[int, tuple[int, np.nda
                     break
                 x_next, done = x_next[keep], done[keep]
                 pop, finished = pop.select(keep), []
-            x = pop.env.reset(mask=done) if any_ended and done.any() else x_next
+            x = pop.reset(mask=done) if any_ended and done.any() else x_next
             if step % PROGRESS_EVERY < n:
                 bar.set_postfix_str(f"{step * pop.k / (time.perf_counter() - t0):,.0f} agent-steps/s")
     finally:

@@ -10,6 +10,7 @@ import numpy as np
 
 from analysis import budgets, trajectories
 from analysis.errors import AnalysisError
+from analysis.evaluation import Evaluation, evaluate
 from analysis.executor import Executor
 from analysis.grids import (
     DEFAULT_PROBES,
@@ -31,6 +32,7 @@ from analysis.recorded import (
     TRAIN_STREAM,
     RecordedTask,
     checkpoints,
+    is_spacecraft,
     network_of,
     objective,
     policy_distribution,
@@ -48,6 +50,7 @@ from analysis.timeline import (
     timeline,
 )
 from analysis.trajectories import ActorTDTrajectory, StateTD
+from analysis.truth import DEFAULT_TRUTH_PROBES, TruthSurface, truth_landscape, truth_work
 from telemetry import Recording
 from telemetry.format import APPLICATION_ID
 
@@ -86,6 +89,14 @@ class AnalysisOptions:
             (:mod:`analysis.budgets`); None: a quarter of the memory available when it starts.
         max_flops: floating-point operations the analysis may take; an analysis estimated to need
             more is refused before any work.
+        truth: also the true cost of the policies on the actor's plane, by greedy flights
+            (:mod:`analysis.truth`), beside the critic's view, with their rank correlation and the
+            gradient cosine.
+        truth_probes: start states of those flights.
+        truth_horizon: steps of a flight; None: until γ^t < 1e-3 or the episode's limit.
+        truth_stride: the truth on every stride-th point of the actor's grid axes (1: every point).
+        starts: also greedy episodes of the final actor from this many random start states
+            (:mod:`analysis.evaluation`, spacecraft runs); 0: none.
     """
 
     resolution: int | tuple[int, int] = DEFAULT_RESOLUTION
@@ -103,6 +114,11 @@ class AnalysisOptions:
     checkpoints: str = "all"
     max_memory: int | None = None
     max_flops: float = budgets.DEFAULT_FLOPS
+    truth: bool = False
+    truth_probes: int = DEFAULT_TRUTH_PROBES
+    truth_horizon: int | None = None
+    truth_stride: int = 1
+    starts: int = 0
 
     def __post_init__(self) -> None:
         check_resolution(self.resolution)
@@ -116,7 +132,9 @@ class AnalysisOptions:
             raise AnalysisError(f"directions must be one of {', '.join(DIRECTIONS)}, got {self.directions!r}")
         if self.timeline and self.timeline < MIN_TIMELINE:
             raise AnalysisError(f"--timeline needs at least {MIN_TIMELINE} landscapes, got {self.timeline}")
-        for name in ("samples", "probes"):
+        if self.starts < 0:
+            raise AnalysisError(f"starts must be >= 0, got {self.starts}")
+        for name in ("samples", "probes", "truth_probes", "truth_stride"):
             if getattr(self, name) < 1:
                 raise AnalysisError(f"{name} must be positive, got {getattr(self, name)}")
 
@@ -165,6 +183,10 @@ class RunAnalysis:
     evaluation: dict | None = None
     # the recorded cost scaling α_cost of an ADHDP run (TD is in units of c / α_cost; 1 otherwise)
     cost_scale: float = 1.0
+    # with options.truth: the true cost of the policies on the actor's plane, beside the critic's view
+    truth: TruthSurface | None = None
+    # with options.starts: the final actor flown from random start states
+    generalisation: Evaluation | None = None
 
     def timelines(self) -> list[Timeline]:
         return [t for t in (self.critic_timeline, self.actor_timeline) if t is not None]
@@ -247,6 +269,10 @@ def _analyse(recording: Recording, options: AnalysisOptions, executor: Executor 
         )
     if options.timeline:
         trained.update(_timelines(recording, options, grid, critic, actor, executor))
+    if options.truth:
+        trained["truth"] = _truth(recording, options, actor)
+    if options.starts and is_spacecraft(recording):
+        trained["generalisation"] = evaluate(recording, starts=options.starts)
     sizes = dict(samples=options.samples, probes=options.probes, device=options.device)
     trained["interpolations"] = {
         network: first_to_last(paper_loss(recording, network, **sizes, **judge), interpolation_t())
@@ -305,6 +331,8 @@ def _work(recording: Recording, options: AnalysisOptions, networks: dict, distri
     ):
         products = min(net.num_params, LANCZOS_BASIS) + HESSIAN_TRACE_PROBES
         work += points * samples * per_sample + hessians * products * 4 * HESSIAN_SAMPLES * per_sample
+    if options.truth:
+        work += truth_work(recording, options, actor, critic)
     return work
 
 
@@ -349,6 +377,18 @@ def check_networks(recording: Recording, networks: dict, critic: str, samples: i
             )
         else:
             budgets.check_memory(4 * net.activation_floats, where, "one sample's intermediate values")
+
+
+def _truth(recording: Recording, options: AnalysisOptions, actor: Landscape) -> TruthSurface:
+    """The true-cost surface on the actor landscape's grid, with a progress bar of flight steps."""
+    from tqdm import tqdm
+
+    with tqdm(desc="true-cost flights", unit="step", disable=not options.progress) as bar:
+        return truth_landscape(
+            recording, actor, probes=options.truth_probes, horizon=options.truth_horizon,
+            critic=options.critic, critic_output=options.critic_output, stride=options.truth_stride,
+            progress=bar.update,
+        )  # fmt: skip
 
 
 #: The Hessian at the final checkpoint (``--hessian``, ``--directions hessian``): as along training.

@@ -1,6 +1,7 @@
 """Spacecraft attitude simulator of the paper (numpy only; importing it never imports torch).
 
-Importing the package registers ``SpacecraftAttitude-v0`` with Gymnasium.
+Importing the package registers ``SpacecraftAttitude-v0`` and the linear-quadratic check environment
+``LinearQuadratic-v0`` (:mod:`dynamics.linear`) with Gymnasium.
 """
 
 import gymnasium as gym
@@ -25,16 +26,22 @@ from dynamics.spacecraft import (
     SpacecraftBatch,
     attitude_cost,
     default_start,
+    random_starts,
 )
 
 ENV_ID = "SpacecraftAttitude-v0"
+#: The linear-quadratic check environment (:mod:`dynamics.linear`).
+LQ_ENV_ID = "LinearQuadratic-v0"
 
 if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="dynamics.spacecraft:SpacecraftAttitudeEnv")
+if LQ_ENV_ID not in gym.registry:
+    gym.register(id=LQ_ENV_ID, entry_point="dynamics.linear:LinearQuadraticEnv")
 
 __all__ = [
     "ACTION_DIM",
     "ENV_ID",
+    "LQ_ENV_ID",
     "PAPER_INERTIA",
     "STATE_DIM",
     "AttitudeTask",
@@ -48,6 +55,7 @@ __all__ = [
     "quat_conjugate",
     "quat_multiply",
     "quat_normalize",
+    "random_starts",
     "rigid_body_derivative",
     "rk4_step",
     "rk4_step_single",

@@ -24,6 +24,7 @@ __all__ = [
     "SpacecraftBatch",
     "attitude_cost",
     "default_start",
+    "random_starts",
 ]
 
 #: Sizes of the observation ``[q0, q1, q2, q3, ω1, ω2, ω3]`` and of the torque action.
@@ -45,6 +46,24 @@ DEFAULT_START_ANGLE = np.deg2rad(20.0)
 def default_start() -> tuple[np.ndarray, np.ndarray]:
     """The paper's initial attitude quaternion and (zero) angular velocity."""
     return axis_angle_quaternion(DEFAULT_START_AXIS, DEFAULT_START_ANGLE), np.zeros(3)
+
+
+def random_starts(
+    rng: np.random.Generator, n: int, max_angle: float, max_rate: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` random start states: rotations about uniformly random axes by angles uniform in
+    [0, ``max_angle``] (rad), and body rates of uniformly random direction and magnitude uniform in
+    [0, ``max_rate``] (rad/s). Returns the quaternions (n, 4), the rates (n, 3) and the angles (n,)."""
+    if not (0.0 <= max_angle <= np.pi and max_rate >= 0.0):
+        raise ValueError(f"max_angle must be in [0, pi] and max_rate >= 0, got {max_angle!r}, {max_rate!r}")
+    axes = rng.standard_normal((n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.uniform(0.0, max_angle, n)
+    q = np.concatenate([np.cos(angles / 2)[:, None], np.sin(angles / 2)[:, None] * axes], axis=1)
+    directions = rng.standard_normal((n, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    rates = directions * rng.uniform(0.0, max_rate, n)[:, None]
+    return q, rates, angles
 
 
 def attitude_cost(

@@ -85,6 +85,21 @@ def run_arrays(a: RunAnalysis) -> dict[str, np.ndarray]:
     arrays.update({f"td_by_episode_{k}": np.asarray(v) for k, v in a.td_by_episode.items()})
     arrays.update({f"last_episode_{k}": np.asarray(v) for k, v in a.traces.items()})
     arrays.update({f"evaluation_{k}": np.asarray(v) for k, v in (a.evaluation or {}).items()})
+    if a.truth is not None:
+        t = a.truth
+        names = ("alphas", "betas", "truth", "critic", "difference", "terminated", "checkpoint_truth",
+                 "starts", "horizon", "gamma", "cost_scale", "rank_correlation", "rank_p_value")  # fmt: skip
+        for name in names:
+            arrays[f"truth_{name}"] = np.asarray(getattr(t, name))
+        if t.gradient is not None:
+            for name in ("cosine", "error", "plane_cosine", "critic", "true", "step"):
+                arrays[f"truth_gradient_{name}"] = np.asarray(getattr(t.gradient, name))
+    if a.generalisation is not None:
+        e = a.generalisation
+        fields = ("start_attitude", "start_rate", "start_angle_deg", "final_attitude_error_deg",
+                  "final_angular_rate", "terminated", "steps", "saturation_fraction", "success")  # fmt: skip
+        for name in fields:
+            arrays[f"starts_{name}"] = np.asarray(getattr(e, name))
     return arrays
 
 
@@ -123,6 +138,7 @@ def analyse_file(
             trained_loss=options.trained_loss,
             traces=result.traces,
             timeline=timeline,
+            truth=result.truth is not None,
         )
         rec.save(str(tmp), default_blueprint=blueprint)
         run_views.log_run(rec, ANALYSIS_ROOT, result)

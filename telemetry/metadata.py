@@ -155,6 +155,9 @@ def _one_of(*choices: str):
     return check
 
 
+#: The longest list of numbers a config field may hold.
+MAX_LIST = 4096
+
 #: The config fields the analyzers read, by path, and what each must be where the config states it
 #: (the rest of a config is the user's and is only archived).
 CONFIG_FIELDS = {
@@ -166,7 +169,20 @@ CONFIG_FIELDS = {
     ("task", "time_unit"): _one_of("s", "steps"),
     ("agent", "gamma"): lambda v, what: number(v, what, low=0.0, high=1.0),
     ("agent", "cost_scale"): lambda v, what: number(v, what, low=0.0, low_open=True),
+    ("env", "id"): lambda v, what: name(v, what),
+    ("env", "kwargs"): lambda v, what: mapping(v, what),
+    ("env", "action_scale"): lambda v, what: finite_numbers(v, what),
+    ("env", "action_bias"): lambda v, what: finite_numbers(v, what),
 }
+
+
+def finite_numbers(value: Any, what: str) -> list:
+    """``value`` if it is a list of finite numbers (at most :data:`MAX_LIST` of them)."""
+    if not isinstance(value, list) or len(value) > MAX_LIST:
+        raise MetadataError(f"{what}: expected a list of at most {MAX_LIST} numbers")
+    for i, v in enumerate(value):
+        number(v, f"{what}[{i}]", low=-math.inf)
+    return value
 
 
 def config(value: Any) -> dict:

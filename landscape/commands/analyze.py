@@ -8,6 +8,7 @@ from pathlib import Path
 from analysis.budgets import DEFAULT_FLOPS, parse_size
 from analysis.defaults import DEFAULT_PROBES, DEFAULT_RESOLUTION, DEFAULT_SAMPLES, DEVICES, check_resolution
 from analysis.errors import AnalysisError
+from analysis.truth import DEFAULT_TRUTH_PROBES
 from landscape.args import UsageError, grid_resolution, positive_int
 
 
@@ -117,6 +118,34 @@ def add_analyze(sub: argparse._SubParsersAction):
         "the weights at each episode's end",
     )
     p.add_argument(
+        "--truth",
+        action="store_true",
+        help="also the true cost of every policy on the actor's plane, by greedy flights of the recorded "
+        "task from --truth-probes start states, beside the critic's view, with their rank correlation and "
+        "gradient cosine (a user's run needs its Gymnasium environment recorded)",
+    )
+    p.add_argument(
+        "--truth-probes",
+        type=positive_int,
+        default=DEFAULT_TRUTH_PROBES,
+        metavar="N",
+        help=f"start states of the true-cost flights (default {DEFAULT_TRUTH_PROBES})",
+    )
+    p.add_argument(
+        "--truth-horizon",
+        type=positive_int,
+        default=None,
+        metavar="STEPS",
+        help="steps of a true-cost flight (default: until γ^t < 1e-3, at most the episode's limit)",
+    )
+    p.add_argument(
+        "--truth-stride",
+        type=positive_int,
+        default=1,
+        metavar="K",
+        help="the truth on every K-th grid point of each axis (default 1: every point)",
+    )
+    p.add_argument(
         "--ray",
         action="store_true",
         help="the grids, timeline surfaces and Hessians as Ray tasks of one thread each (the numbers of "
@@ -195,6 +224,10 @@ def run_analyze(args: argparse.Namespace) -> int:
         checkpoints=args.checkpoints,
         max_memory=args.max_memory,
         max_flops=args.max_flops,
+        truth=args.truth,
+        truth_probes=args.truth_probes,
+        truth_horizon=args.truth_horizon,
+        truth_stride=args.truth_stride,
     )
     if args.address is not None and not args.ray:
         raise UsageError("--address joins a Ray cluster for --ray: add --ray")

@@ -86,7 +86,10 @@ def add_study(sub: argparse._SubParsersAction):
 
 
 def run_study_command(args: argparse.Namespace) -> int:
+    from analysis.defaults import check_resolution
+    from analysis.evaluation import DEFAULT_STARTS
     from analysis.run import AnalysisOptions
+    from analysis.truth import coarse_stride
     from landscape.commands.train import parse_variants
     from landscape.study import run_study
 
@@ -96,6 +99,7 @@ def run_study_command(args: argparse.Namespace) -> int:
         args.episodes or (QUICK["episodes"] if args.quick else PAPER_EPISODES),
         args.steps or (QUICK["steps"] if args.quick else PAPER_STEPS),
     )
+    resolution = grid_resolution(args.resolution or (QUICK["resolution"] if args.quick else RESOLUTION))
     t0 = time.perf_counter()
     result = run_study(
         variants,
@@ -104,11 +108,12 @@ def run_study_command(args: argparse.Namespace) -> int:
         steps=steps,
         out=args.out,
         analysis=AnalysisOptions(
-            resolution=grid_resolution(
-                args.resolution or (QUICK["resolution"] if args.quick else RESOLUTION)
-            ),
+            resolution=resolution,
             hessian=args.hessian,
             checkpoints=args.checkpoints,
+            truth=True,
+            truth_stride=coarse_stride(check_resolution(resolution)),
+            starts=DEFAULT_STARTS,
         ),
         force=args.force,
         spawn=args.spawn,

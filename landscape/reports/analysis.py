@@ -108,6 +108,18 @@ def summary_lines(a: RunAnalysis) -> list[str]:
             f"anisotropy {anisotropy_text(idx)}  ({_plane_kind_text(land)})"
         )
     lines.append(f"  actor PC1: {actor_pc1_text(a.actor_td)}")
+    if a.generalisation is not None:
+        e = a.generalisation
+        lines.append(
+            f"  random starts: {int(e.success.sum())}/{len(e.success)} successes ({e.success_rate:.0%})"
+        )
+    if a.truth is not None:
+        g = a.truth.gradient
+        cosine = f"{fmt(g.cosine)} ± {fmt(g.error)}" if g is not None else "n/a"
+        lines.append(
+            f"  critic vs truth: rank correlation {fmt(a.truth.rank_correlation)}, gradient cosine {cosine}: "
+            f"{truth_verdict(a.truth)}"
+        )
     return lines
 
 
@@ -236,6 +248,62 @@ def _timeline_lines(tl: Timeline) -> list[str]:
     return [*lines, ""]
 
 
+def truth_verdict(t) -> str:
+    """Whether the critic's view of the actor's plane agrees with the true cost, in a few words."""
+    g = t.gradient
+    order = "orders the policies as their true costs do" if t.rank_correlation >= 0.7 else (
+        "orders the policies partly as their true costs do" if t.rank_correlation >= 0.3
+        else "does not order the policies as their true costs do")  # fmt: skip
+    if g is None or not np.isfinite(g.cosine):
+        return f"the critic {order}"
+    leads = "points the actor downhill on the true cost" if g.cosine >= 0.5 else (
+        "points the actor uphill on the true cost" if g.cosine <= -0.2
+        else "gives the actor a direction nearly unrelated to the true cost's")  # fmt: skip
+    return f"the critic {order}, and its gradient {leads}"
+
+
+def truth_lines(t) -> list[str]:
+    """The true-cost surface beside the critic's view of it."""
+    g = t.gradient
+    units = "the negated return" if t.info.get("objective") == "reward" else "the task's cost"
+    scale = f" (the critic's values × its cost scaling {fmt(t.cost_scale)})" if t.cost_scale != 1 else ""
+    lines = [
+        "## Critic vs truth on the actor's plane",
+        "",
+        f"- truth: the discounted cost-to-go Σ γ^t c_t (γ = {t.gamma:g}) of each policy on the plane, flown "
+        f"greedily for {t.horizon} steps from {t.start_source}, in {units}; critic's view: mean Ĵ(x, π(x)) "
+        f"over the same starts, by the critic of step {t.info.get('critic_step')}{scale}",
+        f"- truth over the grid: {fmt(np.nanmin(t.truth))} to {fmt(np.nanmax(t.truth))}; the critic's view: "
+        f"{fmt(np.nanmin(t.critic))} to {fmt(np.nanmax(t.critic))}; flights that terminated: "
+        f"{np.nanmean(t.terminated):.1%}",
+        f"- rank correlation of the two surfaces (Spearman's ρ over {t.truth.size} grid points): "
+        f"{fmt(t.rank_correlation)}",
+    ]
+    if g is not None:
+        lines.append(
+            f"- gradient cosine at the final checkpoint (the critic's deterministic policy gradient against "
+            f"central differences of the true cost, step {fmt(g.step)}): {fmt(g.cosine)} ± {fmt(g.error)} "
+            f"in the plane's two directions and {len(g.true) - 2} random ones; in the plane alone "
+            f"{fmt(g.plane_cosine)}"
+        )
+    lines += [f"- in short: {truth_verdict(t)}", ""]
+    return lines
+
+
+def generalisation_lines(e) -> list[str]:
+    """The final actor flown from random start states (:mod:`analysis.evaluation`)."""
+    return [
+        "## From random start states",
+        "",
+        f"- the final actor (step {e.actor_step}) flown for one episode from each of {len(e.success)} random "
+        f"starts (uniform axes, angles up to {e.max_angle_deg:g}°, rates up to {e.max_rate:g} rad/s, seed "
+        f"{e.seed}): {int(e.success.sum())} successes ({e.success_rate:.0%}), {int(e.terminated.sum())} "
+        f"terminated; final error median {np.median(e.final_attitude_error_deg):.3g}°, largest "
+        f"{np.max(e.final_attitude_error_deg):.3g}° (`landscape evaluate` writes each start's outcome)",
+        "",
+    ]
+
+
 def run_report(a: RunAnalysis) -> str:
     """The run's report: the task, then per surface the loss it shows, its plane, explained
     variance, span, grid range, residuals and indices, then the trajectories."""
@@ -257,6 +325,10 @@ def run_report(a: RunAnalysis) -> str:
         lines += _curvature_lines(a.curvature)
     for tl in a.timelines():
         lines += _timeline_lines(tl)
+    if a.truth is not None:
+        lines += truth_lines(a.truth)
+    if a.generalisation is not None:
+        lines += generalisation_lines(a.generalisation)
     td = a.td_by_episode
     last_time = a.traces["sim_time"][-1] if len(a.traces["sim_time"]) else 0.0
     lines += [

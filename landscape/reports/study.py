@@ -238,6 +238,71 @@ def _evaluation_lines(result: StudyResult) -> list[str]:
     return lines
 
 
+def _truth_lines(result: StudyResult) -> list[str]:
+    """Per variant: does the critic's landscape agree with the true cost, and does the controller
+    regulate from random start states?"""
+    analyses = [r.analysis for runs in result.runs.values() for r in runs]
+    truths = [a.truth for a in analyses if a.truth is not None]
+    starts = [a.generalisation for a in analyses if a.generalisation is not None]
+    if not truths and not starts:
+        return []
+    t, e = (truths or [None])[0], (starts or [None])[0]
+    lines = ["", "## Does the critic tell the actor the truth? And from other start states?", ""]
+    if t is not None:
+        lines.append(
+            f"Truth: the discounted cost-to-go of each policy on the actor's plane ({t.truth.shape[0]} × "
+            f"{t.truth.shape[1]} points of its grid), flown greedily for {t.horizon} steps from "
+            f"{t.start_source}; "
+            "the critic's view: mean Ĵ(x, π(x)) on the same starts, in the same units. ρ: Spearman's rank "
+            "correlation of the two surfaces; cosine: between the critic's policy gradient and the true "
+            "cost's (central differences) at the final actor, in the plane's two and four random directions."
+        )
+    if e is not None:
+        lines.append(
+            f"Random starts: {len(e.success)} greedy episodes of the final actor from uniformly random "
+            f"axes, angles up to {e.max_angle_deg:g}° and rates up to {e.max_rate:g} rad/s (seed {e.seed}), "
+            "judged as the greedy evaluation above."
+        )
+    lines += [
+        "",
+        "| variant | ρ (critic vs truth) | gradient cosine | critic below truth by | "
+        "random starts: success | runs ≥ 90 % |",
+        "|---|---|---|---|---|---|",
+    ]
+    for variant, runs in result.runs.items():
+        ts = [r.analysis.truth for r in runs if r.analysis.truth is not None]
+        gs = [r.analysis.generalisation for r in runs if r.analysis.generalisation is not None]
+        cos = [x.gradient.cosine for x in ts if x.gradient is not None]
+        gap = [float(np.nanmean(x.truth - x.critic)) for x in ts]
+        lines.append(
+            f"| {variant} | {_stat([x.rank_correlation for x in ts], '.2f')} | {_stat(cos, '.2f')} | "
+            f"{_stat(gap, '.3g')} | {_stat([g.success_rate for g in gs], '.0%')} | "
+            f"{sum(g.success_rate >= 0.9 for g in gs)}/{len(gs)} |"
+        )
+    if truths:
+
+        def agrees(run: StudyRun) -> bool:
+            return run.analysis.truth is not None and run.analysis.truth.rank_correlation >= 0.7
+
+        agree = [v for v, runs in result.runs.items() if all(agrees(r) for r in runs)]
+        paper = [v for v in result.runs if v in PAPER_VARIANTS]
+        misled = [v for v in paper if v not in agree]
+        lines += [
+            "",
+            "Where the critic's view orders the policies as the truth does (ρ ≥ 0.7 on every seed): "
+            + (", ".join(agree) or "no variant")
+            + ". "
+            + (
+                f"For {', '.join(misled)}, the actor surface the paper reads its failure from is not the "
+                "landscape of the cost the actor incurs: its shape is the critic's error, so a wedge or a "
+                "valley there says how the critic misleads the actor, not what the true cost looks like."
+                if misled
+                else "The paper's variants' critics rank their policies as the truth does."
+            ),
+        ]
+    return lines
+
+
 def report(result: StudyResult) -> str:
     task = next(iter(result.runs.values()))[0].analysis.task  # all runs of a study share the task
     seeds = result.seeds
@@ -281,6 +346,7 @@ def report(result: StudyResult) -> str:
         + ".",
     ]
     lines += _evaluation_lines(result)
+    lines += _truth_lines(result)
     lines += _landscape_lines(result)
     lines += ["", "## Against the paper", ""]
     for variant, runs in result.runs.items():

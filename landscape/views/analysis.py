@@ -74,6 +74,14 @@ INDEX_TITLES = {
 _INDEX_COLUMNS = 4
 #: The first → last checkpoint interpolation of each network.
 INTERPOLATION = "interpolation"
+#: The true cost beside the critic's view (``--truth``): the entity, and (entity, title) of each surface.
+TRUTH = "truth"
+TRUTH_SURFACES = (
+    ("critic_view", "Actor: the critic's view (one scale with the truth)"),
+    ("true_cost", "Actor: the true cost"),
+    ("difference", "Critic's view − true cost"),
+    ("shapes", "Shapes: critic (surface) and truth (wire), each − its value at the origin"),
+)
 
 # --- colours and sizes -------------------------------------------------------------------------------
 
@@ -326,12 +334,14 @@ def run_views(
     trained_loss: bool = False,
     traces: dict | None = None,
     timeline: Sequence[str] = (),
+    truth: bool = False,
 ) -> list[rrb.Container]:
-    """The rows of :func:`run_rows` as tabs named after the run: surfaces, TD, last episode, and with
-    ``timeline`` (the indices of a timeline, :func:`timeline_series`'s keys) the landscapes along
-    training and their indices."""
+    """The rows of :func:`run_rows` as tabs named after the run: surfaces, TD, last episode, with
+    ``truth`` the critic's view beside the true cost, and with ``timeline`` (the indices of a
+    timeline, :func:`timeline_series`'s keys) the landscapes along training and their indices."""
     rows = run_rows(root, label=name, trained_loss=trained_loss, traces=traces)
-    views = [rows.surfaces, rows.td, rows.traces, interpolation_views(root, name)]
+    views = [rows.surfaces, *([truth_views(root, name)] if truth else []), rows.td, rows.traces,
+             interpolation_views(root, name)]  # fmt: skip
     return views + (timeline_views(root, name, timeline) if timeline else [])
 
 
@@ -361,6 +371,58 @@ def log_interpolation(rec: rr.RecordingStream, path: str, line) -> None:
                     labels=[f"step {line.steps[0]}", f"step {line.steps[1]}"]),
         static=True,
     )  # fmt: skip
+
+
+def truth_views(root: str, name: str) -> rrb.Horizontal:
+    """The tab of the true cost beside the critic's view of the actor's plane, and their difference."""
+    return rrb.Grid(
+        *(rrb.Spatial3DView(origin=f"{root}/{TRUTH}/{key}", name=title) for key, title in TRUTH_SURFACES),
+        grid_columns=2,
+        name=f"{name}: Critic vs truth",
+    )
+
+
+def log_truth(rec: rr.RecordingStream, path: str, truth, actor: Landscape) -> None:
+    """The critic's view and the true cost on one height and colour scale, their difference on its
+    own, and both shapes (each minus its value at the plane's origin) on one scale, the truth as a
+    wireframe; each surface with the actor's trajectory drawn on it (heights interpolated on the grid)."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    width = float(max(truth.alphas[-1] - truth.alphas[0], truth.betas[-1] - truth.betas[0]))
+    shared = SurfaceScale.of(np.stack([truth.critic, truth.truth]), width)
+    low, high = [truth.alphas[0], truth.betas[0]], [truth.alphas[-1], truth.betas[-1]]
+    coords = np.clip(actor.plane.coords, low, high)
+    centre = (len(truth.alphas) // 2, len(truth.betas) // 2)
+    critic_shape, true_shape = truth.critic - truth.critic[centre], truth.truth - truth.truth[centre]
+    shapes = SurfaceScale.of(np.stack([critic_shape, true_shape]), width)
+    aa, bb = np.meshgrid(truth.alphas, truth.betas, indexing="ij")
+    wire = np.stack([aa, bb, shapes.z(true_shape)], axis=-1).astype(np.float32)
+    strips = [*wire.copy(), *wire.transpose(1, 0, 2).copy()]
+    rec.log(
+        f"{path}/shapes/truth",
+        rr.LineStrips3D(strips, colors=[[255, 255, 255]], radii=[0.15 * _LINE_RADIUS * width]),
+        static=True,
+    )
+    for (key, _), values, scale in zip(
+        TRUTH_SURFACES,
+        (truth.critic, truth.truth, truth.difference, critic_shape),
+        (shared, shared, SurfaceScale.of(truth.difference, width), shapes),
+    ):
+        rec.log(f"{path}/{key}/surface", surface_mesh(truth.alphas, truth.betas, values, scale), static=True)
+        rec.log(f"{path}/{key}/grid", rr.Tensor(values.copy(), dim_names=["alpha", "beta"]), static=True)
+        on = RegularGridInterpolator((truth.alphas, truth.betas), np.nan_to_num(values))(coords)
+        points = np.stack([coords[:, 0], coords[:, 1], scale.z(on)], axis=1).astype(np.float32)
+        rec.log(
+            f"{path}/{key}/trajectory",
+            rr.LineStrips3D([points.copy()], colors=[_TRAJECTORY_RED], radii=[_LINE_RADIUS * width]),
+            static=True,
+        )
+        rec.log(
+            f"{path}/{key}/checkpoints",
+            rr.Points3D(points.copy(), colors=colormap(np.linspace(0, 1, len(points))),
+                        radii=_CHECKPOINT_RADIUS * width),
+            static=True,
+        )  # fmt: skip
 
 
 def timeline_views(root: str, name: str, indices: Sequence[str]) -> list[rrb.Container]:
@@ -395,12 +457,13 @@ def blueprint(
     trained_loss: bool = False,
     traces: dict | None = None,
     timeline: Sequence[str] = (),
+    truth: bool = False,
 ) -> rrb.Blueprint:
     """The layout of one analysed run: the tabs of :func:`run_views` and the report. With a timeline
     the viewer opens on the ``step`` timeline, along which its surfaces are logged."""
     return rrb.Blueprint(
         rrb.Tabs(
-            *run_views(root, name, trained_loss=trained_loss, traces=traces, timeline=timeline),
+            *run_views(root, name, trained_loss=trained_loss, traces=traces, timeline=timeline, truth=truth),
             rrb.TextDocumentView(origin=f"{root}/{REPORT}", name="Report"),
         ),
         *([rrb.TimePanel(timeline="step", state="collapsed")] if timeline else []),
@@ -423,6 +486,8 @@ def log_run(rec: rr.RecordingStream, root: str, a: RunAnalysis) -> None:
         log_timeline(rec, f"{root}/{TIMELINE}/{tl.network}", tl)
     for network, line in (a.interpolations or {}).items():
         log_interpolation(rec, f"{root}/{INTERPOLATION}/{network}", line)
+    if a.truth is not None:
+        log_truth(rec, f"{root}/{TRUTH}", a.truth, a.actor)
 
 
 # --- landscapes along training (``--timeline``) ---------------------------------------------------------

@@ -52,6 +52,12 @@ INDEX_BARS = (
     ("actor_pc1", "Actor PC1 variance", "actor PC1 [share of variance]", "{:.2f}",
      lambda a: None if a.actor_td.frozen else a.actor_td.explained_variance),
     ("critic_lambda_max", "Critic λ_max (--hessian)", "critic λ_max", "{:.3g}", _lambda_max("critic")),
+    ("truth_rank", "Critic vs truth: rank correlation", "Spearman ρ", "{:.2f}",
+     lambda a: a.truth.rank_correlation if a.truth else None),
+    ("truth_cosine", "Critic vs truth: gradient cosine", "cosine", "{:.2f}",
+     lambda a: a.truth.gradient.cosine if a.truth and a.truth.gradient else None),
+    ("random_starts", "Success from random starts", "share of starts", "{:.0%}",
+     lambda a: a.generalisation.success_rate if a.generalisation else None),
 )  # fmt: skip
 
 
