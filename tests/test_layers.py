@@ -26,6 +26,9 @@ NOT_AT_MODULE_LEVEL = {
     "dynamics": {"torch", "rerun", "numba"},
     "analysis": {"rerun", "argparse", "ray", "sklearn"},
 }
+#: Modules exempt from that, each for the one module it is made of: the spacecraft compiled by numba
+#: (the one shared by the training pass and the analyzers' flights; ``import dynamics`` leaves it out).
+COMPILED = {"dynamics/compiled.py": {"numba"}}
 #: Modules that importing a package must not load (its own torch or numba modules are opt-in).
 NOT_ON_IMPORT = {
     "dynamics": {"torch", "numba", "rerun", "telemetry"},
@@ -73,7 +76,9 @@ def test_a_library_imports_no_application_or_heavy_module_at_module_level(packag
         f"{path.relative_to(ROOT)}: {name}"
         for path in modules(package)
         for name, top in imports(path)
-        if top and name.split(".")[0] in NOT_AT_MODULE_LEVEL[package]
+        if top
+        and name.split(".")[0] in NOT_AT_MODULE_LEVEL[package]
+        and name.split(".")[0] not in COMPILED.get(str(path.relative_to(ROOT)), ())
     ]
     assert not wrong, "\n".join(wrong)
 

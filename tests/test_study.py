@@ -121,7 +121,7 @@ def test_tiny_study_writes_a_verified_recording_with_every_surface(study):
     assert not list(study.parent.glob("study.partial-*"))
 
 
-VARIANTS = ["basic", "target", "stabilized-tps", "stabilized", "remedy"]  # agents.VARIANTS, in order
+VARIANTS = ["basic", "target", "stabilized-tps", "stabilized", "remedy", "remedy-random"]  # in order
 
 
 def _static(rrd, entity: str, column: str) -> list:
@@ -148,16 +148,21 @@ def test_comparison_names_its_bars_by_variant_and_every_2d_plot_names_its_axes(s
     rrd = study / "study.rrd"
     bar_plots = ("final_attitude_error_deg", "torque_saturation", "evaluation_error_deg", "critic_sharpness",
                  "critic_anisotropy", "critic_basin")  # fmt: skip
-    for bars in bar_plots:
-        # The x tick labels: one per bar, the variant's name under it (wrapped after a "-" to fit).
-        ticks = _static(rrd, f"/comparison/{bars}/axes/x_ticks", "Points2D:labels")
-        assert [t.replace("\n", "") for t in ticks] == VARIANTS
-        values = _static(rrd, f"/comparison/{bars}/values", "Points2D:labels")
-        assert len(values) == 5 and all(v[0].isdigit() for v in values)
-        assert len(_static(rrd, f"/comparison/{bars}/seeds", "Points2D:positions")) == 5 * 2  # 2 seeds
     td = "/comparison/td_plot"
     assert _static(rrd, f"{td}/axes/names", "Points2D:labels") == ["episode", "mean |TD| (log scale)"]
-    assert _static(rrd, f"{td}/axes/legend", "Points2D:labels") == VARIANTS
+    legend = _static(rrd, f"{td}/axes/legend", "Points2D:labels")
+    numbered = [f"{i + 1} {v}" for i, v in enumerate(VARIANTS)]
+    assert legend in (VARIANTS, numbered)  # the key of numbered bars where names do not fit under them
+    for bars in bar_plots:
+        # The x tick labels: one per bar, the variant's name under it (wrapped after a "-" to fit), or
+        # its number in the key above where even that does not fit.
+        ticks = _static(rrd, f"/comparison/{bars}/axes/x_ticks", "Points2D:labels")
+        ticks = [t.replace("\n", "") for t in ticks]
+        keyed = legend == numbered and ticks == [str(i + 1) for i in range(len(VARIANTS))]
+        assert ticks == VARIANTS or keyed
+        values = _static(rrd, f"/comparison/{bars}/values", "Points2D:labels")
+        assert len(values) == len(VARIANTS) and all(v[0].isdigit() for v in values)
+        assert len(_static(rrd, f"/comparison/{bars}/seeds", "Points2D:positions")) == len(VARIANTS) * 2
     assert _static(rrd, f"{td}/axes/x_ticks", "Points2D:labels") == ["0", "1"]  # 2 episodes
     decades = _static(rrd, f"{td}/axes/y_ticks", "Points2D:labels")
     assert len(decades) >= 2 and all(re.fullmatch(r"1e-?\d+|0\.0*1|10*", t) for t in decades)  # log axis
@@ -230,9 +235,16 @@ def test_a_trained_run_opens_on_grouped_plots_with_the_torque_limit(study):
 def test_report_has_a_row_per_variant_with_finite_numbers(study):
     report = (study / "report.md").read_text()
     main = report.split("## Greedy evaluation")[0]
-    evaluation = report.split("## Greedy evaluation")[1].split("## The landscapes side by side")[0]
+    evaluation = report.split("## Greedy evaluation")[1].split("## Does the critic tell")[0]
+    truth = report.split("## Does the critic tell")[1].split("## The landscapes side by side")[0]
     side_by_side = report.split("## The landscapes side by side")[1].split("## Against the paper")[0]
     for variant in VARIANTS:
+        # critic vs truth (ρ, cosine: in [-1, 1]) and the random starts (runs of the 2 seeds >= 90 %)
+        (row,) = [line for line in truth.splitlines() if line.startswith(f"| {variant} |")]
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert len(cells) == 6 and re.fullmatch(r"\d/2", cells[5]), row
+        for cell in cells[1:3]:
+            assert all(-1 <= float(x) <= 1 for x in re.findall(r"-?\d+\.\d+", cell.split("±")[0])), row
         for section, width in ((evaluation, 7), (side_by_side, 9)):
             (row,) = [line for line in section.splitlines() if line.startswith(f"| {variant} |")]
             assert len(row.strip("|").split("|")) == width, (variant, row)

@@ -231,7 +231,7 @@ def test_an_unregistered_environment_is_refused_when_recording_starts(tmp_path):
     ],
 )
 def test_truth_without_a_registered_environment_is_refused_in_one_line(env, message, tmp_path, cli):
-    from tests.test_hostile_metadata import tampered_writes
+    from test_hostile_metadata import tampered_writes
 
     path = tmp_path / "lq.mcap"
     if env is None:
