@@ -270,7 +270,9 @@ def _analyse(recording: Recording, options: AnalysisOptions, executor: Executor 
     if options.timeline:
         trained.update(_timelines(recording, options, grid, critic, actor, executor))
     if options.truth:
-        trained["truth"] = _truth(recording, options, actor)
+        tl = trained.get("actor_timeline")
+        along = (tl.steps, tl.judge_steps) if tl is not None and tl.judge_steps is not None else None
+        trained["truth"] = _truth(recording, options, actor, along)
     if options.starts and is_spacecraft(recording):
         trained["generalisation"] = evaluate(recording, starts=options.starts)
     sizes = dict(samples=options.samples, probes=options.probes, device=options.device)
@@ -379,15 +381,16 @@ def check_networks(recording: Recording, networks: dict, critic: str, samples: i
             budgets.check_memory(4 * net.activation_floats, where, "one sample's intermediate values")
 
 
-def _truth(recording: Recording, options: AnalysisOptions, actor: Landscape) -> TruthSurface:
-    """The true-cost surface on the actor landscape's grid, with a progress bar of flight steps."""
+def _truth(recording: Recording, options: AnalysisOptions, actor: Landscape, along) -> TruthSurface:
+    """The true-cost surface on the actor landscape's grid (with ``along``, the actor timeline's steps
+    and judges: its indices along training), with a progress bar of flight steps."""
     from tqdm import tqdm
 
     with tqdm(desc="true-cost flights", unit="step", disable=not options.progress) as bar:
         return truth_landscape(
             recording, actor, probes=options.truth_probes, horizon=options.truth_horizon,
             critic=options.critic, critic_output=options.critic_output, stride=options.truth_stride,
-            progress=bar.update,
+            along=along, progress=bar.update,
         )  # fmt: skip
 
 

@@ -46,6 +46,8 @@ from telemetry import Recording
 
 #: Start states of the true-cost flights by default.
 DEFAULT_TRUTH_PROBES = 64
+#: Actor checkpoints, spread over the run, whose true cost is flown (the truth along the trajectory).
+CHECKPOINT_TRUTHS = 32
 #: Random directions beside the plane's two in the gradient cosine.
 RANDOM_DIRECTIONS = 4
 #: The central differences' step, as a fraction of the checkpoint's weight norm.
@@ -60,7 +62,8 @@ GYM_ENVS = 1024
 class GradientAgreement:
     """The critic's actor gradient against the true cost's, at one checkpoint, in a subspace."""
 
-    cosine: float  # in the whole subspace (the plane's two directions and the random ones)
+    cosine: float  # in the whole subspace (the plane's two directions and the random ones); NaN
+    # where either gradient is zero there (an actor saturated everywhere, a true cost flat to the step)
     error: float  # |cosine(h) − cosine(2h)|
     plane_cosine: float  # in the plane's two directions only
     critic: np.ndarray  # (m,) the critic's directional derivatives
@@ -78,7 +81,8 @@ class TruthSurface:
     truth: np.ndarray  # (A, B) mean true discounted cost-to-go from the starts
     critic: np.ndarray  # (A, B) the critic's view, mean Ĵ(x, π_w(x)) × cost scale, on the same starts
     terminated: np.ndarray  # (A, B) share of the flights that terminated
-    checkpoint_truth: np.ndarray  # (N,) the true cost at each checkpoint of the actor's trajectory
+    checkpoint_truth: np.ndarray  # (C,) the true cost at C of the actor's checkpoints, spread over the run
+    checkpoint_steps: np.ndarray  # (C,) their steps
     starts: np.ndarray  # (S, obs) the start states
     start_source: str  # where the starts come from, in words
     horizon: int
@@ -181,6 +185,7 @@ def truth_landscape(
     critic: str = "critic",
     critic_output: int = 0,
     stride: int = 1,
+    along: tuple[np.ndarray, np.ndarray] | None = None,
     progress=None,
 ) -> TruthSurface:
     """The true-cost surface on the plane and grid of the actor landscape ``actor`` (``stride``: on
@@ -208,14 +213,15 @@ def truth_landscape(
         judge.critic_view(critic_ckpt.spec, critic_ckpt.weights[-1], points(a, min(n, a + rows)))
         for a in range(0, n, rows)
     ])  # fmt: skip
-    ckpt_truth = np.concatenate([
-        judge.fly(torch.as_tensor(actor_ckpt.weights[a : a + rows])).cost.mean(axis=1)
-        for a in range(0, len(actor_ckpt.weights), rows)
-    ])  # fmt: skip
+    along_run = spread(len(actor_ckpt.steps), CHECKPOINT_TRUTHS)
+    ckpt_truth = judge.fly(torch.as_tensor(actor_ckpt.weights[along_run])).cost.mean(axis=1)
     finite = np.isfinite(truth) & np.isfinite(view)
     rho, p = spearman(view[finite], truth[finite]) if finite.sum() >= 3 else (float("nan"), float("nan"))
     gradient = gradient_agreement(judge, actor_ckpt.weights[-1], critic_ckpt.spec, critic_ckpt.weights[-1],
                                   plane.directions)  # fmt: skip
+    info = {"objective": judge.objective, "critic": critic, "critic_step": int(critic_ckpt.steps[-1])}
+    if along is not None:
+        info["along"] = _along(judge, truth, points, n, rows, actor_ckpt, critic_ckpt, plane, *along)
     return TruthSurface(
         alphas=alphas,
         betas=betas,
@@ -223,6 +229,7 @@ def truth_landscape(
         critic=view.reshape(aa.shape),
         terminated=ended.reshape(aa.shape),
         checkpoint_truth=ckpt_truth,
+        checkpoint_steps=actor_ckpt.steps[along_run],
         starts=judge.starts,
         start_source=judge.start_source,
         horizon=judge.horizon,
@@ -231,8 +238,29 @@ def truth_landscape(
         rank_correlation=rho,
         rank_p_value=p,
         gradient=gradient,
-        info={"objective": judge.objective, "critic": critic, "critic_step": int(critic_ckpt.steps[-1])},
+        info=info,
     )
+
+
+def _along(judge, truth, points, n, rows, actor_ckpt, critic_ckpt, plane, steps, judge_steps) -> dict:
+    """The indices along training: at each actor checkpoint ``steps[k]`` judged by the critic of
+    ``judge_steps[k]``, the rank correlation of that critic's view of the plane with the truth (which
+    does not depend on the critic) and the gradient cosine there."""
+    actor_at = {int(s): i for i, s in enumerate(actor_ckpt.steps)}
+    critic_at = {int(s): i for i, s in enumerate(critic_ckpt.steps)}
+    out = {name: np.full(len(steps), np.nan) for name in ("rank_correlation", "cosine", "cosine_error")}
+    finite = np.isfinite(truth)
+    for k, (step, judged) in enumerate(zip(steps, judge_steps)):
+        critic_row = critic_ckpt.weights[critic_at[int(judged)]]
+        view = np.concatenate([judge.critic_view(critic_ckpt.spec, critic_row, points(a, min(n, a + rows)))
+                               for a in range(0, n, rows)])  # fmt: skip
+        ok = finite & np.isfinite(view)
+        if ok.sum() >= 3:
+            out["rank_correlation"][k] = spearman(view[ok], truth[ok])[0]
+        actor_row = actor_ckpt.weights[actor_at[int(step)]]
+        g = gradient_agreement(judge, actor_row, critic_ckpt.spec, critic_row, plane.directions)
+        out["cosine"][k], out["cosine_error"][k] = g.cosine, g.error
+    return {"steps": np.asarray(steps, np.int64), "judge_steps": np.asarray(judge_steps, np.int64), **out}
 
 
 def strided(axis: np.ndarray, stride: int) -> np.ndarray:
@@ -299,9 +327,7 @@ def gradient_agreement(
         norm = float(np.linalg.norm(a) * np.linalg.norm(b))
         return float(a @ b / norm) if norm > 0 else float("nan")
 
-    cos_h = cosine(critic_dirs, true_h)
-    if not np.isfinite(cos_h):
-        raise AnalysisError("the gradient cosine is undefined: a gradient is zero or not finite")
+    cos_h = cosine(critic_dirs, true_h)  # NaN where a gradient is zero (e.g. a saturated actor's)
     return GradientAgreement(
         cosine=cos_h,
         error=abs(cos_h - cosine(critic_dirs, true_2h)),
@@ -327,7 +353,7 @@ def truth_work(recording: Recording, options, actor_net, critic_net) -> float:
     rows, cols = (
         len(strided(np.zeros(n), options.truth_stride)) for n in check_resolution(options.resolution)
     )
-    flights = rows * cols + (recording.vector_count("actor") or 0) + 4 * (2 + RANDOM_DIRECTIONS)
+    flights = rows * cols + CHECKPOINT_TRUTHS + 4 * (2 + RANDOM_DIRECTIONS)
     per_start = steps * actor_net.flops_per_sample
     view = rows * cols * (actor_net.flops_per_sample + critic_net.flops_per_sample)
     return float(options.truth_probes * (flights * per_start + view))

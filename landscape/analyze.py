@@ -88,9 +88,12 @@ def run_arrays(a: RunAnalysis) -> dict[str, np.ndarray]:
     if a.truth is not None:
         t = a.truth
         names = ("alphas", "betas", "truth", "critic", "difference", "terminated", "checkpoint_truth",
-                 "starts", "horizon", "gamma", "cost_scale", "rank_correlation", "rank_p_value")  # fmt: skip
+                 "checkpoint_steps", "starts", "horizon", "gamma", "cost_scale", "rank_correlation",
+                 "rank_p_value")  # fmt: skip
         for name in names:
             arrays[f"truth_{name}"] = np.asarray(getattr(t, name))
+        for name, values in (t.info.get("along") or {}).items():
+            arrays[f"truth_along_{name}"] = np.asarray(values)
         if t.gradient is not None:
             for name in ("cosine", "error", "plane_cosine", "critic", "true", "step"):
                 arrays[f"truth_gradient_{name}"] = np.asarray(getattr(t.gradient, name))

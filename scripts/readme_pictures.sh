@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The README's pictures, from a real run: docs/images/{study-variant,study-comparison,timeline}.png.
+# The README's pictures, from a real run: docs/images/{study-variant,study-comparison,timeline,truth,
+# evaluate}.png.
 #
 #   bash scripts/readme_pictures.sh [RUNS_DIR]      (default runs/pictures; about 2 minutes on 2 cores)
 #
@@ -13,7 +14,12 @@ mkdir -p docs/images
 landscape study --quick --resolution 51 --out "$runs/study" --force --no-progress
 landscape analyze "$runs/study/target-seed0.mcap" --timeline 10 -o "$runs/target-timeline.rrd" --force \
     --no-progress
+landscape analyze "$runs/study/target-seed0.mcap" --truth -o "$runs/target-truth.rrd" --force --no-progress
+landscape evaluate "$runs/study/remedy-seed0.mcap" -o "$runs/remedy.evaluate.mcap" --force
 RRSHOT_TAB=target "$rrshot" "$runs/study/study.rrd" docs/images/study-variant.png 1600 1000
 RRSHOT_TAB=comparison "$rrshot" "$runs/study/study.rrd" docs/images/study-comparison.png 1600 1000
 RRSHOT_TAB="target-seed0: Along training" RRSHOT_TIMELINE=step \
     "$rrshot" "$runs/target-timeline.rrd" docs/images/timeline.png 1600 1000
+RRSHOT_TAB="target-seed0: Critic vs truth" "$rrshot" "$runs/target-truth.rrd" docs/images/truth.png 1600 1000
+RRSHOT_VIEW="remedy: final error against start angle" \
+    "$rrshot" "$runs/remedy.evaluate.rrd" docs/images/evaluate.png 1200 700

@@ -514,3 +514,30 @@ def test_without_evaluation_no_evaluation_stream_is_recorded(tmp_path):
     assert summary.evaluation is None
     with open_recording(agents[0].path) as rec:
         assert "evaluation" not in rec.step_streams
+
+
+def test_random_training_starts_are_each_episode_s_own_and_the_paper_s_stay(tmp_path):
+    from agents.train import AgentSpec, training_starts
+    from dynamics import attitude_error, default_start
+
+    config = VARIANTS["remedy-random"]
+    agents = [
+        AgentSpec(config, 4, tmp_path / "r.mcap"),
+        AgentSpec(VARIANTS["remedy"], 4, tmp_path / "p.mcap"),
+    ]
+    train_agents(agents, episodes=3, steps=40, progress=False, rrd=False, evaluate=False)
+    q, omega = training_starts(config, 4, 3)
+    assert training_starts(VARIANTS["remedy"], 4, 3) is None
+    for path, expected in ((agents[0].path, np.concatenate([q, omega], 1)), (agents[1].path, None)):
+        with open_recording(path) as rec:
+            train = rec.scalars("train", ("episode", "state"))
+        firsts = np.stack([train["state"][np.flatnonzero(train["episode"] == e)[0]] for e in range(3)])
+        if expected is None:  # the paper's start, every episode
+            expected = np.tile(np.concatenate(default_start()), (3, 1))
+        np.testing.assert_allclose(firsts, expected, rtol=1e-14, atol=1e-16)  # (q normalised: last bit)
+    angles = np.rad2deg(attitude_error(q))
+    assert len(set(angles.round(6))) == 3 and (angles <= config.start_max_angle_deg).all()
+    assert (np.linalg.norm(omega, axis=1) <= config.start_max_rate).all()
+    again = training_starts(config, 4, 3)
+    np.testing.assert_array_equal(again[0], q)  # from the agent's seed: the same run, the same starts
+    assert not np.array_equal(training_starts(config, 5, 3)[0], q)

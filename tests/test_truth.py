@@ -5,6 +5,7 @@ high-accuracy integration of the spacecraft."""
 from __future__ import annotations
 
 import json
+import subprocess
 
 import numpy as np
 import pytest
@@ -265,3 +266,32 @@ def test_the_truth_options_are_checked():
         from analysis.truth import strided
 
         strided(np.zeros(7), 2)
+
+
+def test_analyze_truth_writes_the_views_arrays_and_report(tmp_path, cli):
+    from agents.config import VARIANTS
+    from agents.train import output_paths, train_agents
+
+    config = VARIANTS["target"].replace(actor_freeze_steps=50, actor_every=2)
+    (agent,) = output_paths(tmp_path, [config], [0])
+    train_agents([agent], episodes=2, steps=200, weights_every=40, progress=False, rrd=False)
+    out = tmp_path / "a.rrd"
+    done = cli("analyze", agent.path, "--truth", "--truth-probes", 8, "--timeline", 3, "--starts", 4,
+               "--resolution", 9, "--samples", 64, "--probes", 16, "--no-progress", "-o", out)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "critic vs truth: rank correlation" in done.stdout and "random starts:" in done.stdout
+    arrays = np.load(out.with_suffix(".npz"))
+    assert arrays["truth_truth"].shape == (9, 9) == arrays["truth_critic"].shape
+    np.testing.assert_array_equal(arrays["truth_difference"], arrays["truth_critic"] - arrays["truth_truth"])
+    assert arrays["truth_starts"].shape == (8, 7) and int(arrays["truth_horizon"]) == 135  # γ = 0.95
+    assert arrays["truth_along_steps"].shape == (3,) and arrays["starts_success"].shape == (4,)
+    # the truth at the plane's origin (the final actor) is the final checkpoint's truth
+    assert arrays["truth_truth"][4, 4] == pytest.approx(float(arrays["truth_checkpoint_truth"][-1]), rel=1e-6)
+    report = out.with_suffix(".md").read_text()
+    assert "## Critic vs truth on the actor's plane" in report and "## From random start states" in report
+    verify = subprocess.run(["rerun", "rrd", "verify", str(out)], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+    printed = subprocess.run(["rerun", "rrd", "print", str(out)], capture_output=True, text=True).stdout
+    for entity in ("truth/critic_view/surface", "truth/true_cost/surface", "truth/difference/surface",
+                   "truth/shapes/truth", "truth/along_training/cosine"):  # fmt: skip
+        assert entity in printed

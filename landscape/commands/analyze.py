@@ -146,6 +146,14 @@ def add_analyze(sub: argparse._SubParsersAction):
         help="the truth on every K-th grid point of each axis (default 1: every point)",
     )
     p.add_argument(
+        "--starts",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also fly the final actor from N random start states (a spacecraft run; as `landscape evaluate` "
+        "with its defaults, which also writes each start's outcome as a stream); default 0: none",
+    )
+    p.add_argument(
         "--ray",
         action="store_true",
         help="the grids, timeline surfaces and Hessians as Ray tasks of one thread each (the numbers of "
@@ -228,6 +236,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         truth_probes=args.truth_probes,
         truth_horizon=args.truth_horizon,
         truth_stride=args.truth_stride,
+        starts=args.starts,
     )
     if args.address is not None and not args.ray:
         raise UsageError("--address joins a Ray cluster for --ray: add --ray")

@@ -279,7 +279,13 @@ def truth_lines(t) -> list[str]:
         f"- rank correlation of the two surfaces (Spearman's ρ over {t.truth.size} grid points): "
         f"{fmt(t.rank_correlation)}",
     ]
-    if g is not None:
+    if g is not None and not np.isfinite(g.cosine):
+        lines.append(
+            "- gradient cosine at the final checkpoint: undefined, a gradient is zero in the directions "
+            f"compared (critic's: {fmt(float(np.linalg.norm(g.critic)))}, true: "
+            f"{fmt(float(np.linalg.norm(g.true)))})"
+        )
+    elif g is not None:
         lines.append(
             f"- gradient cosine at the final checkpoint (the critic's deterministic policy gradient against "
             f"central differences of the true cost, step {fmt(g.step)}): {fmt(g.cosine)} ± {fmt(g.error)} "
@@ -287,6 +293,20 @@ def truth_lines(t) -> list[str]:
             f"{fmt(g.plane_cosine)}"
         )
     lines += [f"- in short: {truth_verdict(t)}", ""]
+    along = t.info.get("along")
+    if along is not None:
+        lines += [
+            "Along training (each actor checkpoint of the timeline judged by the critic of its moment):",
+            "",
+            "| actor step | critic step | rank correlation | gradient cosine |",
+            "|---|---|---|---|",
+            *(
+                f"| {s} | {j} | {fmt(r)} | {fmt(c)} ± {fmt(e)} |"
+                for s, j, r, c, e in zip(along["steps"], along["judge_steps"], along["rank_correlation"],
+                                         along["cosine"], along["cosine_error"])
+            ),
+            "",
+        ]  # fmt: skip
     return lines
 
 

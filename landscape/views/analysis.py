@@ -82,6 +82,11 @@ TRUTH_SURFACES = (
     ("difference", "Critic's view − true cost"),
     ("shapes", "Shapes: critic (surface) and truth (wire), each − its value at the origin"),
 )
+#: The indices along training (``--truth --timeline``): (key, view title).
+TRUTH_ALONG = (
+    ("rank_correlation", "Critic vs truth: rank correlation along training"),
+    ("cosine", "Critic vs truth: gradient cosine along training"),
+)
 
 # --- colours and sizes -------------------------------------------------------------------------------
 
@@ -340,8 +345,8 @@ def run_views(
     ``truth`` the critic's view beside the true cost, and with ``timeline`` (the indices of a
     timeline, :func:`timeline_series`'s keys) the landscapes along training and their indices."""
     rows = run_rows(root, label=name, trained_loss=trained_loss, traces=traces)
-    views = [rows.surfaces, *([truth_views(root, name)] if truth else []), rows.td, rows.traces,
-             interpolation_views(root, name)]  # fmt: skip
+    compared = [truth_views(root, name, bool(timeline))] if truth else []
+    views = [rows.surfaces, *compared, rows.td, rows.traces, interpolation_views(root, name)]
     return views + (timeline_views(root, name, timeline) if timeline else [])
 
 
@@ -373,13 +378,20 @@ def log_interpolation(rec: rr.RecordingStream, path: str, line) -> None:
     )  # fmt: skip
 
 
-def truth_views(root: str, name: str) -> rrb.Horizontal:
-    """The tab of the true cost beside the critic's view of the actor's plane, and their difference."""
-    return rrb.Grid(
+def truth_views(root: str, name: str, along: bool = False) -> rrb.Container:
+    """The tab of the true cost beside the critic's view of the actor's plane, their difference and
+    their shapes; with ``along`` (``--timeline``) the indices along training under them."""
+    grid = rrb.Grid(
         *(rrb.Spatial3DView(origin=f"{root}/{TRUTH}/{key}", name=title) for key, title in TRUTH_SURFACES),
         grid_columns=2,
-        name=f"{name}: Critic vs truth",
     )
+    if not along:
+        return rrb.Vertical(grid, name=f"{name}: Critic vs truth")
+    series = rrb.Horizontal(
+        *(rrb.TimeSeriesView(origin=f"{root}/{TRUTH}/along_training/{key}", name=title)
+          for key, title in TRUTH_ALONG),
+    )  # fmt: skip
+    return rrb.Vertical(grid, series, row_shares=[3, 1], name=f"{name}: Critic vs truth")
 
 
 def log_truth(rec: rr.RecordingStream, path: str, truth, actor: Landscape) -> None:
@@ -398,6 +410,13 @@ def log_truth(rec: rr.RecordingStream, path: str, truth, actor: Landscape) -> No
     aa, bb = np.meshgrid(truth.alphas, truth.betas, indexing="ij")
     wire = np.stack([aa, bb, shapes.z(true_shape)], axis=-1).astype(np.float32)
     strips = [*wire.copy(), *wire.transpose(1, 0, 2).copy()]
+    along = truth.info.get("along")
+    if along is not None:
+        steps = rr.TimeColumn("step", sequence=along["steps"])
+        for key, _ in TRUTH_ALONG:
+            values = np.asarray(along[key], np.float64).copy()
+            rec.send_columns(f"{path}/along_training/{key}", indexes=[steps],
+                             columns=rr.Scalars.columns(scalars=values))  # fmt: skip
     rec.log(
         f"{path}/shapes/truth",
         rr.LineStrips3D(strips, colors=[[255, 255, 255]], radii=[0.15 * _LINE_RADIUS * width]),
