@@ -8,7 +8,9 @@ layouts), ``planes`` (PCA and random planes), ``losses`` (batched losses over we
 algebra), ``hessian`` (Hessian spectra, trace and plane), ``timeline`` (landscapes along training),
 ``interpolation`` and ``compare`` (1-D interpolation, several runs on one plane), ``run`` (one run
 end to end: ``analyse``), ``programs`` (the batched evaluator of recorded network programs),
-``executor`` (where grids and Hessians are computed), ``defaults``. Arrays and dataclasses out: the
+``executor`` (where grids and Hessians are computed), ``defaults``, ``rollouts`` (greedy flights
+of recorded policies, batched), ``truth`` (the true cost beside the critic's view), ``evaluation``
+(the final actor from random start states). Arrays and dataclasses out: the
 application (:mod:`landscape`) writes them as reports and Rerun files.
 """
 
@@ -32,7 +34,9 @@ _PUBLIC = {
     "Plane": "analysis.planes",
     "RecordedTask": "analysis.recorded",
     "StateTD": "analysis.trajectories",
+    "Evaluation": "analysis.evaluation",
     "Timeline": "analysis.timeline",
+    "TruthSurface": "analysis.truth",
     "WeightLoss": "analysis.losses",
     "Workspace": "analysis.networks",
     "actor_landscape": "analysis.grids",
@@ -44,6 +48,7 @@ _PUBLIC = {
     "critic_landscape": "analysis.grids",
     "critic_match_loss": "analysis.losses",
     "critic_training_loss": "analysis.losses",
+    "evaluate": "analysis.evaluation",
     "evaluate_plane": "analysis.grids",
     "evaluate_rows": "analysis.grids",
     "grid_axes": "analysis.grids",
@@ -62,6 +67,7 @@ _PUBLIC = {
     "torch_device": "analysis.networks",
     "training_loss": "analysis.recorded",
     "trajectory_plane": "analysis.planes",
+    "truth_landscape": "analysis.truth",
 }
 
 __all__ = [
@@ -69,6 +75,7 @@ __all__ = [
     "ActorTDTrajectory",
     "AnalysisError",
     "Checkpoints",
+    "Evaluation",
     "GridOptions",
     "HessianSpectrum",
     "Landscape",
@@ -77,6 +84,7 @@ __all__ = [
     "RecordedTask",
     "StateTD",
     "Timeline",
+    "TruthSurface",
     "WeightLoss",
     "Workspace",
     "actor_landscape",
@@ -88,6 +96,7 @@ __all__ = [
     "critic_landscape",
     "critic_match_loss",
     "critic_training_loss",
+    "evaluate",
     "evaluate_plane",
     "evaluate_rows",
     "grid_axes",
@@ -106,6 +115,7 @@ __all__ = [
     "torch_device",
     "training_loss",
     "trajectory_plane",
+    "truth_landscape",
 ]
 
 
@@ -113,6 +123,7 @@ __getattr__, __dir__ = lazy_names(__name__, _PUBLIC)
 
 if TYPE_CHECKING:
     from analysis.errors import AnalysisError
+    from analysis.evaluation import Evaluation, evaluate
     from analysis.grids import (
         GRID_MEMORY_BUDGET,
         GridOptions,
@@ -146,3 +157,4 @@ if TYPE_CHECKING:
         state_td,
         td_by_episode,
     )
+    from analysis.truth import TruthSurface, truth_landscape
