@@ -217,8 +217,9 @@ def _env_of(model, normalizer) -> dict:
     spec = specs[0] if specs else None
     if spec is None or spec.id not in gym.registry:
         return {}
+    kwargs = {k: v for k, v in spec.kwargs.items() if k != "render_mode"}  # how it is shown, not the task
     try:
-        json.dumps(spec.kwargs, allow_nan=False)
+        json.dumps(kwargs, allow_nan=False)
     except (TypeError, ValueError):
         return {}
-    return {"env_id": spec.id, "env_kwargs": dict(spec.kwargs)}
+    return {"env_id": spec.id, "env_kwargs": kwargs}

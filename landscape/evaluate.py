@@ -103,8 +103,14 @@ def write_stream(out: Path, e: Evaluation, run: Path, run_id: str) -> None:
 def log_evaluation(rec: rr.RecordingStream, path: str, e: Evaluation) -> None:
     """Final attitude error (log10) against start angle, one point per start, green for a success."""
     y = np.log10(np.maximum(e.final_attitude_error_deg, 1e-6))
-    axes = Axes2D(data_range(e.start_angle_deg), data_range(y), "start angle (deg)",
+    threshold = np.log10(e.criteria.attitude_error_deg)  # the success criterion's line, always shown
+    x_range = data_range(np.append(e.start_angle_deg, 0.0))
+    axes = Axes2D(x_range, data_range(np.append(y, [threshold - 1, threshold + 1])), "start angle (deg)",
                   "final attitude error (deg, log10)", _LAYOUT, log_y=True)  # fmt: skip
+    line = axes.to_view(np.array(x_range), np.array([threshold, threshold]))
+    label = f"success: < {e.criteria.attitude_error_deg:g}°"
+    criterion = rr.LineStrips2D([line], colors=[[160, 160, 160]], labels=[label])
+    rec.log(f"{path}/criterion", criterion, static=True)
     colours = np.where(e.success[:, None], _SUCCESS, _FAILURE).astype(np.uint8)
     rec.log(path, rr.Points2D(axes.to_view(e.start_angle_deg, y), colors=colours,
                               radii=rr.components.Radius.ui_points(4.0)), static=True)  # fmt: skip

@@ -15,7 +15,8 @@ landscape study --quick --resolution 51 --out "$runs/study" --force --no-progres
 landscape analyze "$runs/study/target-seed0.mcap" --timeline 10 -o "$runs/target-timeline.rrd" --force \
     --no-progress
 landscape analyze "$runs/study/target-seed0.mcap" --truth -o "$runs/target-truth.rrd" --force --no-progress
-landscape evaluate "$runs/study/remedy-seed0.mcap" -o "$runs/remedy.evaluate.mcap" --force
+landscape train --variant remedy --seed 6 --out "$runs/remedy" --no-rrd --force --no-progress
+landscape evaluate "$runs/remedy/remedy-seed6.mcap" -o "$runs/remedy.evaluate.mcap" --force
 RRSHOT_TAB=target "$rrshot" "$runs/study/study.rrd" docs/images/study-variant.png 1600 1000
 RRSHOT_TAB=comparison "$rrshot" "$runs/study/study.rrd" docs/images/study-comparison.png 1600 1000
 RRSHOT_TAB="target-seed0: Along training" RRSHOT_TIMELINE=step \

@@ -53,6 +53,13 @@ def test_the_callback_records_every_transition_and_the_models_weights(learned):
         _, target_critics = rec.vectors("target_critic")
         target_actors = rec.vectors("target_actor")[1] if name == "TD3" else None
         assert rec.config["objective"] == "reward" and rec.config["user"]["algorithm"] == name
+        # the environment, for --truth: Pendulum's torque is SB3's [-1, 1] action times 2
+        assert rec.config["env"] == {
+            "id": "Pendulum-v1",
+            "kwargs": {},
+            "action_scale": [2.0],
+            "action_bias": [0.0],
+        }
     assert len(train["step"]) == STEPS and np.all(np.abs(train["action"]) <= 1.0)  # SB3's scaled actions
     np.testing.assert_array_equal(train["step"], np.arange(STEPS))
     assert np.isfinite(train["td_target"]).all() and np.isfinite(train["critic_value"]).all()
@@ -227,3 +234,43 @@ def test_with_vecnormalize_the_states_are_recorded_as_the_networks_see_them(tmp_
         with torch.no_grad():
             q1 = _load(critic, critics[k])(x, a)[0].item()
         assert train["critic_value"][s] == pytest.approx(q1, rel=1e-5, abs=1e-5), s
+
+
+def test_truth_of_an_sb3_run_is_its_policy_s_own_return(learned, tmp_path, cli):
+    """``--truth`` on an SB3 recording: at the plane's origin (the last checkpoint) the truth is the
+    discounted return of that actor flown in a fresh Pendulum-v1 from the same resets, by SB3's own
+    actor module with the recorded weights (independent of the recorded program)."""
+    import copy
+
+    import gymnasium as gym
+
+    name, model, path = learned
+    out = tmp_path / "truth.rrd"
+    done = cli("analyze", path, "--truth", "--truth-probes", 2, "--resolution", 3, "--samples", 64,
+               "--probes", 16, "--no-progress", "-o", out)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    arrays = np.load(out.with_suffix(".npz"))
+    assert int(arrays["truth_horizon"]) == 200  # γ = 0.99 would take 688 steps; Pendulum ends at 200
+    with open_recording(path) as rec:
+        _, actors = rec.vectors("actor")
+    actor = copy.deepcopy(model.actor if name == "TD3" else model.policy.actor)
+    _load(actor, actors[-1])
+    returns = []
+    for seed in (0, 1):
+        env = gym.make("Pendulum-v1")
+        obs, _ = env.reset(seed=seed)
+        total, discount = 0.0, 1.0
+        for _ in range(200):
+            with torch.no_grad():
+                x = torch.as_tensor(obs[None], dtype=torch.float32)
+                a = actor(x)[0].numpy() if name == "TD3" else actor(x, deterministic=True)[0].numpy()
+            obs, reward, term, trunc, _ = env.step(np.clip(2.0 * a.astype(np.float64), -2.0, 2.0))
+            total += discount * reward
+            discount *= float(model.gamma)
+            if term or trunc:
+                break
+        returns.append(total)
+    np.testing.assert_allclose(
+        arrays["truth_starts"][:, :2], [gym.make("Pendulum-v1").reset(seed=s)[0][:2] for s in (0, 1)]
+    )
+    assert float(arrays["truth_truth"][1, 1]) == pytest.approx(-np.mean(returns), rel=1e-4)
