@@ -50,7 +50,7 @@ from analysis.timeline import (
     timeline,
 )
 from analysis.trajectories import ActorTDTrajectory, StateTD
-from analysis.truth import DEFAULT_TRUTH_PROBES, TruthSurface, truth_landscape, truth_work
+from analysis.truth import DEFAULT_TRUTH_PROBES, TruthSurface, strided, truth_landscape, truth_work
 from telemetry import Recording
 from telemetry.format import APPLICATION_ID
 
@@ -272,7 +272,7 @@ def _analyse(recording: Recording, options: AnalysisOptions, executor: Executor 
     if options.truth:
         tl = trained.get("actor_timeline")
         along = (tl.steps, tl.judge_steps) if tl is not None and tl.judge_steps is not None else None
-        trained["truth"] = _truth(recording, options, actor, along)
+        trained["truth"] = _truth(recording, options, actor, along, executor)
     if options.starts and is_spacecraft(recording):
         trained["generalisation"] = evaluate(recording, starts=options.starts)
     sizes = dict(samples=options.samples, probes=options.probes, device=options.device)
@@ -381,16 +381,20 @@ def check_networks(recording: Recording, networks: dict, critic: str, samples: i
             budgets.check_memory(4 * net.activation_floats, where, "one sample's intermediate values")
 
 
-def _truth(recording: Recording, options: AnalysisOptions, actor: Landscape, along) -> TruthSurface:
+def _truth(recording: Recording, options: AnalysisOptions, actor: Landscape, along, executor) -> TruthSurface:
     """The true-cost surface on the actor landscape's grid (with ``along``, the actor timeline's steps
-    and judges: its indices along training), with a progress bar of flight steps."""
+    and judges: its indices along training), with a progress bar of the grid points flown; the grid on
+    ``executor``."""
     from tqdm import tqdm
 
-    with tqdm(desc="true-cost flights", unit="step", disable=not options.progress) as bar:
+    rows, cols = (
+        len(strided(np.zeros(k), options.truth_stride)) for k in check_resolution(options.resolution)
+    )
+    with tqdm(total=rows * cols, desc="true-cost flights", unit="point", disable=not options.progress) as bar:
         return truth_landscape(
             recording, actor, probes=options.truth_probes, horizon=options.truth_horizon,
             critic=options.critic, critic_output=options.critic_output, stride=options.truth_stride,
-            along=along, progress=bar.update,
+            along=along, progress=bar.update, executor=executor,
         )  # fmt: skip
 
 

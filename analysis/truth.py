@@ -30,7 +30,8 @@ import torch
 
 from analysis.defaults import check_resolution
 from analysis.errors import AnalysisError
-from analysis.grids import Landscape, PlanePoints
+from analysis.executor import INLINE, Executor
+from analysis.grids import Landscape, PlanePoints, grid_spans
 from analysis.losses import actor_loss
 from analysis.recorded import checkpoints, is_spacecraft, network_of, objective, spread, train_steps
 from analysis.rollouts import (
@@ -104,7 +105,6 @@ class Judge:
     """What the truth of one recording is measured with: the actor, the critic that judges it (one
     checkpoint), the start states and how to fly from them."""
 
-    recording: Recording
     actor: object
     critic_spec: object
     starts: np.ndarray
@@ -116,6 +116,7 @@ class Judge:
     task: object = None  # the spacecraft's AttitudeTask, or None for a Gymnasium env
     env: RecordedEnv | None = None
     seeds: list | None = None
+    saturation_threshold: float = 0.99
 
     @classmethod
     def read(cls, recording: Recording, probes: int, horizon: int | None) -> Judge:
@@ -129,16 +130,17 @@ class Judge:
             rows = spread(len(train), probes)
             starts = np.asarray(train.at("state", rows), np.float64)
             return cls(
-                recording, actor, None, starts, f"{len(starts)} recorded states spread over the run",
+                actor, None, starts, f"{len(starts)} recorded states spread over the run",
                 gamma, horizon_of(gamma, task.max_steps, horizon),
                 float((config.get("agent") or {}).get("cost_scale", 1.0)), sense, task=task,
+                saturation_threshold=float(config.get("saturation_threshold", 0.99)),
             )  # fmt: skip
         env = RecordedEnv.of(recording)
         gamma = float(config.get("gamma", 1.0))
         limit = _episode_limit(env)
         seeds = list(range(probes))
         return cls(
-            recording, actor, None, np.empty((0, 0)), f"{probes} resets of {env.id} (seeds 0-{probes - 1})",
+            actor, None, np.empty((0, 0)), f"{probes} resets of {env.id} (seeds 0-{probes - 1})",
             gamma, horizon_of(gamma, limit, horizon), 1.0, sense, env=env, seeds=seeds,
         )  # fmt: skip
 
@@ -147,7 +149,7 @@ class Judge:
         if self.env is None:
             return fly_spacecraft(
                 self.actor, weights, self.starts, self.task, gamma=self.gamma, horizon=self.horizon,
-                saturation_threshold=float((self.recording.config or {}).get("saturation_threshold", 0.99)),
+                saturation_threshold=self.saturation_threshold,
                 visits=visits, progress=progress,
             )  # fmt: skip
         flights, starts = fly_gym(
@@ -187,11 +189,13 @@ def truth_landscape(
     stride: int = 1,
     along: tuple[np.ndarray, np.ndarray] | None = None,
     progress=None,
+    executor: Executor | None = None,
 ) -> TruthSurface:
     """The true-cost surface on the plane and grid of the actor landscape ``actor`` (``stride``: on
     every stride-th point of each axis, the origin included), with the critic's view on the same
     starts, their rank correlation and the gradient cosine at the final checkpoint. ``progress``:
-    called with the number of flight steps done."""
+    called with the number of grid points flown; ``executor``: where the grid's flights run, in spans
+    of whole chunks (:func:`fly_span`; the values are the same to the bit)."""
     judge = Judge.read(recording, probes, horizon)
     critic_ckpt = checkpoints(recording, critic, critic_output)
     actor_ckpt = checkpoints(recording, "actor")
@@ -202,12 +206,14 @@ def truth_landscape(
     points = PlanePoints(coords, torch.as_tensor(plane.origin, dtype=torch.float64),
                          torch.as_tensor(plane.directions, dtype=torch.float64))  # fmt: skip
     n = aa.size
-    truth, ended = np.empty(n), np.empty(n)
     rows = FLIGHT_ROWS if judge.env is None else max(1, GYM_ENVS // probes)
-    for a in range(0, n, rows):
-        flights = judge.fly(points(a, min(n, a + rows)), progress=progress)
-        truth[a : a + len(flights.cost)] = flights.cost.mean(axis=1)
-        ended[a : a + len(flights.cost)] = flights.terminated.mean(axis=1)
+    executor = executor or INLINE
+    spans = executor.map(fly_span, (judge, points, rows), grid_spans(n, rows, executor.parts))
+    truth, ended = (np.concatenate([span[k] for span in spans]) for k in (0, 1))
+    if progress is not None:
+        progress(n)
+    if not len(judge.starts):  # a Gymnasium env's resets, as the flights saw them
+        judge.starts = spans[0][2]
     judge.critic_spec = critic_ckpt.spec
     view = np.concatenate([
         judge.critic_view(critic_ckpt.spec, critic_ckpt.weights[-1], points(a, min(n, a + rows)))
@@ -240,6 +246,17 @@ def truth_landscape(
         gradient=gradient,
         info=info,
     )
+
+
+def fly_span(judge: Judge, points: PlanePoints, rows: int, start: int, stop: int):
+    """The grid rows [``start``, ``stop``) flown in chunks of ``rows`` (here, or as one task of an
+    executor): their mean truth, their share of terminated flights, and the starts flown from."""
+    truth, ended = [], []
+    for a in range(start, stop, rows):
+        flights = judge.fly(points(a, min(stop, a + rows)))
+        truth.append(flights.cost.mean(axis=1))
+        ended.append(flights.terminated.mean(axis=1))
+    return np.concatenate(truth), np.concatenate(ended), judge.starts
 
 
 def _along(judge, truth, points, n, rows, actor_ckpt, critic_ckpt, plane, steps, judge_steps) -> dict:

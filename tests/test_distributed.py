@@ -149,13 +149,21 @@ def test_a_grid_cut_into_uneven_spans_equals_the_grid_in_one_piece(run, executor
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "options",
-    [{}, dict(timeline=3, hessian=True, trained_loss=True), dict(directions="hessian")],
-    ids=["plain", "timeline-hessian-trained", "hessian-plane"],
+    [
+        {},
+        dict(timeline=3, hessian=True, trained_loss=True),
+        dict(directions="hessian"),
+        dict(truth=True, truth_probes=8, starts=4),
+    ],
+    ids=["plain", "timeline-hessian-trained", "hessian-plane", "truth"],
 )
 def test_the_distributed_analysis_equals_the_local_one_to_the_bit(run, executor, tmp_path, options):
     local, spread = _both(run, tmp_path, executor, **options)
     assert_same_npz(local.with_suffix(".npz"), spread.with_suffix(".npz"))
     assert local.with_suffix(".md").read_text() == spread.with_suffix(".md").read_text()
+    if "truth" in options:
+        with np.load(spread.with_suffix(".npz")) as npz:
+            assert npz["truth_truth"].shape == (7, 7) and np.isfinite(npz["truth_truth"]).all()
     if "timeline" in options:
         with np.load(spread.with_suffix(".npz")) as npz:
             assert npz["timeline_critic_values"].shape == (3, 7, 7)

@@ -65,7 +65,7 @@ def test_the_parallel_groups_record_each_run_as_its_group_trained_alone_here(stu
                         )
 
 
-@pytest.mark.parametrize("workers", [1, 2])
+@pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_each_analysis_is_its_own_recordings(tmp_path, workers):
     """run_study here (1 worker) and in 2 processes: each run's analysis equals analysing its
     recording here on one thread, so no analysis was attached to another run."""

@@ -220,6 +220,7 @@ def _without_ray(*argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_without_ray_the_sweep_runs_in_processes_of_this_machine_and_says_so(tmp_path):
     path = tmp_path / "one.toml"
     path.write_text(SWEEP.replace("[1e-3, 3e-3]", "3e-3"))  # 2 trials: one group
@@ -434,6 +435,7 @@ def test_a_trial_in_a_lockstep_of_three_records_what_it_records_alone(tmp_path):
                 np.testing.assert_array_equal(a.vectors(name)[1], g.vectors(name)[1], err_msg=name)
 
 
+@pytest.mark.slow
 def test_sigterm_finishes_a_training_runs_files_as_ctrl_c_does(tmp_path):
     cmd = [sys.executable, "-m", "landscape.cli", "train", "--variant", "basic", "--episodes", "5000"]
     proc = subprocess.Popen(

@@ -397,6 +397,7 @@ def _start_writer(tmp_path: Path):
     return proc, path, last
 
 
+@pytest.mark.slow
 def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
     proc, path, last_printed = _start_writer(tmp_path)
     proc.send_signal(signal.SIGKILL)
@@ -427,6 +428,7 @@ def test_sigkill_loses_at_most_about_a_second_and_recovers(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_ctrl_c_finishes_both_files_cleanly(tmp_path):
     proc, path, _ = _start_writer(tmp_path)
     proc.send_signal(signal.SIGINT)

@@ -295,3 +295,30 @@ def test_analyze_truth_writes_the_views_arrays_and_report(tmp_path, cli):
     for entity in ("truth/critic_view/surface", "truth/true_cost/surface", "truth/difference/surface",
                    "truth/shapes/truth", "truth/along_training/cosine"):  # fmt: skip
         assert entity in printed
+
+
+class _Spans:
+    """An executor that cuts the grid into 3 spans and computes them here: what Ray tasks get."""
+
+    parts = 3
+
+    def __init__(self) -> None:
+        self.items = 0
+
+    def map(self, fn, shared, items):
+        self.items += len(items)
+        return [fn(*shared, *item) for item in items]
+
+
+def test_the_truth_in_spans_of_an_executor_is_the_same_to_the_bit(tmp_path, monkeypatch):
+    path = record_lq(tmp_path / "lq.mcap", ExactQ(lyapunov(K_FINAL)))
+    monkeypatch.setattr("analysis.truth.GYM_ENVS", 10)  # 5 grid rows × 2 starts a chunk: 5 chunks
+    spans = _Spans()
+    with open_recording(path) as rec:
+        actor = actor_landscape(rec, GridOptions(resolution=5))
+        here = truth_landscape(rec, actor, probes=2, horizon=40)
+        there = truth_landscape(rec, actor, probes=2, horizon=40, executor=spans)
+    assert spans.items > 1
+    np.testing.assert_array_equal(here.truth, there.truth)
+    np.testing.assert_array_equal(here.critic, there.critic)
+    np.testing.assert_array_equal(here.starts, there.starts)
