@@ -30,7 +30,7 @@ def study(tmp_path_factory):
             "--out",
             str(out),
             "--resolution",
-            "11",
+            "7",
             "--workers",
             "2",
             "--no-progress",
