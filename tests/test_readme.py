@@ -227,7 +227,9 @@ def test_the_readme_runs_as_written(tmp_path):
     for what, seconds in sorted(DURATIONS.items(), key=lambda kv: -kv[1])[:8]:
         print(f"{seconds:6.1f} s  {what}")
     study = tmp_path / "runs/study"
-    assert (study / "study.rrd").exists() and len(list(study.glob("*-seed0.mcap"))) == 5
+    from agents.config import DEFAULT_VARIANTS
+
+    assert (study / "study.rrd").exists() and len(list(study.glob("*-seed0.mcap"))) == len(DEFAULT_VARIANTS)
     assert not list(study.glob("*-seed0.rrd"))  # per-run viewer copies only with --rrd
 
 
