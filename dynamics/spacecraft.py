@@ -277,7 +277,10 @@ class SpacecraftAttitudeEnv(gym.Env):
     ## Starting state
     The paper's: a 20° rotation about the axis [1.0, −0.5, 0.2], zero angular velocity. Another start
     is given by ``reset(options={"attitude": q, "angular_velocity": ω})`` (q is normalised; a zero,
-    non-finite or wrongly shaped q or ω raises ``ValueError``).
+    non-finite or wrongly shaped q or ω raises ``ValueError``). With ``start_max_angle`` (rad; beyond
+    the paper's protocol) every reset without those options draws a random start from
+    ``self.np_random``: :func:`random_starts`, a uniformly random axis and an angle up to
+    ``start_max_angle``, body rates up to ``start_max_rate`` (rad/s).
 
     ## Episode end
     *Termination*: the attitude error exceeds ``attitude_limit`` rad or ‖ω‖ exceeds ``rate_limit``
@@ -286,16 +289,22 @@ class SpacecraftAttitudeEnv(gym.Env):
     ## Arguments
     ``inertia`` (3×3, default the paper's), ``dt=0.01``, ``max_steps=5000``, ``max_torque=0.5``,
     ``k_att=20.0``, ``k_rate=2.0``, ``k_torque=0.1``, ``attitude_limit=2.8``, ``rate_limit=8.0``,
-    ``terminal_penalty=300.0``; see :class:`AttitudeTask`.
+    ``terminal_penalty=300.0``; see :class:`AttitudeTask`. ``start_max_angle=None`` (the paper's start)
+    and ``start_max_rate=0.0``: random starts, above.
 
     Registered as ``SpacecraftAttitude-v0``: ``gymnasium.make("SpacecraftAttitude-v0", dt=0.02)``.
     """
 
     metadata = {"render_modes": []}  # noqa: RUF012 (Gymnasium's convention)
 
-    def __init__(self, **task_kwargs: Any) -> None:
+    def __init__(
+        self, start_max_angle: float | None = None, start_max_rate: float = 0.0, **task_kwargs: Any
+    ) -> None:
         super().__init__()
         self.task = AttitudeTask(**task_kwargs)
+        if start_max_angle is not None:
+            random_starts(np.random.default_rng(0), 1, start_max_angle, start_max_rate)  # checks both
+        self.start_max_angle, self.start_max_rate = start_max_angle, start_max_rate
         self._batch = SpacecraftBatch(1, self.task)
         limit = self.task.max_torque
         self.action_space = gym.spaces.Box(-limit, limit, shape=(ACTION_DIM,), dtype=np.float64)
@@ -313,7 +322,11 @@ class SpacecraftAttitudeEnv(gym.Env):
         for name, size in (("attitude", 4), ("angular_velocity", 3)):
             if name in options and np.shape(options[name]) != (size,):
                 raise ValueError(f"{name} must have shape ({size},), got {np.shape(options[name])}")
-        obs = self._batch.reset(options.get("attitude"), options.get("angular_velocity"))[0]
+        attitude, rate = options.get("attitude"), options.get("angular_velocity")
+        if self.start_max_angle is not None and attitude is None and rate is None:
+            q, omega, _ = random_starts(self.np_random, 1, self.start_max_angle, self.start_max_rate)
+            attitude, rate = q[0], omega[0]
+        obs = self._batch.reset(attitude, rate)[0]
         return obs, {"attitude_error": float(attitude_error(self._batch.q)[0])}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:

@@ -444,3 +444,26 @@ def test_per_row_batches_step_each_row_to_the_bit_as_a_batch_of_one():
             np.testing.assert_array_equal(obs[i], env.step(torque[i : i + 1])[0][0])
     assert differs  # the batched numpy path does round differently: per_row is what makes them equal
     assert per_row.select([4, 1]).per_row
+
+
+def test_the_env_draws_random_starts_from_its_own_generator_when_asked():
+    from dynamics import attitude_error, default_start, random_starts
+
+    env = SpacecraftAttitudeEnv(start_max_angle=np.deg2rad(60.0), start_max_rate=0.05)
+    first, _ = env.reset(seed=7)
+    again, _ = SpacecraftAttitudeEnv(start_max_angle=np.deg2rad(60.0), start_max_rate=0.05).reset(seed=7)
+    np.testing.assert_array_equal(first, again)  # seeded: the same start
+    q, omega, _ = random_starts(np.random.default_rng(7), 1, np.deg2rad(60.0), 0.05)
+    np.testing.assert_allclose(first, np.concatenate([q[0], omega[0]]), rtol=1e-15, atol=1e-16)
+    starts = np.array([env.reset()[0] for _ in range(200)])
+    angles = np.rad2deg(attitude_error(starts[:, :4]))
+    assert angles.max() <= 60.0 and angles.max() > 45.0 and len(set(angles.round(9))) == 200
+    assert (np.linalg.norm(starts[:, 4:], axis=1) <= 0.05).all()
+    np.testing.assert_allclose(np.linalg.norm(starts[:, :4], axis=1), 1.0, rtol=1e-15)
+    # options still choose the start; without start_max_angle the paper's start stays
+    chosen, _ = env.reset(options={"attitude": [1.0, 0, 0, 0], "angular_velocity": [0.0, 0, 0]})
+    np.testing.assert_array_equal(chosen, [1.0, 0, 0, 0, 0, 0, 0])
+    paper, _ = SpacecraftAttitudeEnv().reset(seed=7)
+    np.testing.assert_allclose(paper, np.concatenate(default_start()), rtol=1e-15)
+    with pytest.raises(ValueError, match="max_angle must be in"):
+        SpacecraftAttitudeEnv(start_max_angle=4.0)
