@@ -97,12 +97,7 @@ def evaluate(
     error = np.rad2deg(attitude_error(final[:, :4]))
     rate = np.linalg.norm(final[:, STATE_ANGULAR_VELOCITY], axis=1)
     terminated, saturated = flights.terminated[0], flights.saturated[0]
-    success = (
-        (error < criteria.attitude_error_deg)
-        & (rate < criteria.angular_rate)
-        & ~terminated
-        & (saturated < criteria.saturation_fraction)
-    )
+    success = criteria.met(error, rate, terminated, saturated)
     return Evaluation(
         start_attitude=attitudes,
         start_rate=rates,

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from analysis.errors import AnalysisError
+from analysis.networks import MLPSpec
 from dynamics import AttitudeTask
 from dynamics.compiled import fly_step, task_constants
 from telemetry import Recording
@@ -75,7 +76,7 @@ def recorded_task(recording: Recording) -> AttitudeTask:
 def _actions(actor, weights: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
     """The actor rows ``weights`` (G, D) on their own states (G, S, obs): (G, S, act)."""
     with torch.no_grad():
-        if hasattr(actor, "sizes"):  # a plain MLP takes one set of states per row
+        if isinstance(actor, MLPSpec):  # a plain MLP takes one set of states per row
             return actor.forward(weights, states)
         return torch.cat([actor.forward(weights[g : g + 1], states[g : g + 1]) for g in range(len(weights))])
 
@@ -90,7 +91,6 @@ def fly_spacecraft(
     horizon: int,
     saturation_threshold: float = 0.99,
     visits: bool = False,
-    progress=None,
 ) -> Flights:
     """Greedy flights of the actor rows ``weights`` (G, D) from every start state ``starts`` (S, 7)
     over ``horizon`` steps (fewer where a flight terminates or the episode's limit comes first), in
@@ -120,8 +120,6 @@ def fly_spacecraft(
         left = fly_step(x, torque, sim, steps, task.max_steps, alive, weight, gamma, outcome)
         # a row that stopped before its episode's limit terminated
         terminated |= was & ~alive & (steps < task.max_steps)
-        if progress is not None:
-            progress(1)
         if left == 0:
             break
     saturated = outcome[:, 2] / np.maximum(3 * outcome[:, 1], 1)
@@ -181,7 +179,6 @@ def fly_gym(
     horizon: int,
     objective: str,
     visits: bool = False,
-    progress=None,
 ) -> tuple[Flights, np.ndarray]:
     """Greedy flights of the actor rows ``weights`` (G, D) in ``env`` from its resets with ``seeds``
     (S), every row from the same S starts, in a synchronous vector environment of G × S envs.
@@ -221,8 +218,6 @@ def fly_gym(
             final[alive] = np.asarray(obs, dtype=np.float64)[alive]
             alive &= ~(term | trunc)
             discount *= gamma
-            if progress is not None:
-                progress(1)
             if not alive.any():
                 break
     finally:

@@ -217,7 +217,8 @@ def _analyse(recording: Recording, options: AnalysisOptions, executor: Executor 
     check_budget(recording, options)
     if TRAIN_STREAM in recording.step_streams:  # every sample row the analysis reads, in one pass
         total = recording.num_records(TRAIN_STREAM)
-        counts = (options.samples, options.probes, HESSIAN_SAMPLES, trajectories.STATE_TD_MAX_POINTS)
+        counts = (options.samples, options.probes, HESSIAN_SAMPLES, trajectories.STATE_TD_MAX_POINTS,
+                  *([options.truth_probes] if options.truth else []))  # fmt: skip
         if total:
             recording.take(TRAIN_STREAM, np.unique(np.concatenate([spread(total, n) for n in counts])))
     grid = options.grid

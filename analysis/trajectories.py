@@ -348,6 +348,15 @@ class SuccessCriteria:
     angular_rate: float = 0.01  # rad/s
     saturation_fraction: float = 0.05
 
+    def met(self, final_attitude_error_deg, final_angular_rate, terminated, saturation_fraction):
+        """Whether episodes ending so met the criteria (scalars, or arrays of many episodes)."""
+        return (
+            (np.asarray(final_attitude_error_deg) < self.attitude_error_deg)
+            & (np.asarray(final_angular_rate) < self.angular_rate)
+            & ~np.asarray(terminated, dtype=bool)
+            & (np.asarray(saturation_fraction) < self.saturation_fraction)
+        )
+
 
 def evaluation_outcome(recording: Recording, criteria: SuccessCriteria = SuccessCriteria()) -> dict | None:
     """The recorded greedy evaluation episode's outcome (None when the run recorded none): its steps,
@@ -375,9 +384,7 @@ def evaluation_outcome(recording: Recording, criteria: SuccessCriteria = Success
         total_cost=float(ev["cost"].sum()),
     )
     out["success"] = bool(
-        out["final_attitude_error_deg"] < criteria.attitude_error_deg
-        and out["final_angular_rate"] < criteria.angular_rate
-        and not out["terminated"]
-        and out["saturation_fraction"] < criteria.saturation_fraction
-    )
+        criteria.met(out["final_attitude_error_deg"], out["final_angular_rate"], out["terminated"],
+                     out["saturation_fraction"])
+    )  # fmt: skip
     return out

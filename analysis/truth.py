@@ -106,7 +106,6 @@ class Judge:
     checkpoint), the start states and how to fly from them."""
 
     actor: object
-    critic_spec: object
     starts: np.ndarray
     start_source: str
     gamma: float
@@ -123,38 +122,35 @@ class Judge:
         config = recording.config or {}
         sense = objective(recording)
         actor = network_of(recording, "actor")
+        gamma, limit = discount_and_limit(recording)
         if is_spacecraft(recording):
             task = recorded_task(recording)
-            gamma = float((config.get("agent") or {}).get("gamma", config.get("gamma", 1.0)))
             train = train_steps(recording)
             rows = spread(len(train), probes)
             starts = np.asarray(train.at("state", rows), np.float64)
             return cls(
-                actor, None, starts, f"{len(starts)} recorded states spread over the run",
-                gamma, horizon_of(gamma, task.max_steps, horizon),
+                actor, starts, f"{len(starts)} recorded states spread over the run",
+                gamma, horizon_of(gamma, limit, horizon),
                 float((config.get("agent") or {}).get("cost_scale", 1.0)), sense, task=task,
                 saturation_threshold=float(config.get("saturation_threshold", 0.99)),
             )  # fmt: skip
         env = RecordedEnv.of(recording)
-        gamma = float(config.get("gamma", 1.0))
-        limit = _episode_limit(env)
         seeds = list(range(probes))
         return cls(
-            actor, None, np.empty((0, 0)), f"{probes} resets of {env.id} (seeds 0-{probes - 1})",
+            actor, np.empty((0, 0)), f"{probes} resets of {env.id} (seeds 0-{probes - 1})",
             gamma, horizon_of(gamma, limit, horizon), 1.0, sense, env=env, seeds=seeds,
         )  # fmt: skip
 
-    def fly(self, weights: torch.Tensor, *, visits: bool = False, progress=None) -> Flights:
+    def fly(self, weights: torch.Tensor, *, visits: bool = False) -> Flights:
         """The true cost of the actor rows ``weights`` from every start."""
         if self.env is None:
             return fly_spacecraft(
                 self.actor, weights, self.starts, self.task, gamma=self.gamma, horizon=self.horizon,
-                saturation_threshold=self.saturation_threshold,
-                visits=visits, progress=progress,
+                saturation_threshold=self.saturation_threshold, visits=visits,
             )  # fmt: skip
         flights, starts = fly_gym(
             self.actor, weights, self.env, self.seeds, gamma=self.gamma, horizon=self.horizon,
-            objective=self.objective, visits=visits, progress=progress,
+            objective=self.objective, visits=visits,
         )  # fmt: skip
         if not len(self.starts):
             self.starts = starts
@@ -170,12 +166,18 @@ class Judge:
             return loss(weights).double().numpy() * self.cost_scale
 
 
-def _episode_limit(env: RecordedEnv) -> int:
+def discount_and_limit(recording: Recording) -> tuple[float, int]:
+    """The recorded γ and the episode's step limit: the spacecraft's task, or the recorded Gymnasium
+    environment's (10,000 where it states none)."""
+    config = recording.config or {}
+    if is_spacecraft(recording):
+        gamma = float((config.get("agent") or {}).get("gamma", config.get("gamma", 1.0)))
+        return gamma, recorded_task(recording).max_steps
     import gymnasium as gym
 
-    spec = gym.registry[env.id]
-    limit = env.kwargs.get("max_episode_steps", spec.max_episode_steps)
-    return int(limit) if limit else 10_000
+    env = RecordedEnv.of(recording)
+    limit = env.kwargs.get("max_episode_steps", gym.registry[env.id].max_episode_steps)
+    return float(config.get("gamma", 1.0)), int(limit) if limit else 10_000
 
 
 def truth_landscape(
@@ -214,7 +216,6 @@ def truth_landscape(
         progress(n)
     if not len(judge.starts):  # a Gymnasium env's resets, as the flights saw them
         judge.starts = spans[0][2]
-    judge.critic_spec = critic_ckpt.spec
     view = np.concatenate([
         judge.critic_view(critic_ckpt.spec, critic_ckpt.weights[-1], points(a, min(n, a + rows)))
         for a in range(0, n, rows)
@@ -359,14 +360,7 @@ def truth_work(recording: Recording, options, actor_net, critic_net) -> float:
     """The floating-point operations of :func:`truth_landscape` with ``options`` (an
     :class:`analysis.run.AnalysisOptions`): the actor on every start's state at every flight step of
     every grid point, checkpoint and gradient direction, and the critic's view of every grid point."""
-    config = recording.config or {}
-    if is_spacecraft(recording):
-        gamma = float((config.get("agent") or {}).get("gamma", 1.0))
-        limit = recorded_task(recording).max_steps
-    else:
-        env = RecordedEnv.of(recording)
-        gamma, limit = float(config.get("gamma", 1.0)), _episode_limit(env)
-    steps = horizon_of(gamma, limit, options.truth_horizon)
+    steps = horizon_of(*discount_and_limit(recording), options.truth_horizon)
     rows, cols = (
         len(strided(np.zeros(n), options.truth_stride)) for n in check_resolution(options.resolution)
     )

@@ -48,14 +48,19 @@ def default_start() -> tuple[np.ndarray, np.ndarray]:
     return axis_angle_quaternion(DEFAULT_START_AXIS, DEFAULT_START_ANGLE), np.zeros(3)
 
 
+def check_start_bounds(max_angle: float, max_rate: float) -> None:
+    """Refuse bounds of :func:`random_starts` outside [0, π] rad and [0, ∞) rad/s."""
+    if not (0.0 <= max_angle <= np.pi and max_rate >= 0.0):
+        raise ValueError(f"max_angle must be in [0, pi] and max_rate >= 0, got {max_angle!r}, {max_rate!r}")
+
+
 def random_starts(
     rng: np.random.Generator, n: int, max_angle: float, max_rate: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``n`` random start states: rotations about uniformly random axes by angles uniform in
     [0, ``max_angle``] (rad), and body rates of uniformly random direction and magnitude uniform in
     [0, ``max_rate``] (rad/s). Returns the quaternions (n, 4), the rates (n, 3) and the angles (n,)."""
-    if not (0.0 <= max_angle <= np.pi and max_rate >= 0.0):
-        raise ValueError(f"max_angle must be in [0, pi] and max_rate >= 0, got {max_angle!r}, {max_rate!r}")
+    check_start_bounds(max_angle, max_rate)
     axes = rng.standard_normal((n, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     angles = rng.uniform(0.0, max_angle, n)
@@ -303,7 +308,7 @@ class SpacecraftAttitudeEnv(gym.Env):
         super().__init__()
         self.task = AttitudeTask(**task_kwargs)
         if start_max_angle is not None:
-            random_starts(np.random.default_rng(0), 1, start_max_angle, start_max_rate)  # checks both
+            check_start_bounds(start_max_angle, start_max_rate)
         self.start_max_angle, self.start_max_rate = start_max_angle, start_max_rate
         self._batch = SpacecraftBatch(1, self.task)
         limit = self.task.max_torque

@@ -11,6 +11,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from analysis.evaluation import Evaluation, evaluate
+from landscape.args import UsageError
 from landscape.outputs import write_text
 from landscape.views.plots import Axes2D, data_range, log_axes, log_legend, plot_layout, plot_view, tab_boxes
 from telemetry import Recorder, open_recording
@@ -44,7 +45,7 @@ def outputs(run: Path, out: str | Path | None, force: bool) -> Path:
     ``force``."""
     out = Path(out) if out is not None else run.with_suffix(".evaluate.mcap")
     if out.suffix != ".mcap":
-        raise ValueError(f"{out}: the evaluation file is an .mcap")
+        raise UsageError(f"{out}: the evaluation file is an .mcap")
     for path in (out, out.with_suffix(".rrd"), out.with_suffix(".md")):
         refuse_existing(path, force)
     return out
@@ -61,18 +62,19 @@ def evaluate_file(
         result = evaluate(recording, **options)
         run_id, label = recording.run_id, recording.metadata.get("variant", "") or recording.run_id[:8]
     write_stream(out, result, run, run_id)
+    markdown = report(result, run)
     rec = rr.RecordingStream("rl-landscape-evaluate", recording_id=run_id)
     with replaced_whole(out.with_suffix(".rrd")) as tmp:
         rec.save(str(tmp), default_blueprint=blueprint(label))
         log_evaluation(rec, f"{ROOT}/final_error", result)
         rec.log(
             f"{ROOT}/report",
-            rr.TextDocument(report(result, run), media_type=rr.MediaType.MARKDOWN),
+            rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN),
             static=True,
         )
         rec.flush()
         rec.disconnect()
-    write_text(out.with_suffix(".md"), report(result, run))
+    write_text(out.with_suffix(".md"), markdown)
     return result, out
 
 

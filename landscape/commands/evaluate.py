@@ -37,17 +37,13 @@ def add_evaluate(sub: argparse._SubParsersAction):
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from landscape.args import UsageError
     from landscape.evaluate import evaluate_file
     from landscape.outputs import written_summary
 
-    try:
-        result, out = evaluate_file(
-            args.run, args.output, force=args.force, starts=args.starts, max_angle_deg=args.max_angle,
-            max_rate=args.max_rate, seed=args.seed,
-        )  # fmt: skip
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    result, out = evaluate_file(
+        args.run, args.output, force=args.force, starts=args.starts, max_angle_deg=args.max_angle,
+        max_rate=args.max_rate, seed=args.seed,
+    )  # fmt: skip
     print(
         f"{args.run}: {int(result.success.sum())} of {len(result.success)} random starts succeeded "
         f"({result.success_rate:.0%}; angles up to {result.max_angle_deg:g}°, rates up to "
