@@ -64,7 +64,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,7 @@ import numpy as np
 import torch
 
 from agents.views import actor_critic_views
+from agents.watching import start_watcher, watch_arguments
 from telemetry import FieldSpec, Recorder
 
 #: The step stream of transitions and of ended episodes.
@@ -216,6 +217,10 @@ class ActorCriticRecorder:
             it. An id that is not registered is refused here.
         env_action_scale, env_action_bias: how the actor's action becomes the environment's,
             ``a_env = a · scale + bias`` (scalars or (act_dim,); SB3's actors act in [-1, 1]).
+        watch: start ``landscape watch`` on the recording once it is created (True, or a list of
+            its arguments, e.g. ``["--spawn"]``): a separate process at the lowest priority that
+            logs live landscapes and, when the recording is closed, its final analysis; its output
+            goes to ``path.with_suffix(".watch.log")``. It only reads the recording.
 
     Every network is exported here (:func:`telemetry.programs.export_program`, at batch size 1),
     before any file is created: a module that cannot be exported raises
@@ -233,6 +238,7 @@ class ActorCriticRecorder:
         episodes_ended: episodes recorded in ``episodes`` so far.
         td_rule: how ``td_target`` is computed when it is not given, in words.
         recorder: the underlying :class:`telemetry.Recorder`.
+        watcher: the ``landscape watch`` process (``subprocess.Popen``) of ``watch``, or None.
     """
 
     def __init__(
@@ -262,7 +268,9 @@ class ActorCriticRecorder:
         env_kwargs: Mapping[str, Any] | None = None,
         env_action_scale: Any = 1.0,
         env_action_bias: Any = 0.0,
+        watch: bool | Sequence[str] = False,
     ) -> None:
+        watch_args = watch_arguments(watch)
         if objective not in OBJECTIVES:
             raise RecorderInputError(f"objective must be 'reward' or 'cost', got {objective!r}")
         if not (isinstance(gamma, (int, float)) and 0.0 <= float(gamma) <= 1.0):
@@ -373,6 +381,11 @@ class ActorCriticRecorder:
                 self.recorder.add_attachment(DISTRIBUTION_PROGRAM, "application/json", data)
             self.recorder.add_vector_stream(name, layout["dim"], layout)
         self.recorder.start()
+        self.watcher = None
+        if watch_args is not None:
+            log = self.path.with_suffix(".watch.log")
+            self.watcher = start_watcher(self.path, [*watch_args, *(["--force"] if overwrite else [])],
+                                         own_session=True, log=log)  # fmt: skip
         self.steps = 0
         self.episodes_ended = 0
         self._num_envs: int | None = None

@@ -81,6 +81,8 @@ class LandscapeCallback(BaseCallback):
         rrd: also write the Rerun recording.
         overwrite: replace existing files instead of refusing them.
         config: more to archive in the recording (the model's hyperparameters are added).
+        watch: start ``landscape watch`` on the recording when training starts (True, or a list of
+            its arguments, e.g. ``["--spawn"]``), as :class:`agents.ActorCriticRecorder`'s ``watch``.
     """
 
     def __init__(
@@ -92,8 +94,10 @@ class LandscapeCallback(BaseCallback):
         overwrite: bool = False,
         config: dict | None = None,
         verbose: int = 0,
+        watch: bool | list[str] = False,
     ) -> None:
         super().__init__(verbose)
+        self.watch = watch
         self.path, self.weights_every, self.rrd, self.overwrite = Path(path), weights_every, rrd, overwrite
         self.extra_config = dict(config or {})
         self.recorder: ActorCriticRecorder | None = None
@@ -146,6 +150,7 @@ class LandscapeCallback(BaseCallback):
             **_env_of(model, normalizer),
             env_action_scale=((high - low) / 2).ravel(),
             env_action_bias=((high + low) / 2).ravel(),
+            watch=self.watch,
             **targets,
         )
 

@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -48,6 +48,17 @@ def _project(d: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndar
     norm = np.linalg.norm(d, axis=1)
     residuals = np.divide(np.linalg.norm(off, axis=1), norm, out=np.zeros(len(d)), where=norm > 0)
     return coords, residuals
+
+
+def projected(plane: Plane, vectors: np.ndarray) -> Plane:
+    """``plane`` (its origin and directions) with ``vectors`` (N, D) projected onto it as its checkpoints."""
+    d = np.asarray(vectors, np.float64) - plane.origin
+    if plane.kind == "random":  # directions neither unit nor orthogonal: as :func:`random_plane`
+        coords = d @ plane.directions.T / (plane.directions**2).sum(1)
+        residuals = np.full(len(d), np.nan)
+    else:
+        coords, residuals = _project(d, plane.directions)
+    return replace(plane, coords=coords, residuals=residuals)
 
 
 def _check_count(n: int) -> None:

@@ -113,7 +113,8 @@ def windows(train_steps: np.ndarray, steps: np.ndarray) -> np.ndarray:
     return out
 
 
-def _window_rows(train_steps: np.ndarray, window: np.ndarray, n: int) -> np.ndarray:
+def window_rows(train_steps: np.ndarray, window: np.ndarray, n: int) -> np.ndarray:
+    """Up to ``n`` rows of the sorted ``train_steps``, evenly over steps ``window[0]``..``window[1]``."""
     lo, hi = np.searchsorted(train_steps, window[0]), np.searchsorted(train_steps, window[1], side="right")
     if hi <= lo:
         raise AnalysisError(f"no recorded samples between steps {window[0]} and {window[1]}")
@@ -154,7 +155,7 @@ def timeline(
     judge = checkpoints(recording, critic, critic_output) if network == "actor" else None
     surfaces, indices, judged, spectra = [], [], [], []
     for k, row in enumerate(rows):
-        window_data = replace(data, rows=_window_rows(train, wins[k], samples))
+        window_data = replace(data, rows=window_rows(train, wins[k], samples))
         j = None
         if judge is None:
             weight_loss = critic_weight_loss(window_data)
@@ -163,7 +164,7 @@ def timeline(
             judged.append(int(judge.steps[j]))
             weight_loss = actor_weight_loss(window_data, judge, j)
         if hessian:
-            window = replace(data, rows=_window_rows(train, wins[k], HESSIAN_SAMPLES))
+            window = replace(data, rows=window_rows(train, wins[k], HESSIAN_SAMPLES))
             with naming(recording.path):  # the inline executor computes it at once
                 spectra.append(_curvature(window, row, judge, j, seed=grid.seed, executor=executor or INLINE))
         at = np.array([row])

@@ -122,11 +122,13 @@ def analyse_file(
     *,
     force: bool = False,
     executor: Executor | None = None,
+    live_url: str | None = None,
 ) -> tuple[RunAnalysis, Path]:
     """``landscape analyze``: write OUT.rrd (same application and recording id as the training run),
     OUT.npz and OUT.md (default OUT: RUN.analysis.rrd); returns the analysis and the .rrd path.
     Refuses (before any work) to replace an existing output unless ``force``. ``executor``: as in
-    :func:`analyse` (``landscape analyze --ray``: :func:`landscape.ray_analysis.analyse_file_on_ray`)."""
+    :func:`analyse` (``landscape analyze --ray``: :func:`landscape.ray_analysis.analyse_file_on_ray`);
+    ``live_url``: also stream it to the viewer there."""
     options = options or AnalysisOptions()
     mcap = Path(mcap)
     out = analysis_outputs(mcap, out, force)
@@ -143,7 +145,8 @@ def analyse_file(
             timeline=timeline,
             truth=result.truth is not None,
         )
-        rec.save(str(tmp), default_blueprint=blueprint)
+        sinks = [rr.FileSink(str(tmp))] + ([rr.GrpcSink(live_url)] if live_url is not None else [])
+        rec.set_sinks(*sinks, default_blueprint=blueprint)
         run_views.log_run(rec, ANALYSIS_ROOT, result)
         markdown = run_report(result)
         run_views.log_report(rec, f"{ANALYSIS_ROOT}/{run_views.REPORT}", markdown)

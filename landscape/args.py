@@ -87,3 +87,12 @@ def usable_cpus() -> int:
     """The CPUs this process may run on (its affinity where the OS has one, e.g. under taskset)."""
     affinity = getattr(os, "sched_getaffinity", None)
     return len(affinity(0)) if affinity else os.cpu_count() or 1
+
+
+def add_watch_option(p: argparse.ArgumentParser, then: str) -> None:
+    p.add_argument(
+        "--watch",
+        action="store_true",
+        help="watch the first run as it trains (`landscape watch`, a separate process at the lowest "
+        f"priority; log beside it, RUN.watch.log): live landscapes in RUN.watch.rrd, {then}",
+    )

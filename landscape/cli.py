@@ -21,6 +21,7 @@ _SUBCOMMANDS = [
     ("landscape.commands.sweep", "add_sweep"),
     ("landscape.commands.train", "add_train"),
     ("landscape.commands.analyze", "add_analyze"),
+    ("landscape.commands.watch", "add_watch"),
     ("landscape.commands.evaluate", "add_evaluate"),
     ("landscape.commands.compare", "add_compare"),
     ("landscape.commands.inspect", "add_inspect"),

@@ -69,22 +69,34 @@ def run_study(
     progress: bool = True,
     workers: int = 1,
     rrd: bool = False,
+    watch: bool = False,
 ) -> StudyResult:
     """Train, analyse and report into ``out``; returns where everything went. ``workers``: processes
     that train lockstep groups and analyse in parallel (:func:`study_groups`; 1: all here). ``rrd``:
-    also each run's own ``.rrd`` beside its MCAP (always with ``spawn``: the live stream is its copy)."""
+    also each run's own ``.rrd`` beside its MCAP (always with ``spawn``: the live stream is its copy).
+    ``watch``: ``landscape watch`` on the first run while it trains (to the live viewer too), its live
+    surfaces in ``out``/RUN.watch.rrd (the study's own analysis is the final one)."""
     if out.exists() and not out.is_dir():
         raise RecordingExistsError(out, "exists and is not a directory")
     if previous_study(out) and not force:
         raise RecordingExistsError(out, "holds a previous study; refusing to overwrite it (use --force)")
-    live_url = _spawn_viewer() if spawn else None
+    live_url = spawn_viewer() if spawn else None
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=out.name + ".partial-", dir=out.parent))
+    watcher = None
     try:
+        if watch:
+            from agents.watching import start_watcher
+
+            first = output_paths(work, [VARIANTS[variants[0]]], seeds[:1])[0].path
+            viewer = ["--connect", live_url] if live_url is not None else []
+            watcher = start_watcher(first, ["--no-final", *viewer], log=first.with_suffix(".watch.log"))
         options = analysis or AnalysisOptions()
         result = _build(
             variants, seeds, episodes, steps, work, out, options, progress, live_url, workers, rrd or spawn
         )
+        if watcher is not None:  # it reads the run's file in ``work``: let it finish before the rename
+            watcher.wait()
         if out.exists():  # replace the previous study only now that the new one is complete
             old = out.with_name(out.name + ".old")
             shutil.rmtree(old, ignore_errors=True)
@@ -94,6 +106,9 @@ def run_study(
         else:
             work.rename(out)
     except BaseException:
+        if watcher is not None:
+            watcher.terminate()
+            watcher.wait()
         shutil.rmtree(work, ignore_errors=True)
         raise
     result.out = out
@@ -103,7 +118,7 @@ def run_study(
     return result
 
 
-def _spawn_viewer() -> str:
+def spawn_viewer() -> str:
     """Start a Rerun viewer and return the gRPC URL to stream to."""
     import rerun as rr
 

@@ -65,6 +65,26 @@ def add_analyze(sub: argparse._SubParsersAction):
     )
     p.add_argument("run", type=Path, help="a recording written by `landscape train`")
     p.add_argument("-o", "--output", type=Path, default=None, help="output .rrd (default RUN.analysis.rrd)")
+    add_analysis_options(p)
+    p.add_argument(
+        "--ray",
+        action="store_true",
+        help="the grids, timeline surfaces and Hessians as Ray tasks of one thread each (the numbers of "
+        "OMP_NUM_THREADS=1 landscape analyze, to the bit), on a local Ray cluster started for it, or on "
+        "--address's",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="with --ray: join this Ray cluster (auto or HOST:PORT); default: a local cluster for this run",
+    )
+    add_output_options(p)
+    return run_analyze
+
+
+def add_analysis_options(p: argparse.ArgumentParser) -> None:
+    """What the analysis computes (:class:`analysis.run.AnalysisOptions`, read back by
+    :func:`analysis_options`): the grid, the critic, the extra surfaces and indices, the budgets."""
     add_grid_options(p)
     p.add_argument(
         "--critic",
@@ -153,21 +173,7 @@ def add_analyze(sub: argparse._SubParsersAction):
         help="also fly the final actor from N random start states (a spacecraft run; as `landscape evaluate` "
         "with its defaults, which also writes each start's outcome as a stream); default 0: none",
     )
-    p.add_argument(
-        "--ray",
-        action="store_true",
-        help="the grids, timeline surfaces and Hessians as Ray tasks of one thread each (the numbers of "
-        "OMP_NUM_THREADS=1 landscape analyze, to the bit), on a local Ray cluster started for it, or on "
-        "--address's",
-    )
-    p.add_argument(
-        "--address",
-        default=None,
-        help="with --ray: join this Ray cluster (auto or HOST:PORT); default: a local cluster for this run",
-    )
     add_budget_options(p)
-    add_output_options(p)
-    return run_analyze
 
 
 def add_budget_options(p: argparse.ArgumentParser) -> None:
@@ -208,15 +214,11 @@ def positive_float(text: str) -> float:
     return value
 
 
-def run_analyze(args: argparse.Namespace) -> int:
-    import functools
-    import time
-
+def analysis_options(args: argparse.Namespace):
+    """The :class:`analysis.run.AnalysisOptions` of :func:`add_analysis_options`'s arguments."""
     from analysis.run import AnalysisOptions
-    from landscape.analyze import analyse_file
-    from landscape.reports.analysis import summary_lines
 
-    options = AnalysisOptions(
+    return AnalysisOptions(
         resolution=grid_resolution(args.resolution),
         samples=args.samples,
         probes=args.probes,
@@ -238,6 +240,15 @@ def run_analyze(args: argparse.Namespace) -> int:
         truth_stride=args.truth_stride,
         starts=args.starts,
     )
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    import functools
+    import time
+
+    from landscape.analyze import analyse_file
+
+    options = analysis_options(args)
     if args.address is not None and not args.ray:
         raise UsageError("--address joins a Ray cluster for --ray: add --ray")
     analyse = analyse_file
@@ -245,14 +256,22 @@ def run_analyze(args: argparse.Namespace) -> int:
         from landscape.ray_analysis import analyse_file_on_ray
 
         analyse = functools.partial(analyse_file_on_ray, address=args.address)
-    from landscape.outputs import written_summary
-
     t0 = time.perf_counter()
     result, out = analyse(args.run, args.output, options, force=args.force)
     print(f"analysed {args.run} in {time.perf_counter() - t0:.1f} s")
+    print_analysis(args.run, result, out)
+    return 0
+
+
+def print_analysis(run: Path, result, out: Path, also: tuple[Path, ...] = ()) -> None:
+    """The analysis's summary lines, the files written and how to open them (with the training
+    run's own .rrd when it was recorded, and ``also``)."""
+    from landscape.outputs import written_summary
+    from landscape.reports.analysis import summary_lines
+
     for line in summary_lines(result):
         print(line)
     print(written_summary([out, out.with_suffix(".npz"), out.with_suffix(".md")]))
-    run_rrd = args.run.with_suffix(".rrd")  # the training run's own, when it was recorded
-    print(f"open with: rerun {run_rrd} {out}" if run_rrd.exists() else f"open with: rerun {out}")
-    return 0
+    run_rrd = run.with_suffix(".rrd")
+    files = [p for p in (run_rrd, *also) if p.exists()] + [out]
+    print("open with: rerun " + " ".join(str(p) for p in files))

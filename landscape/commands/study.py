@@ -6,7 +6,14 @@ import argparse
 import time
 from pathlib import Path
 
-from landscape.args import grid_resolution, parse_seeds, positive_int, training_length, usable_cpus
+from landscape.args import (
+    add_watch_option,
+    grid_resolution,
+    parse_seeds,
+    positive_int,
+    training_length,
+    usable_cpus,
+)
 from landscape.commands.analyze import resolution_arg
 from landscape.outputs import WEB_VIEWER_URL, written_summary
 
@@ -50,6 +57,7 @@ def add_study(sub: argparse._SubParsersAction):
         f"{QUICK['resolution']} grids: a first look in under a minute",
     )
     p.add_argument("--spawn", action="store_true", help="also stream to a live Rerun viewer while training")
+    add_watch_option(p, "beside the study's own analysis of it")
     p.add_argument(
         "--resolution",
         type=resolution_arg,
@@ -120,6 +128,7 @@ def run_study_command(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         workers=args.workers or usable_cpus(),
         rrd=args.rrd,
+        watch=args.watch,
     )
     total = time.perf_counter() - t0
     print(

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from agents.config import DEFAULT_VARIANTS, VARIANTS
-from landscape.args import UsageError, parse_seeds, positive_int, training_length
+from landscape.args import UsageError, add_watch_option, parse_seeds, positive_int, training_length
 from landscape.planner import CHECKPOINTS_PER_RUN, MAX_WEIGHTS_EVERY, checkpoint_stride
 
 
@@ -48,6 +48,7 @@ def add_train(sub: argparse._SubParsersAction):
     p.add_argument("--no-rrd", action="store_true", help="write MCAP only, no Rerun .rrd")
     p.add_argument("--force", action="store_true", help="overwrite existing recordings")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_watch_option(p, "then its final analysis")
     return run_train
 
 
@@ -65,6 +66,7 @@ def run_train(args: argparse.Namespace) -> int:
         raise UsageError(f"{args.out}: exists and is not a directory")
     episodes, steps = training_length(args.episodes, args.steps)
     agents = output_paths(args.out, [VARIANTS[v] for v in variants], seeds)
+    watcher = Watcher(agents[0].path, ["--force"] if args.force else []) if args.watch else None
     summaries = train_agents(
         agents,
         episodes=episodes,
@@ -73,8 +75,37 @@ def run_train(args: argparse.Namespace) -> int:
         rrd=not args.no_rrd,
         force=args.force,
         progress=not args.no_progress,
+        on_step=watcher.on_step if watcher is not None else None,
     )
     print(format_summary(summaries))
     written = [a.path for a in agents] + ([] if args.no_rrd else [a.path.with_suffix(".rrd") for a in agents])
     print(written_summary([p for p in written if p.exists()]))
+    if watcher is not None:
+        watcher.wait()
     return 0
+
+
+class Watcher:
+    """``--watch``: ``landscape watch`` on one recording, started once the training has created it
+    (its first block of steps), output to RUN.watch.log; :meth:`wait` for its final analysis."""
+
+    def __init__(self, recording: Path, arguments: list[str]) -> None:
+        self.recording, self.arguments, self.process = recording, arguments, None
+        self.log = recording.with_suffix(".watch.log")
+
+    def on_step(self, step: int) -> None:
+        if self.process is None:
+            from agents.watching import start_watcher
+
+            self.process = start_watcher(self.recording, self.arguments, log=self.log)
+
+    def wait(self) -> None:
+        if self.process is None:
+            return
+        print(f"waiting for the watcher of {self.recording} (its log: {self.log})", flush=True)
+        code = self.process.wait()
+        lines = self.log.read_text(errors="replace").splitlines() if self.log.exists() else []
+        tail = [line for line in lines if not line.startswith("step ")][-12:]
+        print("\n".join(f"  watch: {line}" for line in tail))
+        if code != 0:
+            print(f"landscape train: warning: the watcher ended with status {code} (see {self.log})")

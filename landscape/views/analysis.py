@@ -153,13 +153,13 @@ def height_transform(values: np.ndarray) -> tuple[np.ndarray, str]:
     return apply_height_rule(rule, values), rule
 
 
-def _width(land: Landscape) -> float:
+def surface_width(land: Landscape) -> float:
     return float(max(land.alphas[-1] - land.alphas[0], land.betas[-1] - land.betas[0]))
 
 
 def log_landscape(rec: rr.RecordingStream, path: str, land: Landscape) -> None:
     """Surface mesh, raw grid tensor, trajectory on the surface and checkpoints of one landscape."""
-    scale = SurfaceScale.of(land.values, _width(land))
+    scale = SurfaceScale.of(land.values, surface_width(land))
     rec.log(f"{path}/surface", surface_mesh(land.alphas, land.betas, land.values, scale), static=True)
     rec.log(f"{path}/grid", rr.Tensor(land.values.copy(), dim_names=["alpha", "beta"]), static=True)
     # The trajectory lies on the surface: the plane's loss at each checkpoint's projection.
@@ -169,7 +169,9 @@ def log_landscape(rec: rr.RecordingStream, path: str, land: Landscape) -> None:
     )
     rec.log(
         f"{path}/trajectory",
-        rr.LineStrips3D([points.copy()], colors=[_TRAJECTORY_RED], radii=[_LINE_RADIUS * _width(land)]),
+        rr.LineStrips3D(
+            [points.copy()], colors=[_TRAJECTORY_RED], radii=[_LINE_RADIUS * surface_width(land)]
+        ),
         static=True,
     )
     rec.log(
@@ -177,7 +179,7 @@ def log_landscape(rec: rr.RecordingStream, path: str, land: Landscape) -> None:
         rr.Points3D(
             points.copy(),
             colors=colormap(np.linspace(0, 1, len(points))),
-            radii=_CHECKPOINT_RADIUS * _width(land),
+            radii=_CHECKPOINT_RADIUS * surface_width(land),
         ),
         static=True,
     )
@@ -563,21 +565,14 @@ def log_timeline(rec: rr.RecordingStream, path: str, tl) -> SurfaceScale:
     checkpoint's ``step`` (scrub the timeline to animate them), the marker's path through training
     (static), and the surfaces' indices as time series on ``step``."""
     first = tl.surfaces[0]
-    scale = SurfaceScale.of(tl.values(), _width(first))
+    scale = SurfaceScale.of(tl.values(), surface_width(first))
     coords = tl.coords
     marks = np.array([land.checkpoint_plane_values[0] for land in tl.surfaces])
     points = np.stack([coords[:, 0], coords[:, 1], scale.z(marks)], axis=1).astype(np.float32)
-    width = _width(first)
+    width = surface_width(first)
     for k, land in enumerate(tl.surfaces):
         rec.set_time("step", sequence=int(tl.steps[k]))
-        rec.log(f"{path}/surface", surface_mesh(land.alphas, land.betas, land.values, scale))
-        marker = rr.Points3D(
-            points[k : k + 1].copy(),
-            colors=[_TRAJECTORY_RED],
-            radii=2 * _CHECKPOINT_RADIUS * width,
-            labels=[f"step {int(tl.steps[k])}"],
-        )
-        rec.log(f"{path}/checkpoint", marker)
+        log_timeline_surface(rec, path, land, scale, points[k], f"step {int(tl.steps[k])}")
     rec.log(
         f"{path}/path",
         rr.LineStrips3D([points.copy()], colors=[_TRAJECTORY_RED], radii=[_LINE_RADIUS * width]),
@@ -591,20 +586,37 @@ def log_timeline(rec: rr.RecordingStream, path: str, tl) -> SurfaceScale:
     return scale
 
 
+def log_timeline_surface(
+    rec: rr.RecordingStream, path: str, land: Landscape, scale: SurfaceScale, point: np.ndarray, label: str
+) -> None:
+    """One surface along training at the stream's current ``step``, with its checkpoint's marker at
+    ``point`` (x, y, height) labelled ``label``."""
+    rec.log(f"{path}/surface", surface_mesh(land.alphas, land.betas, land.values, scale))
+    marker = rr.Points3D(
+        np.asarray(point, np.float32).reshape(1, 3).copy(),
+        colors=[_TRAJECTORY_RED],
+        radii=2 * _CHECKPOINT_RADIUS * surface_width(land),
+        labels=[label],
+    )
+    rec.log(f"{path}/checkpoint", marker)
+
+
+def surface_index_values(indices: dict, land: Landscape) -> dict[str, float]:
+    """The indices of one surface along training as :func:`timeline_series` names them (NaN where
+    an index is absent)."""
+    out = {key: np.nan if indices[name] is None else float(indices[name]) for key, name in _SERIES_INDICES}
+    out["loss_at_checkpoint"] = float(land.checkpoint_values[0])
+    return out
+
+
+#: (series key, key of :func:`analysis.indices.landscape_indices`) of the indices along training.
+_SERIES_INDICES = (("sharpness", "sharpness"), ("anisotropy", "anisotropy"), ("basin", "basin_fraction"))
+
+
 def timeline_series(tl) -> dict[str, np.ndarray]:
     """The time series of a timeline's indices (fresh float64 arrays, NaN where an index is absent)."""
-
-    def column(key: str) -> np.ndarray:
-        return np.array([np.nan if idx[key] is None else float(idx[key]) for idx in tl.indices])
-
-    out = {
-        "sharpness": column("sharpness"),
-        "anisotropy": column("anisotropy"),
-        "basin": column("basin_fraction"),
-    }
-    out["loss_at_checkpoint"] = np.array(
-        [land.checkpoint_values[0] for land in tl.surfaces], dtype=np.float64
-    )
+    rows = [surface_index_values(idx, land) for idx, land in zip(tl.indices, tl.surfaces)]
+    out = {key: np.array([row[key] for row in rows], dtype=np.float64) for key in rows[0]}
     for name, values in tl.hessian.items():
         if name != "trace_stderr":  # in the report and the .npz; a plot of its own would say little
             out[name] = np.asarray(values, dtype=np.float64).copy()

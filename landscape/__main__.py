@@ -1,0 +1,7 @@
+"""``python -m landscape``: the ``landscape`` command line."""
+
+import sys
+
+from landscape.cli import main
+
+sys.exit(main())
