@@ -40,8 +40,8 @@ from analysis.grids import (
 )
 from analysis.indices import landscape_indices
 from analysis.planes import Plane, projected, trajectory_plane
-from analysis.recorded import TRAIN_STREAM, Checkpoints, checkpoints
-from analysis.timeline import window_rows
+from analysis.recorded import TRAIN_STREAM, Checkpoints, TrainRows, checkpoints
+from analysis.timeline import rows_between
 from telemetry import Recording
 
 #: The fewest checkpoints a live plane is fitted on (and so the first checkpoint with a surface).
@@ -57,21 +57,35 @@ def due_rows(count: int, every: int) -> np.ndarray:
     return rows[rows >= FIRST_PLANE - 1]
 
 
-def train_step_column(recording: Recording) -> np.ndarray:
-    """The ``step`` of every ``train`` record (empty without the stream)."""
+def last_train_step(recording: Recording) -> int:
+    """The step of the last ``train`` record (−1 without one), read from its chunk alone."""
     if TRAIN_STREAM not in recording.step_streams:
-        return np.zeros(0, np.int64)
-    return recording.scalars(TRAIN_STREAM, ["step"])["step"]
+        return -1
+    train = TrainRows(recording)
+    n = len(train)
+    return int(train.at("step", np.array([n - 1]))[0]) if n else -1
 
 
-def arrived(recording: Recording, network: str, train_steps: np.ndarray) -> dict[str, np.ndarray]:
+def arrived(recording: Recording, network: str, last_step: int) -> dict[str, np.ndarray]:
     """``step`` and ``wall_time`` (s since the epoch) of the recorded checkpoints of ``network`` whose
-    step the ``train`` stream (its ``train_steps``, :func:`train_step_column`) has reached: in a file
-    still being written, a checkpoint's chunk may be on disk before the chunk of its steps."""
+    step the ``train`` stream has reached (``last_step``: :func:`last_train_step`): in a file still
+    being written, a checkpoint's chunk may be on disk before the chunk of its steps."""
     heads = recording.vector_timelines(network)
-    last = int(train_steps[-1]) if len(train_steps) else -1
-    keep = heads["step"] <= last
+    keep = heads["step"] <= last_step
     return {"step": heads["step"][keep], "wall_time": heads["wall_time"][keep]}
+
+
+def first_row_from(train: TrainRows, step: int) -> int:
+    """The first ``train`` row whose step is ``step`` or later (its length if none), by bisection:
+    each probe reads one chunk (the steps of a stream never decrease)."""
+    lo, hi = 0, len(train)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if int(train.at("step", np.array([mid]))[0]) < step:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
 
 
 def plane_size(row: int) -> int:
@@ -136,12 +150,10 @@ def live_surface(
     samples: int,
     critic: str = "critic",
     critic_output: int = 0,
-    train_steps: np.ndarray | None = None,
     executor: Executor | None = None,
 ) -> LiveSurface:
     """The surface of ``network`` ("critic" or "actor") at its checkpoint ``row`` (see the module's
-    docstring), on ``samples`` samples (critic) or probe states (actor) of its window
-    (``train_steps``: :func:`train_step_column`, if already read)."""
+    docstring), on ``samples`` samples (critic) or probe states (actor) of its window."""
     if network not in ("critic", "actor"):
         raise AnalysisError(f"a live surface is of the 'critic' or the 'actor', not {network!r}")
     stream = critic if network == "critic" else "actor"
@@ -153,10 +165,10 @@ def live_surface(
     ckpt = _first(data.ckpt, row + 1)
     steps = ckpt.steps
     plane = live_plane(ckpt, row, grid)
-    train = train_step_column(recording) if train_steps is None else train_steps
-    since = int(steps[row - every]) + 1 if row >= every else int(train[0]) if len(train) else 0
+    since = int(steps[row - every]) + 1 if row >= every else 0
     window = (min(since, int(steps[row])), int(steps[row]))
-    data = replace(data, ckpt=ckpt, rows=window_rows(train, np.array(window), samples))
+    lo, hi = first_row_from(data.train, window[0]), first_row_from(data.train, window[1] + 1)
+    data = replace(data, ckpt=ckpt, rows=rows_between(lo, hi, samples, window))
     judge_step = None
     if network == "critic":
         loss = critic_weight_loss(data)

@@ -116,6 +116,12 @@ def windows(train_steps: np.ndarray, steps: np.ndarray) -> np.ndarray:
 def window_rows(train_steps: np.ndarray, window: np.ndarray, n: int) -> np.ndarray:
     """Up to ``n`` rows of the sorted ``train_steps``, evenly over steps ``window[0]``..``window[1]``."""
     lo, hi = np.searchsorted(train_steps, window[0]), np.searchsorted(train_steps, window[1], side="right")
+    return rows_between(int(lo), int(hi), n, window)
+
+
+def rows_between(lo: int, hi: int, n: int, window) -> np.ndarray:
+    """Up to ``n`` of the rows ``lo``..``hi`` − 1 spread evenly, first and last included (those of the
+    steps ``window``, named when there are none)."""
     if hi <= lo:
         raise AnalysisError(f"no recorded samples between steps {window[0]} and {window[1]}")
     return lo + np.unique(np.linspace(0, hi - lo - 1, min(n, hi - lo)).round().astype(np.int64))

@@ -24,7 +24,7 @@ import rerun as rr
 
 from analysis import budgets
 from analysis.grids import GridOptions
-from analysis.live import FIRST_PLANE, LiveSurface, arrived, due_rows, live_surface, train_step_column
+from analysis.live import FIRST_PLANE, LiveSurface, arrived, due_rows, last_train_step, live_surface
 from analysis.recorded import EPISODE_STREAM
 from analysis.run import AnalysisOptions, RunAnalysis, run_label
 from landscape.analyze import ANALYSIS_ROOT, analyse_file, analysis_outputs
@@ -76,13 +76,20 @@ class WatchOptions:
 class WatchResult:
     """What a watch did: the steps of each network's live surfaces, the due surfaces it skipped,
     the lag of each logged surface behind the newest recorded checkpoint (in checkpoints and in
-    seconds since that checkpoint was recorded), how it ended and its final analysis."""
+    seconds since that checkpoint was recorded), which surfaces were drawn while the file was still
+    written and which of what was recorded before the watcher's first look, how it ended and its
+    final analysis."""
+
+    def following(self, values: list) -> list:
+        """``values`` (one per surface) of the surfaces drawn after the first look."""
+        return [v for v, old in zip(values, self.catching_up) if not old]
 
     steps: dict[str, list[int]] = field(default_factory=lambda: {"critic": [], "actor": []})
     skipped: int = 0
     lag_checkpoints: list[int] = field(default_factory=list)
     lag_seconds: list[float] = field(default_factory=list)
     live: list[bool] = field(default_factory=list)  # per surface: drawn while the file was unfinished
+    catching_up: list[bool] = field(default_factory=list)  # per surface: of what was there at the first look
     ended: str = ""
     analysis: RunAnalysis | None = None
     final_path: Path | None = None
@@ -123,6 +130,7 @@ class _Follower:
         self.rec: rr.RecordingStream | None = None
         self.result = WatchResult()
         self.first_look = True
+        self.verified: dict = {}  # the chunks found whole, not checked again at the next look
 
     def _stream(self, recording) -> rr.RecordingStream:
         app = recording.metadata.get("application_id", APPLICATION_ID)
@@ -158,7 +166,7 @@ class _Follower:
         checkpoint is the run's last); True once the recording is finished."""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RecordingWarning)  # a live file has no footer yet
-            with open_recording(self.mcap) as recording:
+            with open_recording(self.mcap, verified=self.verified) as recording:
                 if self.rec is None:
                     self.rec = self._stream(recording)
                 finished = not recording.salvaged
@@ -186,12 +194,16 @@ class _Follower:
         # a Hessian plane needs the final checkpoint: live surfaces take the trajectory's
         directions = "random" if self.analysis.directions == "random" else "pca"
         grid = GridOptions(resolution=o.resolution, device=self.analysis.device, directions=directions)
-        train = train_step_column(recording)
+        last = last_train_step(recording)
         heads = {
-            network: arrived(recording, stream, train)
+            network: arrived(recording, stream, last)
             for network, stream in (("critic", self.analysis.critic), ("actor", "actor"))
             if stream in recording.vector_streams
         }
+        if self.first_look and "critic" in heads and len(heads["critic"]["step"]):
+            since = time.time() - float(heads["critic"]["wall_time"][0])
+            count = len(heads["critic"]["step"])
+            self.say(f"first look: {count} checkpoints recorded, the first {since:.1f} s ago")
         work = sorted(
             (int(heads[net]["step"][m]), net, m)
             for net in heads
@@ -201,7 +213,7 @@ class _Follower:
             samples = o.samples if network == "critic" else o.probes
             live = live_surface(
                 recording, network, row, o.every, grid, samples=samples, critic=self.analysis.critic,
-                critic_output=self.analysis.critic_output, train_steps=train,
+                critic_output=self.analysis.critic_output,
             )  # fmt: skip
             self._log(live, heads[network], row, finished)
 
@@ -215,6 +227,7 @@ class _Follower:
         r.lag_checkpoints.append(behind)
         r.lag_seconds.append(seconds)
         r.live.append(not finished)
+        r.catching_up.append(self.first_look)
         self.done[live.network] = row
         idx = live.indices
         sharp = "—" if idx["sharpness"] is None else f"{idx['sharpness']:.3g}"
@@ -222,6 +235,7 @@ class _Follower:
             f"step {live.step:,}: {live.network} surface (sharpness {sharp}, loss at checkpoint "
             f"{live.landscape.checkpoint_values[0]:.4g}) on the {live.plane_description}; "
             f"{behind} checkpoint(s), {seconds:.1f} s behind the newest"
+            + (" (catching up)" if self.first_look else "")
         )
         status = (
             f"**{live.network}** surface of step {live.step:,} (checkpoint {row + 1}) on the "

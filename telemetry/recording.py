@@ -78,8 +78,9 @@ class Recording:
         lost_bytes: trailing bytes that could not be read (0 for a complete file).
     """
 
-    def __init__(self, path: str | Path, *, salvage: bool = True) -> None:
+    def __init__(self, path: str | Path, *, salvage: bool = True, verified: dict | None = None) -> None:
         self.path = Path(path)
+        self._verified = verified
         check_file(self.path)
         self._file = open(self.path, "rb")  # noqa: SIM115 (closed by close())
         try:
@@ -160,16 +161,34 @@ class Recording:
     def _salvage_chunks(self) -> None:
         """Keep only complete, CRC-valid chunks of a file without footer; warn once."""
         good: list[ChunkRef] = []
+        memo = self._verified if self._verified is not None else {}
+
+        def key(chunk: ChunkRef) -> tuple[int, int, int, int]:
+            return (chunk.offset, chunk.length, chunk.start_time, chunk.end_time)
 
         def keep(chunk: ChunkRef, data: bytes) -> None:
             # Without a summary, schemas and channels may be found only inside the chunks.
             seen = {run.channel_id for run in message_runs(data, self._layout)}
             if chunk.channels is None:
                 chunk.channels = seen
+            memo[key(chunk)] = (chunk.channels, seen)
             good.append(chunk)
 
-        self.bad_chunks = visit_chunks(self._file, self._layout.chunks, self.path, keep)
-        self._layout.chunks = good
+        fresh = []
+        for chunk in self._layout.chunks:
+            known = memo.get(key(chunk))
+            if known is None:
+                fresh.append(chunk)
+            elif chunk.channels is None:
+                chunk.channels = known[0]
+        self.bad_chunks = visit_chunks(self._file, fresh, self.path, keep)
+        kept = {id(c) for c in good}
+        self._layout.chunks = [c for c in self._layout.chunks if id(c) in kept or key(c) in memo]
+        # channels and schemas declared only inside chunks this open did not read
+        for chunk in self._layout.chunks:
+            if id(chunk) not in kept and memo[key(chunk)][1] - set(self._layout.channels):
+                visit_chunks(self._file, [chunk], self.path, lambda c, d: message_runs(d, self._layout))
+        good = self._layout.chunks
         bad = self.bad_chunks
         warnings.warn(
             f"{self.path}: no footer (the writer did not finish); salvaged {len(good)} complete chunks"
@@ -262,17 +281,25 @@ class Recording:
             raise StreamNotFoundError(self.path, "step stream", stream, self._codecs)
         return self._codecs[stream]
 
-    def _decoded_chunks(self, stream: str) -> Iterator[np.ndarray]:
-        """The records of a step stream, one chunk at a time: a structured array over that chunk's
-        decompressed bytes (one ``frombuffer`` where the chunk is our writer's single run of
-        records), its tags checked. Only one chunk is held at a time."""
+    def _decoded_chunks(self, stream: str, wanted=None) -> Iterator[tuple[int, np.ndarray]]:
+        """The records of a step stream, one chunk at a time, with the index of the chunk's first
+        record: a structured array over that chunk's decompressed bytes (one ``frombuffer`` where the
+        chunk is our writer's single run of records), its tags checked. Only one chunk is held at a
+        time. ``wanted(first, count)``: whether a chunk whose message index states its ``count`` of
+        records from ``first`` is needed; one that is not is skipped without being decompressed (a
+        decompressed one must hold the count its index states)."""
         codec = self._codec(stream)
         topic = step_topic(stream)
         if topic not in self._topic_ids and self.salvaged:
             return
         cid = self._channel_id(topic)
+        first = 0
         for chunk in self._layout.chunks:
             if chunk.channels is not None and cid not in chunk.channels:
+                continue
+            stated = chunk.counts.get(cid)
+            if wanted is not None and stated is not None and not wanted(first, stated):
+                first += stated
                 continue
             data = read_chunk(self._file, chunk, self.path)
             run = single_run(data, cid, codec.dtype)
@@ -285,8 +312,13 @@ class Recording:
                     payload = codec.decode(b"".join(parts), len(parts))
             except ValueError as exc:
                 raise CorruptRecordingError(self.path, str(exc)) from None
+            if stated is not None and len(payload) != stated:
+                raise CorruptRecordingError(
+                    self.path, f"a chunk of {stream!r} holds {len(payload)} records, its index says {stated}"
+                )
             if len(payload):  # a chunk of other channels, where the indexes do not say whose it is
-                yield payload
+                yield first, payload
+                first += len(payload)
 
     def _columns(self, stream: str, records: np.ndarray, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
         """Copies of ``fields`` of decoded ``records`` as :meth:`scalars` gives them."""
@@ -326,7 +358,7 @@ class Recording:
         """A step stream chunk by chunk: for each chunk, ``fields`` (default all, see :meth:`scalars`)
         of its records as arrays. Memory: one chunk (at most a few MB) besides what is kept."""
         fields = self._fields(stream, fields)
-        for records in self._decoded_chunks(stream):
+        for _, records in self._decoded_chunks(stream):
             yield self._columns(stream, records, fields)
 
     def scalars(self, stream: str, fields=None) -> dict[str, np.ndarray]:
@@ -343,12 +375,14 @@ class Recording:
         return {name: np.concatenate([empty[name], *(p[name] for p in parts)]) for name in fields}
 
     def _indexed_count(self, topic: str) -> int | None:
-        """Messages on ``topic`` as the chunks' message indexes say (None where they are lost)."""
+        """Messages on ``topic`` as the chunks' message indexes say (None where one is lost: in a
+        salvaged file, the kept chunks are whole, and each states its count in the index after it
+        unless the file ends first)."""
         cid = self._topic_ids.get(topic)
         if cid is None:
             return 0
         chunks = [c for c in self._layout.chunks if c.channels is None or cid in c.channels]
-        if self.salvaged or not all(cid in c.counts for c in chunks):
+        if not all(cid in c.counts for c in chunks):
             return None
         return sum(c.counts[cid] for c in chunks)
 
@@ -365,7 +399,9 @@ class Recording:
         if key not in self._cache:
             self._codec(stream)
             count = self._indexed_count(step_topic(stream))
-            self._cache[key] = sum(map(len, self._decoded_chunks(stream))) if count is None else count
+            self._cache[key] = (
+                sum(len(r) for _, r in self._decoded_chunks(stream)) if count is None else count
+            )
         return self._cache[key]
 
     def take(self, stream: str, rows) -> dict[str, np.ndarray]:
@@ -383,7 +419,12 @@ class Recording:
                 return {name: values[at] for name, values in columns.items()}
         fields = self.step_fields(stream)
         picked, offset = [], 0
-        for records in self._decoded_chunks(stream):
+
+        def wanted(first: int, count: int) -> bool:  # a chunk holding none of the rows is not read
+            lo, hi = np.searchsorted(rows, [first, first + count])
+            return bool(hi > lo)
+
+        for offset, records in self._decoded_chunks(stream, wanted):
             lo, hi = np.searchsorted(rows, [offset, offset + len(records)])
             if hi > lo:
                 picked.append(self._columns(stream, records[rows[lo:hi] - offset], fields))
@@ -482,14 +523,16 @@ class Recording:
         }
 
 
-def open_recording(path: str | Path, *, salvage: bool = True) -> Recording:
+def open_recording(path: str | Path, *, salvage: bool = True, verified: dict | None = None) -> Recording:
     """Open an rl-landscape MCAP recording.
 
     Raises a :class:`RecordingError` subclass naming the file and the problem for anything that is not
-    a readable recording. A file without footer (writer killed) is read from its complete chunks with
-    one :class:`RecordingWarning`, unless ``salvage=False``.
+    a readable recording. A file without footer (writer killed, or still being written) is read from
+    its complete chunks with one :class:`RecordingWarning`, unless ``salvage=False``. ``verified``: a
+    dict kept between opens of a file that grows (a watcher's): the chunks found whole there are not
+    decompressed again to be checked (a chunk is known by its place, size and times).
     """
-    return Recording(path, salvage=salvage)
+    return Recording(path, salvage=salvage, verified=verified)
 
 
 __all__ = ["FOREIGN_AFTER_BYTES", "Recording", "RecordingWarning", "open_recording"]

@@ -274,3 +274,17 @@ def test_truth_of_an_sb3_run_is_its_policy_s_own_return(learned, tmp_path, cli):
         arrays["truth_starts"][:, :2], [gym.make("Pendulum-v1").reset(seed=s)[0][:2] for s in (0, 1)]
     )
     assert float(arrays["truth_truth"][1, 1]) == pytest.approx(-np.mean(returns), rel=1e-4)
+
+
+def test_the_callback_starts_a_watcher(tmp_path):
+    """``LandscapeCallback(watch=[...])``: ``landscape watch`` follows the recording while SB3 learns."""
+    path = tmp_path / "watched.mcap"
+    model = sb3.TD3("MlpPolicy", "Pendulum-v1", learning_starts=100, seed=0, device="cpu",
+                    policy_kwargs={"net_arch": [16, 16]})  # fmt: skip
+    watch = ["--no-final", "--every", "2", "--live-resolution", "5", "--poll", "0.1"]
+    callback = LandscapeCallback(path, weights_every=50, rrd=False, watch=watch)
+    model.learn(400, callback=callback)
+    assert callback.recorder.watcher.wait(timeout=300) == 0
+    log = path.with_suffix(".watch.log").read_text()
+    assert "writing the final analysis" not in log  # --no-final
+    assert "critic surface" in log and path.with_suffix(".watch.rrd").exists()

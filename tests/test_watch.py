@@ -171,17 +171,19 @@ def test_watch_follows_a_recording_being_written(tmp_path: Path, cli):
         np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
 
 
+class Critic(torch.nn.Module):
+    """The writer's critic."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
+
+    def forward(self, s, a):
+        return self.net(torch.cat([s, a], dim=1))
+
+
 def _critic(vector: np.ndarray) -> torch.nn.Module:
     """The writer's critic with a recorded weight vector (its parameters in order)."""
-
-    class Critic(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.net = torch.nn.Sequential(torch.nn.Linear(4, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
-
-        def forward(self, s, a):
-            return self.net(torch.cat([s, a], dim=1))
-
     critic = Critic()
     torch.nn.utils.vector_to_parameters(torch.as_tensor(vector, dtype=torch.float32), critic.parameters())
     return critic
@@ -330,3 +332,78 @@ def test_bad_input_is_refused_in_one_line(tmp_path: Path, cli):
     done = cli("watch", path, "--no-rrd")
     assert done.returncode == 2 and "--spawn or --connect" in done.stderr
     assert not path.with_suffix(".analysis.rrd").exists()
+
+
+def test_train_watch_leaves_the_live_surfaces_and_the_final_analysis(tmp_path: Path, cli):
+    out = tmp_path / "runs"
+    done = cli("train", "--variant", "target", "--episodes", 3, "--steps", 400, "--out", out, "--watch",
+               "--no-progress", "--no-rrd")  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    run = out / "target-seed0.mcap"
+    log = run.with_suffix(".watch.log").read_text()
+    assert "the recording is finished" in log and "waiting for the watcher" in done.stdout
+    rows = rrd_rows(run.with_suffix(".watch.rrd"), "analysis/timeline/critic/surface")
+    with open_recording(run, salvage=False) as recording:
+        steps = recording.vector_timelines("critic")["step"]
+    assert max(rows) == int(steps[-1])
+    with np.load(run.with_suffix(".analysis.npz")) as final:
+        assert len(final["timeline_critic_steps"]) == min(8, len(steps))  # watch's default --timeline 8
+
+
+def test_a_users_recorder_starts_its_watcher(tmp_path: Path):
+    """``ActorCriticRecorder(watch=[...])``: the watcher runs beside the loop and, once the recording
+    is closed, writes the final analysis; a bad ``watch`` value is refused before any file."""
+    from gymnasium.spaces import Box
+
+    from agents import ActorCriticRecorder
+
+    torch.manual_seed(0)
+    actor = torch.nn.Sequential(torch.nn.Linear(3, 1), torch.nn.Tanh())
+    critic = Critic()
+    spaces = dict(
+        observation_space=Box(-10.0, 10.0, (3,), np.float32), action_space=Box(-1.0, 1.0, (1,), np.float32)
+    )
+    with pytest.raises(TypeError, match="watch must be"):
+        ActorCriticRecorder(tmp_path / "bad.mcap", actor=actor, critic=critic, objective="cost", gamma=0.9,
+                            watch="--spawn", **spaces)  # fmt: skip
+    assert not (tmp_path / "bad.mcap").exists()
+    path = tmp_path / "mine.mcap"
+    rng = np.random.default_rng(0)
+    args = ["--every", "2", "--live-resolution", "5", "--resolution", "5", "--samples", "32", "--probes", "8",
+            "--timeline", "2", "--poll", "0.1"]  # fmt: skip
+    with ActorCriticRecorder(path, actor=actor, critic=critic, objective="cost", gamma=0.9, weights_every=10,
+                             rrd=False, watch=args, **spaces) as rec:  # fmt: skip
+        for t in range(120):
+            with torch.no_grad():
+                critic.net[0].bias += 0.01  # the networks move, so their trajectories have planes
+                actor[0].bias += 0.01
+            s = rng.normal(size=3).astype(np.float32)
+            rec.record(s, np.zeros(1, np.float32), float(s @ s), s, False, (t + 1) % 40 == 0, td_target=0.0)
+        watcher = rec.watcher
+    assert watcher.wait(timeout=300) == 0, path.with_suffix(".watch.log").read_text()
+    assert path.with_suffix(".analysis.npz").exists() and path.with_suffix(".watch.rrd").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_ends_the_watch_with_its_live_rrd_whole(tmp_path: Path):
+    writer, path = start_writer(tmp_path, steps=4000)
+    watcher = subprocess.Popen(
+        [sys.executable, "-m", "landscape", "watch", str(path), "--writer-pid", str(writer.pid), "--every",
+         str(EVERY), "--live-resolution", "9", "--samples", "128", "--probes", "32", "--poll", "0.1"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        for line in watcher.stdout:
+            if line.startswith("step "):
+                break
+        watcher.send_signal(signal.SIGINT)
+        _, err = watcher.communicate(timeout=120)
+    finally:
+        writer.kill()
+        writer.wait()
+    assert watcher.returncode == 130 and err.strip().splitlines()[-1] == "landscape watch: interrupted"
+    verify = subprocess.run(
+        [_rerun(), "rrd", "verify", str(path.with_suffix(".watch.rrd"))], capture_output=True
+    )
+    assert verify.returncode == 0, verify.stderr
+    assert not path.with_suffix(".analysis.rrd").exists()  # no final analysis of an interrupted watch

@@ -123,13 +123,13 @@ def run_watch(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     result = watch(args.run, options, analysis, live_rrd=live_rrd, live_url=live_url, out=args.output,
                    force=args.force, say=lambda line: print(line, flush=True))  # fmt: skip
-    lags = result.lag_checkpoints
+    lags, seconds = result.following(result.lag_checkpoints), result.following(result.lag_seconds)
     print(
         f"watched {args.run} for {time.perf_counter() - t0:.1f} s: "
-        f"{len(result.steps['critic'])} critic and {len(result.steps['actor'])} actor surfaces, "
-        f"{result.skipped} skipped"
-        + (f"; behind the newest checkpoint by {np.median(lags):.0f} checkpoints (median, max {max(lags)}), "
-           f"{np.median(result.lag_seconds):.1f} s (median)" if lags else "")
+        f"{len(result.steps['critic'])} critic and {len(result.steps['actor'])} actor surfaces "
+        f"({sum(result.catching_up)} catching up on what was recorded before), {result.skipped} skipped"
+        + (f"; while following, behind the newest checkpoint by {np.median(lags):.0f} checkpoints (median, "
+           f"max {max(lags)}), {np.median(seconds):.1f} s (median, max {max(seconds):.1f})" if lags else "")
     )  # fmt: skip
     if live_rrd is not None:
         print(f"live surfaces: {live_rrd}")
