@@ -384,8 +384,12 @@ class ActorCriticRecorder:
         self.watcher = None
         if watch_args is not None:
             log = self.path.with_suffix(".watch.log")
-            self.watcher = start_watcher(self.path, [*watch_args, *(["--force"] if overwrite else [])],
-                                         own_session=True, log=log)  # fmt: skip
+            try:
+                self.watcher = start_watcher(self.path, [*watch_args, *(["--force"] if overwrite else [])],
+                                             own_session=True, log=log)  # fmt: skip
+            except BaseException:
+                self.recorder.close()  # the recording is finished, not left half-written
+                raise
         self.steps = 0
         self.episodes_ended = 0
         self._num_envs: int | None = None

@@ -118,8 +118,9 @@ def run_study(
     return result
 
 
-def spawn_viewer() -> str:
-    """Start a Rerun viewer and return the gRPC URL to stream to."""
+def spawn_viewer(afterwards: str = "study.rrd") -> str:
+    """Start a Rerun viewer and return the gRPC URL to stream to (``afterwards``: the file to open
+    instead, named when none can start)."""
     import rerun as rr
 
     rr.init("rl-landscape")  # spawn() is a no-op until the SDK is initialised
@@ -127,7 +128,7 @@ def spawn_viewer() -> str:
     if not _listening(SPAWN_HOST, SPAWN_PORT, timeout=SPAWN_TIMEOUT_S):
         raise ViewerError(
             f"--spawn: no Rerun viewer came up on {SPAWN_HOST}:{SPAWN_PORT} (no display?); "
-            "run without --spawn and open study.rrd afterwards"
+            f"run without --spawn and open {afterwards} afterwards"
         )
     return f"rerun+http://{SPAWN_HOST}:{SPAWN_PORT}/proxy"
 

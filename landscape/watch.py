@@ -23,6 +23,7 @@ import numpy as np
 import rerun as rr
 
 from analysis import budgets
+from analysis.errors import AnalysisError
 from analysis.grids import GridOptions
 from analysis.live import FIRST_PLANE, LiveSurface, arrived, due_rows, last_train_step, live_surface
 from analysis.recorded import EPISODE_STREAM
@@ -30,7 +31,7 @@ from analysis.run import AnalysisOptions, RunAnalysis, run_label
 from landscape.analyze import ANALYSIS_ROOT, analyse_file, analysis_outputs
 from landscape.views import watch as watch_views
 from telemetry import open_recording
-from telemetry.errors import CorruptRecordingError, RecordingNotFoundError
+from telemetry.errors import CorruptRecordingError, NotARecordingError, RecordingError, RecordingNotFoundError
 from telemetry.files import refuse_existing
 from telemetry.format import APPLICATION_ID, vector_topic
 from telemetry.recording import RecordingWarning
@@ -41,6 +42,8 @@ DEFAULT_EVERY = 8
 #: Live surfaces a watcher computes at most for what was recorded before it started (a restarted
 #: watcher catches up on these, spread over the run so far, then follows).
 CATCH_UP = 12
+#: An MCAP file's opening magic bytes: a shorter file may be one whose writer has just created it.
+_MAGIC_BYTES = 8
 #: Without a writer to ask, a recording that has not grown for this long (s) is taken as abandoned.
 DEFAULT_STALE_AFTER = 600.0
 
@@ -128,6 +131,7 @@ class _Follower:
         self.done = {"critic": -1, "actor": -1}
         self.episodes_logged = 0
         self.rec: rr.RecordingStream | None = None
+        self.run_id = ""
         self.result = WatchResult()
         self.first_look = True
         self.verified: dict = {}  # the chunks found whole, not checked again at the next look
@@ -146,8 +150,11 @@ class _Follower:
         checkpoint of a network by the chunks' message indexes (read without decompressing)."""
         if self.rec is None:
             return True
-        with open(self.mcap, "rb") as f:
-            layout = walk(f, self.mcap)
+        try:
+            with open(self.mcap, "rb") as f:
+                layout = walk(f, self.mcap)
+        except FileNotFoundError:  # gone since it was seen: the next look says so
+            return True
         if layout.complete:
             return True
         ids = {channel.topic: cid for cid, channel in layout.channels.items()}
@@ -168,7 +175,9 @@ class _Follower:
             warnings.simplefilter("ignore", RecordingWarning)  # a live file has no footer yet
             with open_recording(self.mcap, verified=self.verified) as recording:
                 if self.rec is None:
-                    self.rec = self._stream(recording)
+                    self.rec, self.run_id = self._stream(recording), recording.run_id
+                elif recording.run_id != self.run_id:
+                    raise RecordingError(self.mcap, "was replaced by another run while it was watched")
                 finished = not recording.salvaged
                 self._surfaces(recording, finished or ended)
                 self._episodes(recording)
@@ -200,6 +209,10 @@ class _Follower:
             for network, stream in (("critic", self.analysis.critic), ("actor", "actor"))
             if stream in recording.vector_streams
         }
+        if "critic" in heads and "actor" in heads:  # an actor's surface waits for the critic of its moment
+            newest = heads["critic"]["step"][-1] if len(heads["critic"]["step"]) else -1
+            keep = heads["actor"]["step"] <= newest
+            heads["actor"] = {k: v[keep] for k, v in heads["actor"].items()}
         if self.first_look and "critic" in heads and len(heads["critic"]["step"]):
             since = time.time() - float(heads["critic"]["wall_time"][0])
             count = len(heads["critic"]["step"])
@@ -211,10 +224,15 @@ class _Follower:
         )
         for _step, network, row in work:
             samples = o.samples if network == "critic" else o.probes
-            live = live_surface(
-                recording, network, row, o.every, grid, samples=samples, critic=self.analysis.critic,
-                critic_output=self.analysis.critic_output,
-            )  # fmt: skip
+            try:
+                live = live_surface(
+                    recording, network, row, o.every, grid, samples=samples, critic=self.analysis.critic,
+                    critic_output=self.analysis.critic_output,
+                )  # fmt: skip
+            except AnalysisError as exc:  # this surface only: the watch and its final analysis go on
+                self.say(f"step {int(heads[network]['step'][row]):,}: no {network} surface ({exc})")
+                self.done[network] = row
+                continue
             self._log(live, heads[network], row, finished)
 
     def _log(self, live: LiveSurface, heads: dict, row: int, finished: bool) -> None:
@@ -307,22 +325,27 @@ def _follow(mcap: Path, follower: _Follower, options: WatchOptions, say) -> str:
     while True:
         state, now = _state(mcap), time.monotonic()
         if state != seen:
+            if follower.rec is not None and (state is None or (seen is not None and state[0] < seen[0])):
+                raise RecordingError(mcap, "was removed or cut short while it was watched")
             seen, changed_at = state, now
             try:
                 if state is not None and follower.worth_a_look() and follower.look():
                     return "is finished"
+            except NotARecordingError:
+                if follower.rec is not None or state[0] >= _MAGIC_BYTES:
+                    raise  # not an MCAP file at all, rather than one whose first bytes are not written yet
             except (CorruptRecordingError, RecordingNotFoundError):
                 if follower.rec is not None:
                     raise  # it was readable: what follows is damage, not a file still starting
         writer_gone = options.writer_pid is not None and not _writer_alive(options.writer_pid)
         stale = options.writer_pid is None and now - changed_at > options.stale_after
         if writer_gone or stale:
+            if state != _state(mcap):
+                continue  # written to since the last look: one more
             if follower.rec is None:  # never readable: say why, as the analyzer would
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RecordingWarning)
                     open_recording(mcap).close()
-            if state != _state(mcap):
-                continue  # written to since the last look: one more
             why = "has no footer and its writer is gone" if writer_gone else (
                 f"has not grown for {options.stale_after:.0f} s")  # fmt: skip
             say(f"{mcap}: {why}; watching ends with its complete chunks")

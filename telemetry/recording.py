@@ -34,6 +34,8 @@ from telemetry.format import (
     vector_topic,
 )
 from telemetry.scan import (
+    MESSAGE_HEAD,
+    RECORD_HEAD,
     ChunkRef,
     check_file,
     iter_messages,
@@ -163,15 +165,22 @@ class Recording:
         good: list[ChunkRef] = []
         memo = self._verified if self._verified is not None else {}
 
-        def key(chunk: ChunkRef) -> tuple[int, int, int, int]:
-            return (chunk.offset, chunk.length, chunk.start_time, chunk.end_time)
+        def key(chunk: ChunkRef) -> tuple[int, ...]:
+            return (chunk.offset, chunk.length, chunk.start_time, chunk.end_time, chunk.uncompressed_size,
+                    chunk.crc)  # fmt: skip
 
         def keep(chunk: ChunkRef, data: bytes) -> None:
             # Without a summary, schemas and channels may be found only inside the chunks.
-            seen = {run.channel_id for run in message_runs(data, self._layout)}
+            declared = len(self._layout.schemas) + len(self._layout.channels)
+            runs = message_runs(data, self._layout)
+            seen = {run.channel_id for run in runs}
             if chunk.channels is None:
                 chunk.channels = seen
-            memo[key(chunk)] = (chunk.channels, seen)
+            for cid in list(chunk.counts):  # the index's counts, held to the records themselves
+                if chunk.counts[cid] != sum(run.count for run in runs if run.channel_id == cid):
+                    del chunk.counts[cid]
+            declares = len(self._layout.schemas) + len(self._layout.channels) > declared
+            memo[key(chunk)] = (chunk.channels, dict(chunk.counts), declares)
             good.append(chunk)
 
         fresh = []
@@ -179,15 +188,13 @@ class Recording:
             known = memo.get(key(chunk))
             if known is None:
                 fresh.append(chunk)
-            elif chunk.channels is None:
-                chunk.channels = known[0]
+                continue
+            chunk.channels, chunk.counts = known[0], dict(known[1])
+            if known[2]:  # schemas or channels declared inside it: read them again
+                visit_chunks(self._file, [chunk], self.path, lambda c, d: message_runs(d, self._layout))
         self.bad_chunks = visit_chunks(self._file, fresh, self.path, keep)
         kept = {id(c) for c in good}
         self._layout.chunks = [c for c in self._layout.chunks if id(c) in kept or key(c) in memo]
-        # channels and schemas declared only inside chunks this open did not read
-        for chunk in self._layout.chunks:
-            if id(chunk) not in kept and memo[key(chunk)][1] - set(self._layout.channels):
-                visit_chunks(self._file, [chunk], self.path, lambda c, d: message_runs(d, self._layout))
         good = self._layout.chunks
         bad = self.bad_chunks
         warnings.warn(
@@ -293,12 +300,15 @@ class Recording:
         if topic not in self._topic_ids and self.salvaged:
             return
         cid = self._channel_id(topic)
+        record_bytes = RECORD_HEAD.size + MESSAGE_HEAD.size + codec.dtype.itemsize
         first = 0
         for chunk in self._layout.chunks:
             if chunk.channels is not None and cid not in chunk.channels:
                 continue
             stated = chunk.counts.get(cid)
-            if wanted is not None and stated is not None and not wanted(first, stated):
+            # skipped unread only where the chunk's stated size is exactly that many of our records
+            sized = stated is not None and chunk.uncompressed_size == stated * record_bytes
+            if wanted is not None and sized and not wanted(first, stated):
                 first += stated
                 continue
             data = read_chunk(self._file, chunk, self.path)
@@ -388,9 +398,9 @@ class Recording:
 
     def vector_count(self, name: str) -> int | None:
         """Records of a vector stream as the file's indexes say, without reading them (None: a
-        salvaged file, whose indexes are lost)."""
+        salvaged file, whose readers keep their memory budget while reading instead)."""
         self._vector_dim(name)
-        return self._indexed_count(vector_topic(name))
+        return None if self.salvaged else self._indexed_count(vector_topic(name))
 
     def num_records(self, stream: str) -> int:
         """Records in a step stream: from the chunks' message indexes where they are complete (a count
@@ -433,7 +443,8 @@ class Recording:
                 break
         if len(rows) and rows[-1] >= offset:
             raise CorruptRecordingError(
-                self.path, f"step stream {stream!r} holds {offset} records, row {rows[-1]} was asked"
+                self.path,
+                f"step stream {stream!r} holds {self.num_records(stream)} records, row {rows[-1]} was asked",
             )
         columns = self._stacked(stream, picked, fields)
         kept.append((rows.copy(), columns))

@@ -41,8 +41,12 @@ RECORD_HEAD = struct.Struct("<BQ")
 MESSAGE_HEAD = struct.Struct("<HIQQ")
 #: The start of a Chunk record's body: the first and last message's log time.
 CHUNK_TIMES = struct.Struct("<QQ")
+#: Then its uncompressed size and CRC.
+CHUNK_SIZE_CRC = struct.Struct("<QI")
 #: The start of a MessageIndex record's body: its channel id.
 MESSAGE_INDEX_CHANNEL = struct.Struct("<H")
+#: Then the byte length of its (log time, offset) entries.
+MESSAGE_INDEX_ENTRIES = struct.Struct("<I")
 # mcap's opcodes as plain ints, for the comparisons made once per record: comparing with an IntEnum
 # member costs about seven times as much.
 _HEADER, _FOOTER, _MESSAGE, _CHUNK, _MESSAGE_INDEX, _ATTACHMENT, _METADATA, _DATA_END = (
@@ -95,6 +99,8 @@ class ChunkRef:
     length: int  # of the record body
     start_time: int
     end_time: int
+    uncompressed_size: int = -1  # as the chunk's head states it (-1: not read)
+    crc: int = 0
     channels: set[int] | None = None  # from the message indexes that follow; None if they were lost
     counts: dict[int, int] = field(default_factory=dict)  # messages per channel, as the indexes say
 
@@ -168,6 +174,10 @@ def _walk(f: BinaryIO, size: int) -> Layout:
                 raise ValueError(f"chunk record of {length} bytes")
             start_time, end_time = CHUNK_TIMES.unpack(f.read(CHUNK_TIMES.size))
             last_chunk = ChunkRef(pos, length, start_time, end_time)
+            if length >= CHUNK_TIMES.size + CHUNK_SIZE_CRC.size:
+                last_chunk.uncompressed_size, last_chunk.crc = CHUNK_SIZE_CRC.unpack(
+                    f.read(CHUNK_SIZE_CRC.size)
+                )
             layout.chunks.append(last_chunk)
             f.seek(end)
         elif opcode == _MESSAGE_INDEX:
@@ -175,8 +185,11 @@ def _walk(f: BinaryIO, size: int) -> Layout:
             if last_chunk is not None:
                 (channel_id,) = MESSAGE_INDEX_CHANNEL.unpack_from(body)
                 last_chunk.channels = (last_chunk.channels or set()) | {channel_id}
-                # channel id (2 bytes), the entries' byte length (4), then 16 bytes per message
-                last_chunk.counts[channel_id] = max(0, length - 6) // 16
+                # channel id (2 bytes), the entries' byte length (4), then 16 bytes per message: a
+                # count only where the stated length is the record's and a whole number of entries
+                entries = MESSAGE_INDEX_ENTRIES.unpack_from(body, 2)[0] if length >= 6 else -1
+                if entries == length - 6 and entries % 16 == 0:
+                    last_chunk.counts[channel_id] = entries // 16
         elif opcode == _FOOTER:
             layout.complete = True
             f.seek(end)

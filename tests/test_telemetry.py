@@ -897,3 +897,56 @@ def test_bad_views_are_refused_before_any_file_exists(tmp_path):
         with pytest.raises(ValueError, match=message):
             _views_run(path, views, steps=3)
         assert not path.exists() and not path.with_suffix(".rrd").exists()
+
+
+# --- Selections that skip chunks by their index ----------------------------------------------------
+
+
+def _train_indexes(path: Path) -> list[tuple[int, int]]:
+    """(offset, body length) of each MessageIndex record of the ``train`` channel."""
+    with open(path, "rb") as f:
+        layout = walk(f, path)
+    cid = next(c for c, ch in layout.channels.items() if ch.topic == "/train")
+    out, data = [], path.read_bytes()
+    pos = 8
+    while pos + 9 <= len(data):
+        opcode, length = data[pos], int.from_bytes(data[pos + 1 : pos + 9], "little")
+        if opcode == 0x07 and int.from_bytes(data[pos + 9 : pos + 11], "little") == cid:
+            out.append((pos, length))
+        pos += 9 + length
+    return out
+
+
+@pytest.mark.parametrize("forgery", ["entries length", "one more entry"])
+def test_a_forged_index_count_never_shifts_the_rows_taken(tmp_path, forgery):
+    """A selection skips the chunks that hold none of its rows by the counts their message indexes
+    state; a count that is not the chunk's own is either not trusted (its stated length disagrees)
+    or caught (the chunk's size disagrees, so it is read and its records counted): the rows taken
+    are the recorded ones, or the file is refused, never other rows."""
+    path = tmp_path / "run.mcap"
+    values = _write_run(path, steps=3000, rrd=False, block_rows=500)
+    indexes = _train_indexes(path)
+    assert len(indexes) >= 4
+    pos, length = indexes[0]
+    data = bytearray(path.read_bytes())
+    if forgery == "entries length":  # the entries' length says one more entry than the record holds
+        entries = int.from_bytes(data[pos + 11 : pos + 15], "little")
+        data[pos + 11 : pos + 15] = (entries + 16).to_bytes(4, "little")
+    else:  # one more (log time, offset) entry, both lengths raised to match
+        data[pos + 1 : pos + 9] = (length + 16).to_bytes(8, "little")
+        entries = int.from_bytes(data[pos + 11 : pos + 15], "little")
+        data[pos + 11 : pos + 15] = (entries + 16).to_bytes(4, "little")
+        data[pos + 9 + length : pos + 9 + length] = bytes(16)
+    forged = tmp_path / "forged.mcap"
+    forged.write_bytes(bytes(data))
+    rows = np.array([0, 1499, 2999])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            with open_recording(forged) as recording:
+                taken = recording.take("train", rows)
+        except CorruptRecordingError as exc:
+            assert "index says" in str(exc) or "records" in str(exc)
+            return
+    np.testing.assert_array_equal(taken["count"], -rows)
+    np.testing.assert_array_equal(_bits(taken["td_error"]), _bits(values["td"][rows]))

@@ -287,6 +287,7 @@ def test_a_killed_watcher_harms_nothing_and_a_new_one_resumes(tmp_path: Path):
     assert path.with_suffix(".analysis.npz").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::telemetry.recording.RecordingWarning")
 def test_a_torn_last_chunk_is_read_as_the_analyzer_reads_a_live_file(tmp_path: Path, cli):
     writer, path = start_writer(tmp_path, steps=800, pause=0.0)
@@ -324,16 +325,23 @@ def test_bad_input_is_refused_in_one_line(tmp_path: Path, cli):
     assert done.returncode == 2 and "already exists" in done.stderr and len(done.stderr.splitlines()) == 1
     assert existing.read_bytes() == b"keep me"
     not_mcap = tmp_path / "notes.mcap"
-    not_mcap.write_text("hello")
+    not_mcap.write_text("hello, this is not a recording")
     done = cli("watch", not_mcap, "--no-progress")
     assert done.returncode == 2 and "not an MCAP file" in done.stderr and len(done.stderr.splitlines()) == 1
+    not_mcap.write_text("hi")  # as short as a file whose writer has just created it: refused once stale
+    done = cli("watch", not_mcap, "--stale-after", "0.3", "--poll", "0.1", "--no-progress")
+    assert done.returncode == 2 and "notes.mcap" in done.stderr and len(done.stderr.splitlines()) == 1
     done = cli("watch", tmp_path / "never.mcap", "--stale-after", "0.3", "--poll", "0.1", "--no-progress")
     assert done.returncode == 2 and "never.mcap" in done.stderr and len(done.stderr.splitlines()) == 1
     done = cli("watch", path, "--no-rrd")
     assert done.returncode == 2 and "--spawn or --connect" in done.stderr
+    done = cli("watch", path, "--connect", "nonsense", "--force")
+    assert done.returncode == 2 and "--connect nonsense: invalid endpoint" in done.stderr
+    assert len(done.stderr.splitlines()) == 1
     assert not path.with_suffix(".analysis.rrd").exists()
 
 
+@pytest.mark.slow
 def test_train_watch_leaves_the_live_surfaces_and_the_final_analysis(tmp_path: Path, cli):
     out = tmp_path / "runs"
     done = cli("train", "--variant", "target", "--episodes", 3, "--steps", 400, "--out", out, "--watch",
@@ -350,6 +358,7 @@ def test_train_watch_leaves_the_live_surfaces_and_the_final_analysis(tmp_path: P
         assert len(final["timeline_critic_steps"]) == min(8, len(steps))  # watch's default --timeline 8
 
 
+@pytest.mark.slow
 def test_a_users_recorder_starts_its_watcher(tmp_path: Path):
     """``ActorCriticRecorder(watch=[...])``: the watcher runs beside the loop and, once the recording
     is closed, writes the final analysis; a bad ``watch`` value is refused before any file."""

@@ -25,7 +25,8 @@ def add_watch(sub: argparse._SubParsersAction):
         "plane of the run so far (re-fitted each time the checkpoints double), their indices, TD and "
         "episode totals, logged on the step timeline to a viewer (--spawn, --connect) and RUN.watch.rrd. "
         "When the recording is finished, writes the final analysis as `landscape analyze` with the same "
-        "options. It only reads the recording.",
+        "options (its --timeline is 8 unless given; the live surfaces use every recorded checkpoint). It "
+        "only reads the recording.",
     )
     p.add_argument("run", type=Path, help="a recording being written (it may not exist yet)")
     p.add_argument(
@@ -104,6 +105,8 @@ def run_watch(args: argparse.Namespace) -> int:
         raise UsageError("--no-rrd leaves the live surfaces nowhere: add --spawn or --connect")
     if args.spawn and args.connect:
         raise UsageError("give --spawn or --connect, not both")
+    if args.connect is not None:
+        check_viewer_url(args.connect)
     analysis = analysis_options(args)
     live_rrd = None if args.no_rrd else (args.rrd or args.run.with_suffix(".watch.rrd"))
     options = WatchOptions(
@@ -119,7 +122,9 @@ def run_watch(args: argparse.Namespace) -> int:
     )
     if args.nice:
         os.nice(args.nice)
-    live_url = spawn_viewer() if args.spawn else args.connect
+    live_url = (
+        spawn_viewer(str(live_rrd or args.run.with_suffix(".watch.rrd"))) if args.spawn else args.connect
+    )
     t0 = time.perf_counter()
     result = watch(args.run, options, analysis, live_rrd=live_rrd, live_url=live_url, out=args.output,
                    force=args.force, say=lambda line: print(line, flush=True))  # fmt: skip
@@ -136,3 +141,13 @@ def run_watch(args: argparse.Namespace) -> int:
     if result.analysis is not None:
         print_analysis(args.run, result.analysis, result.final_path, also=(live_rrd,) if live_rrd else ())
     return 0
+
+
+def check_viewer_url(url: str) -> None:
+    """Refuse, as a usage error, a ``--connect`` URL that Rerun cannot stream to."""
+    import rerun as rr
+
+    try:
+        rr.GrpcSink(url)
+    except (RuntimeError, ValueError) as exc:
+        raise UsageError(f"--connect {url}: {str(exc).splitlines()[0]}") from None
