@@ -7,6 +7,7 @@ one implementation of the physics, the cost and the termination rules.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -242,10 +243,14 @@ class SpacecraftBatch:
             ]
             arr = np.array(states)
             self.q, self.omega = arr[:, :4], arr[:, 4:]
+            # libm's atan2, as the compiled pass calls it: numpy's SIMD atan2 (AVX-512 builds) may
+            # round the last bit differently
+            error = np.array([2.0 * math.atan2(math.sqrt(q1 * q1 + q2 * q2 + q3 * q3), abs(q0))
+                              for q0, q1, q2, q3, *_ in states])  # fmt: skip
         else:
             self.q, self.omega = rk4_step(self.q, self.omega, torque, task.dt, self._inertia)
+            error = attitude_error(self.q)
         self.steps += 1
-        error = attitude_error(self.q)
         rate_sq = np.vecdot(self.omega, self.omega)
         terminated = (error > task.attitude_limit) | (rate_sq > task.rate_limit * task.rate_limit)
         truncated = ~terminated & (self.steps >= task.max_steps)

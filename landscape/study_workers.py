@@ -38,6 +38,10 @@ def worker(messages) -> None:
 
     global _messages
     _messages = messages
+    # A worker's exit does not wait on the queue's feeder thread, which SIGTERM can leave asleep
+    # beside its end marker (the driver would then wait on the worker for good). What may be lost
+    # is a line put in the instant before the worker exits; results come back through the pool.
+    messages.cancel_join_thread()
     sys.stderr = ToDriver(messages)
     hold_threads(1)
 

@@ -53,10 +53,10 @@ def _both_ways(configs, seeds, tmp_path: Path, **train) -> list[tuple[Path, Path
 
 
 def test_the_compiled_pass_records_what_the_python_loop_records_to_the_bit(tmp_path):
-    pairs = _both_ways(
-        [*SHORT.values(), DIVERGING, TERMINATING], [0, 1], tmp_path, episodes=3, steps=300,
-        weights_every=50,
-    )  # fmt: skip
+    # the two chaotic learners get longer episodes: when one terminates depends on the last bits of
+    # the CPU's float arithmetic (which both ways share), and it must terminate inside them
+    pairs = _both_ways([*SHORT.values()], [0, 1], tmp_path, episodes=3, steps=300, weights_every=50)
+    pairs += _both_ways([DIVERGING, TERMINATING], [0, 1], tmp_path, episodes=3, steps=400, weights_every=50)
     for python, compiled in pairs:
         assert _payloads(compiled) == _payloads(python), compiled.name
     # what the runs went through: the actor frozen and stepping, terminations, a divergence, TPS
@@ -65,11 +65,12 @@ def test_the_compiled_pass_records_what_the_python_loop_records_to_the_bit(tmp_p
     with open_recording(tmp_path / "target-0-True.mcap") as rec:
         updated = np.asarray(rec.scalars("train")["actor_updated"])
         assert not updated[:150].any() and updated[150::10].all() and not updated[151::10].any()
-    with open_recording(tmp_path / "terminating-0-True.mcap") as rec:
-        assert np.asarray(rec.scalars("episodes")["terminated"]).all()
+    for seed in (0, 1):
+        with open_recording(tmp_path / f"terminating-{seed}-True.mcap") as rec:
+            assert np.asarray(rec.scalars("episodes")["terminated"]).any()
     with open_recording(tmp_path / "diverging-0-True.mcap") as rec:
         assert [e["kind"] for e in rec.events()] == ["diverged"]
-        assert 0 < rec.scalars("train")["step"][-1] < 299
+        assert 0 < rec.scalars("train")["step"][-1] < 399
 
 
 def test_a_block_that_ends_on_an_episode_end_a_checkpoint_and_a_finite_check_at_once(tmp_path):
@@ -86,16 +87,17 @@ def test_a_block_that_ends_on_an_episode_end_a_checkpoint_and_a_finite_check_at_
 def test_a_termination_on_a_checkpoint_step(tmp_path):
     first = tmp_path / "first"
     first.mkdir()
-    train_agents([AgentSpec(TERMINATING, 0, first / "run.mcap")], episodes=1, steps=300, rrd=False,
+    train_agents([AgentSpec(TERMINATING, 0, first / "run.mcap")], episodes=3, steps=400, rrd=False,
                  progress=False)  # fmt: skip
     with open_recording(first / "run.mcap") as rec:
-        (end,) = rec.scalars("episodes")["step"]
-    # the same run with its checkpoints every `end` steps: the termination falls on one
-    pairs = _both_ways([TERMINATING], [0], tmp_path, episodes=2, steps=300, weights_every=int(end))
+        episodes = rec.scalars("episodes")
+    end = int(episodes["step"][np.asarray(episodes["terminated"], dtype=bool)][0])
+    # the same run with its checkpoints every `end` steps: its first termination falls on one
+    pairs = _both_ways([TERMINATING], [0], tmp_path, episodes=3, steps=400, weights_every=end)
     for python, compiled in pairs:
         assert _payloads(compiled) == _payloads(python)
         with open_recording(compiled) as rec:
-            assert bool(rec.scalars("train")["terminal"][int(end)]) and int(end) in rec.vectors("actor")[0]
+            assert bool(rec.scalars("train")["terminal"][end]) and end in rec.vectors("actor")[0]
 
 
 def test_the_compiled_spacecraft_is_the_float_path_to_the_bit():

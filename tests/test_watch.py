@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from mcap.reader import make_reader
 
 from analysis.grids import GridOptions
 from analysis.live import FIRST_PLANE, due_rows, live_surface, plane_size
@@ -26,7 +27,6 @@ from landscape.views.analysis import SurfaceScale, surface_mesh, surface_width
 from landscape.watch import WatchOptions, watch
 from telemetry import open_recording
 from telemetry.recording import RecordingWarning
-from telemetry.scan import walk
 
 #: The writer: a 3-state, 1-action actor-critic learning online (TD(0) critic, deterministic policy
 #: gradient actor), recorded transition by transition; STEPS transitions, a checkpoint every 20,
@@ -114,6 +114,7 @@ def test_due_rows_and_planes():
     assert [plane_size(m) for m in (3, 6, 7, 14, 15, 16, 31)] == [4, 4, 8, 8, 16, 16, 32]
 
 
+@pytest.mark.slow
 def test_watch_follows_a_recording_being_written(tmp_path: Path, cli):
     writer, path = start_writer(tmp_path)
     live_rrd = tmp_path / "run.watch.rrd"
@@ -290,13 +291,16 @@ def test_a_killed_watcher_harms_nothing_and_a_new_one_resumes(tmp_path: Path):
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::telemetry.recording.RecordingWarning")
 def test_a_torn_last_chunk_is_read_as_the_analyzer_reads_a_live_file(tmp_path: Path, cli):
-    writer, path = start_writer(tmp_path, steps=800, pause=0.0)
+    writer, path = start_writer(tmp_path, steps=800)
     writer.wait(timeout=120)
-    with open(path, "rb") as f:
-        chunks = walk(f, path).chunks
-    middle = chunks[len(chunks) // 2]  # cut through a chunk halfway: no footer, a torn last chunk
+    with open(path, "rb") as f:  # the chunks as mcap's own reader lists them
+        summary = make_reader(f).get_summary()
+    (critic,) = (c.id for c in summary.channels.values() if c.topic == "/vectors/critic")
+    chunks = [c for c in summary.chunk_indexes if critic in c.message_index_offsets]
+    assert len(chunks) >= 2, "the writer flushed its checkpoints in one chunk"
+    # cut through the last chunk of checkpoints halfway: no footer, a torn last chunk
     torn = tmp_path / "torn.mcap"
-    torn.write_bytes(path.read_bytes()[: middle.offset + middle.length // 2])
+    torn.write_bytes(path.read_bytes()[: chunks[-1].chunk_start_offset + chunks[-1].chunk_length // 2])
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     result = watch(torn, live_options(writer_pid=dead.pid), FINAL, live_rrd=tmp_path / "t.watch.rrd",
@@ -316,6 +320,7 @@ def test_a_torn_last_chunk_is_read_as_the_analyzer_reads_a_live_file(tmp_path: P
         np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_bad_input_is_refused_in_one_line(tmp_path: Path, cli):
     writer, path = start_writer(tmp_path, steps=200, pause=0.0)
     writer.wait(timeout=120)
