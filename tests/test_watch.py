@@ -263,8 +263,6 @@ def test_a_killed_watcher_harms_nothing_and_a_new_one_resumes(tmp_path: Path):
     assert writer.returncode == 0
     assert second.returncode == 0, second.stderr
     # the recording is whole: our reader without salvage, and the mcap package's own
-    from mcap.reader import make_reader
-
     with open(path, "rb") as f:
         counts = {}
         for _schema, channel, _message in make_reader(f).iter_messages():
@@ -309,7 +307,8 @@ def test_a_torn_last_chunk_is_read_as_the_analyzer_reads_a_live_file(tmp_path: P
     with pytest.warns(RecordingWarning, match="no footer"), open_recording(torn) as recording:
         steps = recording.vector_timelines("critic")["step"]  # salvaged: the complete chunks only
         assert recording.lost_bytes > 0
-    assert 4 <= len(steps) < 41
+    with open_recording(path) as whole:
+        assert 4 <= len(steps) < len(whole.vector_timelines("critic")["step"])
     assert result.steps["critic"][-1] == int(steps[-1])
     offline = tmp_path / "offline.rrd"
     done = cli("analyze", torn, "-o", offline, "--resolution", 9, "--samples", 128, "--probes", 32,
