@@ -41,7 +41,7 @@ from analysis.grids import (
 from analysis.indices import landscape_indices
 from analysis.planes import Plane, projected, trajectory_plane
 from analysis.recorded import TRAIN_STREAM, Checkpoints, TrainRows, checkpoints
-from analysis.timeline import rows_between
+from analysis.timeline import judged_at_its_moment, rows_between
 from telemetry import Recording
 
 #: The fewest checkpoints a live plane is fitted on (and so the first checkpoint with a surface).
@@ -181,7 +181,7 @@ def live_surface(
         data, loss, role=network, grid=grid, plane=plane, at=np.array([row]), executor=executor
     )
     if judge_step is not None:
-        land.loss = land.loss.replace("final critic frozen", "the critic of that moment frozen")
+        judged_at_its_moment(land)
     size = plane_size(row)
     land.info.update(live_row=row, plane_checkpoints=size, window=list(window))
     return LiveSurface(

@@ -127,6 +127,11 @@ def rows_between(lo: int, hi: int, n: int, window) -> np.ndarray:
     return lo + np.unique(np.linspace(0, hi - lo - 1, min(n, hi - lo)).round().astype(np.int64))
 
 
+def judged_at_its_moment(land: Landscape) -> None:
+    """Name an actor surface's loss by its judge: the critic of that moment, not the final one."""
+    land.loss = land.loss.replace("final critic frozen", "the critic of that moment frozen")
+
+
 def timeline(
     recording: Recording,
     network: str,
@@ -177,8 +182,8 @@ def timeline(
         land = landscape_on_plane(
             window_data, weight_loss, role=network, grid=grid, plane=plane, at=at, executor=executor
         )
-        if judge is not None:  # the judge is the critic of that moment, not the final one
-            land.loss = land.loss.replace("final critic frozen", "the critic of that moment frozen")
+        if judge is not None:
+            judged_at_its_moment(land)
         land.info.update(timeline_step=int(steps[k]), timeline_row=int(row), window=wins[k].tolist())
         surfaces.append(land)
         indices.append(landscape_indices(land))

@@ -161,10 +161,8 @@ class _Follower:
         for network, stream in (("critic", self.analysis.critic), ("actor", "actor")):
             cid = ids.get(vector_topic(stream))
             count = sum(chunk.counts.get(cid, 0) for chunk in layout.chunks) if cid is not None else 0
-            if (
-                len(due_rows(count, self.options.every))
-                and due_rows(count, self.options.every)[-1] > self.done[network]
-            ):
+            due = due_rows(count, self.options.every)
+            if len(due) and due[-1] > self.done[network]:
                 return True
         return False
 
@@ -191,11 +189,11 @@ class _Follower:
         if self.first_look and len(due) > self.options.catch_up:  # started late: spread over the run so far
             keep = np.unique(np.linspace(0, len(due) - 1, self.options.catch_up).round().astype(int))
             return [due[k] for k in keep]
-        if not self.first_look and len(due) > 1 + finished:  # behind: the newest only (and the last)
-            skipped = due[:-1] if not finished else due[:-2]
-            self.result.skipped += len(skipped)
-            self.say(f"{network}: behind, skipped the surfaces of {len(skipped)} checkpoint(s)")
-            return [m for m in due if m not in skipped]
+        newest = 1 + finished
+        if not self.first_look and len(due) > newest:  # behind: the newest only (and the last)
+            self.result.skipped += len(due) - newest
+            self.say(f"{network}: behind, skipped the surfaces of {len(due) - newest} checkpoint(s)")
+            return due[-newest:]
         return due
 
     def _surfaces(self, recording, finished: bool) -> None:

@@ -162,7 +162,6 @@ class Recording:
 
     def _salvage_chunks(self) -> None:
         """Keep only complete, CRC-valid chunks of a file without footer; warn once."""
-        good: list[ChunkRef] = []
         memo = self._verified if self._verified is not None else {}
 
         def key(chunk: ChunkRef) -> tuple[int, ...]:
@@ -180,8 +179,7 @@ class Recording:
                 if chunk.counts[cid] != sum(run.count for run in runs if run.channel_id == cid):
                     del chunk.counts[cid]
             declares = len(self._layout.schemas) + len(self._layout.channels) > declared
-            memo[key(chunk)] = (chunk.channels, dict(chunk.counts), declares)
-            good.append(chunk)
+            memo[key(chunk)] = (chunk.channels, dict(chunk.counts), declares)  # known whole from now on
 
         fresh = []
         for chunk in self._layout.chunks:
@@ -193,9 +191,7 @@ class Recording:
             if known[2]:  # schemas or channels declared inside it: read them again
                 visit_chunks(self._file, [chunk], self.path, lambda c, d: message_runs(d, self._layout))
         self.bad_chunks = visit_chunks(self._file, fresh, self.path, keep)
-        kept = {id(c) for c in good}
-        self._layout.chunks = [c for c in self._layout.chunks if id(c) in kept or key(c) in memo]
-        good = self._layout.chunks
+        good = self._layout.chunks = [c for c in self._layout.chunks if key(c) in memo]
         bad = self.bad_chunks
         warnings.warn(
             f"{self.path}: no footer (the writer did not finish); salvaged {len(good)} complete chunks"

@@ -194,32 +194,18 @@ def _rerun() -> str:
     return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
 
 
+def _watch_command(path: Path, writer_pid: int, *more: str) -> list[str]:
+    """`landscape watch` of ``path`` as its own process, with this module's live options."""
+    return [sys.executable, "-m", "landscape", "watch", str(path), "--writer-pid", str(writer_pid),
+            "--every", str(EVERY), "--live-resolution", "9", "--samples", "128", "--probes", "32",
+            "--poll", "0.1", *more]  # fmt: skip
+
+
 @pytest.mark.slow
 def test_a_killed_watcher_harms_nothing_and_a_new_one_resumes(tmp_path: Path):
     writer, path = start_writer(tmp_path, steps=2400)
     first = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "landscape",
-            "watch",
-            str(path),
-            "--writer-pid",
-            str(writer.pid),
-            "--every",
-            str(EVERY),
-            "--live-resolution",
-            "9",
-            "--samples",
-            "128",
-            "--probes",
-            "32",
-            "--poll",
-            "0.1",
-            "--no-final",
-        ],
-        stdout=subprocess.PIPE,
-        text=True,
+        _watch_command(path, writer.pid, "--no-final"), stdout=subprocess.PIPE, text=True
     )
     try:
         for line in first.stdout:  # its first surface, then kill it mid-run
@@ -228,32 +214,9 @@ def test_a_killed_watcher_harms_nothing_and_a_new_one_resumes(tmp_path: Path):
         assert writer.poll() is None, "the writer finished before the watcher drew anything"
         first.send_signal(signal.SIGKILL)
         first.wait(timeout=30)
+        final = ["--timeline", "3", "--resolution", "9", "--force", "--no-progress"]
         second = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "landscape",
-                "watch",
-                str(path),
-                "--writer-pid",
-                str(writer.pid),
-                "--every",
-                str(EVERY),
-                "--live-resolution",
-                "9",
-                "--samples",
-                "128",
-                "--probes",
-                "32",
-                "--poll",
-                "0.1",
-                "--timeline",
-                "3",
-                "--resolution",
-                "9",
-                "--force",
-                "--no-progress",
-            ],
+            _watch_command(path, writer.pid, *final),
             capture_output=True,
             text=True,
             timeout=600,
